@@ -68,9 +68,13 @@ def test_states_inside_the_estimated_catch_region_are_balanced(ctrl):
         assert np.abs(wrap_angle(tr.x[-1, 1] - np.pi)) < 0.01 and np.abs(tr.x[-1, 2]) < 0.01
 
 
+#: the swing-up law alone: catch disabled (a vanishing ellipsoid, no predicted test)
+NO_CATCH = {**FAST, "energy_swingup.catch_scale": 1e-12, "energy_swingup.catch_horizon": 0.0}
+
+
 def test_energy_law_pumps_to_the_upright_energy_within_the_limits():
-    # catch disabled (a vanishing region) to observe the swing-up law alone
-    c = EnergySwingup(LAB, {**FAST, "energy_swingup.catch_scale": 1e-12}, dt=DT, force_limit=FLIM,
+    """The Astrom-Furuta energy term alone (no elbow damping) regulates E_p to the upright energy."""
+    c = EnergySwingup(LAB, {**NO_CATCH, "energy_swingup.elbow_damping": 0.0}, dt=DT, force_limit=FLIM,
                       rail_length=RAIL)
     tr = closed_loop(c, np.zeros(6), 6.0)
     err = pendulum_energy(LAB, tr.x) - upright_energy(LAB)
@@ -81,6 +85,61 @@ def test_energy_law_pumps_to_the_upright_energy_within_the_limits():
     assert np.abs(tr.force).max() <= FLIM
     assert np.abs(tr.x[:, 0]).max() < RAIL / 2                 # never reaches the end stops
     assert c.status().phase == "swingup"
+
+
+def swingup_time(t, x, hold=2.0):
+    """First time from which |q2 - pi| and |q3| stay below 0.05 rad for `hold` s (None: never)."""
+    up = (np.abs(wrap_angle(x[:, 1] - np.pi)) < 0.05) & (np.abs(wrap_angle(x[:, 2])) < 0.05)
+    n = int(round(hold / (t[1] - t[0])))
+    run = 0
+    for k, ok in enumerate(up):
+        run = run + 1 if ok else 0
+        if run > n:
+            return t[k - n]
+    return None
+
+
+def test_swings_up_and_balances_from_hanging_at_rest(ctrl):
+    """The nominal lab plant (1 kHz RK4 physics, end stops, 200 Hz ZOH control): from hanging at
+    rest the hybrid controller swings up and balances within 6 s, within the force limit, the cart
+    never at the end stops."""
+    tr = simulate(LAB, np.zeros(6), 8.5, dt_out=DT, controller=ctrl, control_period=DT,
+                  force_limit=FLIM, method="rk4", dt=0.001, end_stops=STOPS)
+    ts = swingup_time(tr.t, tr.x)
+    assert ts is not None and ts < 6.0
+    assert ctrl.status().phase == "balance" and ctrl.catch_attempts >= 1
+    assert np.abs(tr.force).max() <= FLIM
+    assert np.abs(tr.x[:, 0]).max() < RAIL / 2 - 0.05
+    # at rest upright at the end: arms within 0.01 rad, the cart near the middle
+    assert np.abs(wrap_angle(tr.x[-1, 1] - np.pi)) < 0.01 and np.abs(tr.x[-1, 2]) < 0.01
+    assert abs(tr.x[-1, 0]) < 0.05
+
+
+def test_predicted_catch_test_against_independent_simulations(ctrl):
+    """States outside the ellipsoid (V = 3 c): the predicted test accepts some and rejects
+    others; every accepted state is balanced by the LQR law in the project's simulator (1 kHz RK4,
+    end stops), which the test runs on its own."""
+    S = ctrl.lqr.S[:6, :6]
+    rng = np.random.default_rng(2024)
+    de = sample_ellipsoid(S, 3.0 * ctrl.catch_level, 40, rng, surface=True)
+    K = ctrl.lqr.K[0, :6]
+
+    def lqr_law(t, x):
+        return float(np.clip(-K @ ctrl.lqr.error(x), -FLIM, FLIM))
+
+    verdicts = [ctrl.predicted_catch(ctrl.lqr.x_eq + d) for d in de]
+    assert any(verdicts) and not all(verdicts)
+    for d, ok in zip(de, verdicts):
+        if not ok:
+            continue
+        tr = simulate(LAB, ctrl.lqr.x_eq + d, 2.0, dt_out=DT, controller=lqr_law, control_period=DT,
+                      force_limit=FLIM, method="rk4", dt=0.001, end_stops=STOPS)
+        assert np.abs(tr.x[:, 0]).max() < RAIL / 2
+        assert np.abs(wrap_angle(tr.x[-1, 1] - np.pi)) < 0.05 and np.abs(tr.x[-1, 2]) < 0.05
+    # disabled: never predicts
+    off = EnergySwingup(LAB, {**FAST, "energy_swingup.catch_horizon": 0.0}, dt=DT, force_limit=FLIM,
+                        rail_length=RAIL)
+    assert not any(off.predicted_catch(off.lqr.x_eq + d) for d in de)
 
 
 def test_commanded_acceleration_is_realised_by_the_force():
@@ -105,7 +164,12 @@ def test_commanded_acceleration_is_realised_by_the_force():
     assert free > 20 and clipped > 20
 
 
-def test_hybrid_switch_catches_and_falls_back_with_hysteresis(ctrl):
+def test_hybrid_switch_catches_and_falls_back_with_hysteresis():
+    """The ellipsoid part of the switch (predicted test off): catch inside c_in, keep balancing
+    between c_in and c_out, fall back after fallback_steps periods beyond c_out."""
+    ctrl = EnergySwingup(LAB, {**FAST, "energy_swingup.catch_horizon": 0.0,
+                               "energy_swingup.fallback_steps": 3},
+                         dt=DT, force_limit=FLIM, rail_length=RAIL)
     S = ctrl.lqr.S[:6, :6]
     rng = np.random.default_rng(3)
     x_up = ctrl.lqr.x_eq
@@ -123,11 +187,13 @@ def test_hybrid_switch_catches_and_falls_back_with_hysteresis(ctrl):
     ctrl(0.01, x)
     assert ctrl.status().phase in ("catch", "balance") and "caught" in ctrl.status().message
     x = at_level(0.5 * (ctrl.c_in + ctrl.c_out))      # between c_in and c_out: keep balancing
-    if max(abs(wrap_angle(x[1] - np.pi)), abs(x[2])) < ctrl.lqr.params["fault_angle"]:
-        ctrl(0.015, x)
-        assert ctrl.status().phase in ("catch", "balance")
-    x = at_level(1.5 * ctrl.c_out)                    # beyond c_out: back to swing-up
+    ctrl(0.015, x)
+    assert ctrl.status().phase in ("catch", "balance")
+    x = at_level(1.5 * ctrl.c_out)                    # beyond c_out: two periods are tolerated,
     ctrl(0.02, x)
+    ctrl(0.025, x)
+    assert ctrl.status().phase in ("catch", "balance")
+    ctrl(0.03, x)                                     # the third returns to swing-up
     assert ctrl.status().phase == "swingup" and "lost" in ctrl.status().message
     ctrl.reset(0.0, x_up)
     ctrl(0.0, x_up)
@@ -152,6 +218,10 @@ def test_registry_and_parameters():
         EnergySwingup(LAB, {**FAST, "energy_swingup.gain": 1.0}, dt=DT, force_limit=FLIM)
     with pytest.raises(ParameterError, match="energy_swingup.fallback_scale must be .*>= 1"):
         EnergySwingup(LAB, {**FAST, "energy_swingup.fallback_scale": 0.5}, dt=DT, force_limit=FLIM)
+    with pytest.raises(ParameterError, match="energy_swingup.catch_delay"):
+        EnergySwingup(LAB, {**FAST, "energy_swingup.catch_delay": 2}, dt=DT, force_limit=FLIM)
+    with pytest.raises(ParameterError, match="energy_swingup.catch_horizon"):
+        EnergySwingup(LAB, {**FAST, "energy_swingup.catch_horizon": -1.0}, dt=DT, force_limit=FLIM)
     # the catching LQR reads lqr_upright.* from the same mapping
     with pytest.raises(ParameterError, match="lqr_upright.r"):
         EnergySwingup(LAB, {**FAST, "lqr_upright.r": -1.0}, dt=DT, force_limit=FLIM)

@@ -17,7 +17,7 @@ pendulum through w; cf. Zhong and Rock, IEEE CCA 2001).  At rest w = 0; the
 law then kicks with tanh(.) replaced by +1.  A centring term keeps the cart
 near the middle, and a braking envelope keeps it on the rail:
 
-    a = a_E - k_x q1 - k_v q1'
+    a = a_E - k_el q3' - k_x q1 - k_v q1'
     a <= (v_max(q1) - q1') / tau,   v_max(q1) = sqrt(2 a_b (h - m - q1))   (and mirrored)
 
 with h half the rail, m the rail margin and a_b = brake_fraction a_max; finally
@@ -25,21 +25,41 @@ a is clipped into the accelerations reachable within +-force_limit at the
 current state (:func:`~cartpend_control.design.acceleration_bounds`), so the
 force limit is respected exactly on the model.
 
+Elbow damping: the energy term alone lets the elbow fold and the arms spin
+through the top bent.  The term -k_el q3' (``elbow_damping``) adds, through the
+coupling q3'' = ... - u3(q) a (u3 = (H_pp^-1 h_p1)_3, -5.5 1/m at hanging on
+lab), a damping of the relative arm motion, so that the arms rise closer to
+aligned.
+
 Catch (phases ``catch`` -> ``balance``)
 ----------------------------------------
-The state is handed to the discrete LQR of ``lqr_upright`` (same parameters,
-``lqr_upright.*``) when it enters the sublevel set V(e) = e'Se < c_in of that
-controller's Riccati matrix S (the LQR's cost-to-go, a Lyapunov function of
-the discrete closed loop).  c is an estimate of the region of attraction of the
-*nonlinear, saturated, sampled* closed loop on a rail, computed at construction
-by :func:`~cartpend_control.design.estimate_roa_level` (sampling inside and on
-the ellipsoid, simulating, bisection on c; cached per design); c_in =
-catch_scale c.  Hysteresis: control returns to the swing-up law when V exceeds
-c_out = fallback_scale c, or an arm is beyond ``lqr_upright.fault_angle``.
-Phase ``balance`` once both arms are within 0.05 rad of upright.
+The catching controller is the discrete LQR of ``lqr_upright`` (same
+parameters, ``lqr_upright.*``), u = -K e.  Two estimates of its region of
+attraction decide when it takes over:
 
-Energy pumping on a *double* pendulum does not steer the arms' configuration:
-at E_p = E_up the motion is irregular and reaches the catch region by chance.
+* the sublevel set V(e) = e'Se < c_in of that controller's Riccati matrix S
+  (its cost-to-go, a Lyapunov function of the discrete closed loop); c is
+  estimated at construction by :func:`~cartpend_control.design.estimate_roa_level`
+  (sampling inside and on the ellipsoid, simulating, bisection on c; cached per
+  design), c_in = catch_scale c;
+* a predicted membership test (``catch_horizon`` > 0): wherever
+  V < catch_cost_max c, the nonlinear, saturated, sampled closed loop of the
+  LQR on the nominal model (RK4, 2 steps per period, optionally with
+  ``catch_delay`` periods of input delay) is simulated from the current state
+  for ``catch_horizon`` s; the state is in the region if that run ends with
+  both arms within 0.02 rad of upright and both arm rates below 0.5 rad/s, the
+  cart staying within half the rail less half the rail margin.  The
+  ellipsoid is a small, correlated subset of the region the swing-up passes
+  through (lab: the swing-up's states are caught at V up to ~40 c); the
+  prediction is the estimate that the swing-up can actually reach.
+
+Fall-back (hysteresis): a period counts as inside if V < c_out =
+fallback_scale c or the prediction converges; after ``fallback_steps``
+consecutive periods outside, control returns to the swing-up law.  Phase
+``balance`` once both arms are within 0.05 rad of upright.  The prediction uses
+numba (the project's compiled plant kernels) when available, else the numpy
+stepper (the same equations, about 100x slower).
+
 The measured success rates are in docs/controllers.md.
 """
 from __future__ import annotations
@@ -61,6 +81,66 @@ __all__ = ["EnergySwingup", "estimate_catch_level", "BALANCED_ANGLE"]
 BALANCED_ANGLE = 0.05
 
 _ROA_CACHE: dict[Any, float] = {}
+
+#: rad and rad/s: a predicted catch must end with both arm errors and both arm rates below these
+PREDICT_ANGLE = 0.02
+PREDICT_RATE = 0.5
+
+try:  # the compiled plant kernels (optional: numba)
+    from numba import njit as _njit
+
+    from cartpend_sim.model.fast import pack as _pack, rk4_step as _fast_rk4
+except ImportError:  # pragma: no cover - numba is pinned; the numpy path below is the fallback
+    _njit = None
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def _lqr_rollout_py(step, x0, K, dt, substeps, steps, flim, half, u_prev, delay):
+    """Reference implementation of the predicted catch test (any ``step(x, u, h)``)."""
+    x = np.array(x0, dtype=float)
+    h = dt / substeps
+    pending = u_prev
+    for _ in range(steps):
+        e = (x[0], _wrap(x[1] - math.pi), _wrap(x[2]), x[3], x[4], x[5])
+        u = -(K[0] * e[0] + K[1] * e[1] + K[2] * e[2] + K[3] * e[3] + K[4] * e[4] + K[5] * e[5])
+        u = min(max(u, -flim), flim)
+        if delay:
+            u, pending = pending, u
+        for _ in range(substeps):
+            x = step(x, u, h)
+        if not (abs(x[0]) <= half and np.all(np.isfinite(x))):
+            return False
+    return (abs(_wrap(x[1] - math.pi)) < PREDICT_ANGLE and abs(_wrap(x[2])) < PREDICT_ANGLE
+            and abs(x[4]) < PREDICT_RATE and abs(x[5]) < PREDICT_RATE)
+
+
+if _njit is not None:
+    @_njit(cache=True)
+    def _lqr_rollout_fast(packed, x0, K, dt, substeps, steps, flim, half, u_prev, delay):
+        x = x0.copy()
+        h = dt / substeps
+        pending = u_prev
+        for _ in range(steps):
+            e1 = (x[1] - math.pi + math.pi) % (2.0 * math.pi) - math.pi
+            e2 = (x[2] + math.pi) % (2.0 * math.pi) - math.pi
+            u = -(K[0] * x[0] + K[1] * e1 + K[2] * e2 + K[3] * x[3] + K[4] * x[4] + K[5] * x[5])
+            u = min(max(u, -flim), flim)
+            if delay:
+                ua = pending
+                pending = u
+            else:
+                ua = u
+            for _ in range(substeps):
+                x = _fast_rk4(packed, x, ua, h)
+            if not (abs(x[0]) <= half and np.all(np.isfinite(x))):
+                return False
+        e1 = (x[1] - math.pi + math.pi) % (2.0 * math.pi) - math.pi
+        e2 = (x[2] + math.pi) % (2.0 * math.pi) - math.pi
+        return (abs(e1) < PREDICT_ANGLE and abs(e2) < PREDICT_ANGLE
+                and abs(x[4]) < PREDICT_RATE and abs(x[5]) < PREDICT_RATE)
 
 
 def _delta_e(p: PlantParams) -> float:
@@ -147,6 +227,8 @@ class EnergySwingup(Controller):
         "momentum_ref": Param(lambda p, dt: 0.02 * p.mass.P1 * math.sqrt(max(p.gravity, 1e-9) * p.reach),
                               "kg m/s", "w_ref in tanh(w / w_ref) (default 0.02 P1 sqrt(G L))",
                               low=0.0, low_open=True),
+        "elbow_damping": Param(lambda p, dt: 0.43 * math.sqrt(max(p.gravity, 1e-9) * p.reach), "m/s",
+                               "k_el of the elbow-damping term -k_el q3' (default 0.43 sqrt(G L))"),
         "centring_stiffness": Param(lambda p, dt: 0.17 * max(p.gravity, 1e-9) / p.reach, "1/s^2",
                                     "k_x of the centring term (default 0.17 G / L)", low=0.0),
         "centring_damping": Param(lambda p, dt: 0.47 * _sqrt_gl(p), "1/s",
@@ -158,8 +240,17 @@ class EnergySwingup(Controller):
                                 "of accel_max", low=0.0, low_open=True, high=1.0),
         "catch_scale": Param(1.0, "", "c_in = catch_scale c (c: estimated region of attraction level)",
                              low=0.0, low_open=True),
-        "fallback_scale": Param(4.0, "", "c_out = fallback_scale c: leaving it returns to swing-up",
-                                low=1.0),
+        "fallback_scale": Param(4.0, "", "c_out = fallback_scale c: a period with V < c_out counts "
+                                "as inside the region", low=1.0),
+        "catch_horizon": Param(1.5, "s", "simulated time of the predicted catch test (0: ellipsoid "
+                               "only)", low=0.0),
+        "catch_cost_max": Param(2000.0, "", "the predicted test runs only where V < catch_cost_max c",
+                                low=0.0, low_open=True),
+        "catch_delay": Param(0, "", "input delay (control periods) in the predicted test, 0 or 1",
+                             kind="int", low=0, high=1),
+        "fallback_steps": Param(20, "", "consecutive periods outside the region (V > c_out and no "
+                                "predicted convergence) before returning to swing-up",
+                                kind="int", low=1),
         "roa_samples": Param(200, "", "samples per bisection step of the region-of-attraction "
                              "estimate", kind="int", low=20),
         "roa_horizon": Param(2.0, "s", "simulated time per sample of the estimate",
@@ -174,10 +265,28 @@ class EnergySwingup(Controller):
                                                 horizon=pr["roa_horizon"])
         self.c_in = pr["catch_scale"] * self.catch_level
         self.c_out = pr["fallback_scale"] * self.catch_level
+        self.c_predict = pr["catch_cost_max"] * self.catch_level
         self._energy_up = upright_energy(plant)
         self._energy_target = self._energy_up + pr["energy_offset"]
         self._tau = 0.1 / _sqrt_gl(plant)
         self._S6 = self.lqr.S[:6, :6]
+        self._K = np.ascontiguousarray(self.lqr.K[0, :6], dtype=float)
+        self._predict_steps = int(round(pr["catch_horizon"] / self.dt))
+        #: the predicted test keeps the cart within this of the rail's middle, m (inf: no rail)
+        self.predict_half_rail = math.inf if rail_length is None else \
+            0.5 * self.rail_length - 0.5 * pr["rail_margin"]
+        if _njit is not None:
+            packed = _pack(plant)
+            self._rollout = lambda x, u_prev: bool(_lqr_rollout_fast(
+                packed, np.ascontiguousarray(x, dtype=float), self._K, self.dt, 2,
+                self._predict_steps, self.force_limit, self.predict_half_rail, u_prev,
+                pr["catch_delay"]))
+        else:  # pragma: no cover - numba is pinned
+            from cartpend_sim.integrate.stepper import rk4_step
+            self._rollout = lambda x, u_prev: _lqr_rollout_py(
+                lambda xx, u, h: rk4_step(plant, xx, u, h), x, self._K, self.dt, 2,
+                self._predict_steps, self.force_limit, self.predict_half_rail, u_prev,
+                pr["catch_delay"])
         self.reset(0.0, np.zeros(6))
 
     def reset(self, t0: float, x0: np.ndarray) -> None:
@@ -186,6 +295,8 @@ class EnergySwingup(Controller):
         self._saturated = False
         self._message = ""
         self._catches = 0
+        self._outside = 0
+        self._u_prev = 0.0
 
     @property
     def catch_attempts(self) -> int:
@@ -197,6 +308,21 @@ class EnergySwingup(Controller):
         e = self.lqr.error(x)
         return float(e @ self._S6 @ e)
 
+    def predicted_catch(self, x: np.ndarray, u_prev: float = 0.0) -> bool:
+        """The predicted membership test: does the catching LQR, simulated on the nominal model
+        from x for ``catch_horizon`` s (with ``catch_delay`` periods of delay, the force held
+        before being ``u_prev``), balance within the rail?  False if the test is disabled."""
+        if self._predict_steps <= 0:
+            return False
+        return self._rollout(x, float(u_prev))
+
+    def in_catch_region(self, x: np.ndarray, level: float) -> bool:
+        """V(x) < level, or (where V < c_predict) the predicted test converges."""
+        V = self.lyapunov(x)
+        if V < level:
+            return True
+        return V < self.c_predict and self.predicted_catch(x, self._u_prev)
+
     # -- the swing-up law ----------------------------------------------
     def swingup_acceleration(self, x: np.ndarray) -> float:
         """Cart acceleration (m/s^2) of the swing-up law, before the force bounds."""
@@ -205,6 +331,7 @@ class EnergySwingup(Controller):
         gain = min(max(pr["energy_gain"] * (self._energy_target - e_p), -1.0), 1.0)
         direction = 1.0 if abs(w) < 1e-12 else math.tanh(w / pr["momentum_ref"])
         a = -pr["accel_max"] * gain * direction
+        a -= pr["elbow_damping"] * x[5]
         a -= pr["centring_stiffness"] * x[0] + pr["centring_damping"] * x[3]
         if self.rail_length is not None:
             a_b = pr["brake_fraction"] * pr["accel_max"]
@@ -216,26 +343,31 @@ class EnergySwingup(Controller):
         return a
 
     def _control(self, t: float, x: np.ndarray) -> float:
-        V = self.lyapunov(x)
+        u = self._law(t, x)
+        self._u_prev = min(max(u, -self.force_limit), self.force_limit)
+        return u
+
+    def _law(self, t: float, x: np.ndarray) -> float:
         e_p, _, alpha, beta = arm_terms(self.plant, x)
         self._energy_error = e_p - self._energy_up
         if self._phase == "swingup":
-            if V < self.c_in:
+            if self.in_catch_region(x, self.c_in):
                 self._phase = "catch"
                 self._catches += 1
+                self._outside = 0
                 self.lqr.reset(t, x)
-                self._message = f"caught (V = {V:.3g} < c_in = {self.c_in:.3g}), attempt {self._catches}"
+                self._message = (f"caught (V = {self.lyapunov(x):.3g}, c_in = {self.c_in:.3g}), "
+                                 f"attempt {self._catches}")
         else:
-            e = self.lqr.error(x)
-            lim = self.lqr.params["fault_angle"]
-            if V > self.c_out or abs(e[1]) > lim or abs(e[2]) > lim:
+            self._outside = 0 if self.in_catch_region(x, self.c_out) else self._outside + 1
+            if self._outside >= self.params["fallback_steps"]:
                 self._phase = "swingup"
-                self._message = (f"lost the catch (V = {V:.3g} > c_out = {self.c_out:.3g} or an arm "
-                                 f"beyond {lim:g} rad): swinging up again")
+                self._message = (f"lost the catch ({self._outside} periods with V > c_out = "
+                                 f"{self.c_out:.3g} and no predicted convergence): swinging up again")
         if self._phase == "swingup":
             # f = alpha a + beta (collocated PFL) is increasing in a (alpha > 0), so clipping f to
             # +-force_limit (in Controller.limit) is clipping a to the reachable accelerations
             return alpha * self.swingup_acceleration(x) + beta
         e = self.lqr.error(x)
         self._phase = "balance" if max(abs(e[1]), abs(e[2])) < BALANCED_ANGLE else "catch"
-        return self.lqr._control(t, x)
+        return -float(self._K @ e)
