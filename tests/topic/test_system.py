@@ -212,20 +212,21 @@ def test_swingup_over_topics(system, controller):
     assert_every_state_answered_once(s, t_to=t[-2])
 
 
-def test_energy_swingup_over_topics_pumps_to_the_upright_energy(system):
-    """energy_swingup meets what it claims over topics: from hanging at rest it brings the arms'
-    energy to the upright energy (|error| below 5 % of the start's) within the rail and the force
-    limit. It does not claim to balance: on lab its catch region is reached only by chance
-    (docs/controllers.md), so this test does not ask for it."""
+def test_energy_swingup_over_topics_swings_up_and_balances(system):
+    """energy_swingup from hanging at rest over topics (lockstep, deterministic): energy pumping with
+    elbow damping, the predicted catch, then lqr_upright; upright (both arms within 0.05 rad) for 2 s
+    from at most 5 s on (library nominal: 4.3 s), the cart within the rail, the force within the limit,
+    and the arms' energy at the upright energy at the end."""
     s = system("energy_swingup", [0.0] * 6)
-    s.run_until(3.0)
+    s.run_until(7.0)
     t, x, effort = s.arrays()
-    errors = np.array([st.energy_error for st in s.ctrl_status if np.isfinite(st.energy_error)])
-    assert errors.size > 10
-    assert abs(errors[0]) > 0.0
-    assert np.min(np.abs(errors)) < 0.05 * abs(errors[0])
+    tu = time_to_upright(t, x)
+    assert tu is not None and tu < 5.0, f"not upright for 2 s; final error {upright_error(x[-1])[0]:.3f} rad"
     assert np.max(np.abs(x[:, 0])) < float(s.flat["rail_length"]) / 2
     assert np.max(np.abs(effort)) <= float(s.flat["force_limit"]) + 1e-12
+    assert s.ctrl_status[-1].phase == "balance"
+    errors = np.array([st.energy_error for st in s.ctrl_status if np.isfinite(st.energy_error)])
+    assert errors[0] < -1.0 and abs(errors[-1]) < 0.01
     assert_every_state_answered_once(s, t_to=t[-2])
 
 
