@@ -32,7 +32,9 @@ monte_carlo
     measurement (sigma 0.5 mm, 1 mrad, 1 mrad, 5 mm/s, 20 mrad/s, 20 mrad/s; seeded), and one control
     period of delay (the force computed from the measurement at t_k is applied from t_{k+1}).
     Success: balancing (|q2 - pi|, |q3| < 0.05 rad for the last 2 s of the horizon, the swing-up
-    criterion) with the cart never past the rail end (no end-stop contact).
+    criterion) with the cart never past the rail end (no end-stop contact).  energy_swingup runs
+    twice: with its defaults and with ``catch_delay = 1`` (its predicted catch test then models
+    the one period of delay of these runs).
 """
 from __future__ import annotations
 
@@ -218,11 +220,13 @@ def nominal_lab(p, seconds=10.0):
     return rows, starts
 
 
-def monte_carlo(p, name, runs, t_final, seed):
+def monte_carlo(p, name, runs, t_final, seed, params=None):
+    """One Monte Carlo row (see the module doc); ``params`` are controller parameters (default {})."""
     rng = np.random.default_rng(seed)
     plants = [perturbed(p, rng) for _ in range(runs)]
     kw = dict(dt=DT, force_limit=LAB_FORCE_LIMIT, rail_length=LAB_RAIL)
-    ctrls = [make_controller(name, {}, p, **kw) for _ in range(runs)]
+    params = dict(params or {})
+    ctrls = [make_controller(name, params, p, **kw) for _ in range(runs)]
     if name == "lqr_upright":
         signs = [(1, 1), (1, -1), (-1, 1), (-1, -1)]
         x0s = [[0.0, math.pi + 0.1 * signs[i % 4][0], 0.1 * signs[i % 4][1], 0, 0, 0] for i in range(runs)]
@@ -247,6 +251,7 @@ def monte_carlo(p, name, runs, t_final, seed):
     fin = times[np.isfinite(times)]
     return {
         "controller": name,
+        "params": ", ".join(f"{k} = {v}" for k, v in params.items()) or "defaults",
         "runs": runs,
         "horizon_s": t_final,
         "success_rate": float(np.mean(ok)),
@@ -285,7 +290,10 @@ def run(runs: int = 200) -> dict:
     out["nominal_lab"] = rows
     out["lqr_upright_starts"] = starts
     out["monte_carlo"] = [monte_carlo(p, "lqr_upright", runs, 5.0, seed=1),
-                          monte_carlo(p, "energy_swingup", runs, 12.0, seed=2)]
+                          monte_carlo(p, "energy_swingup", runs, 12.0, seed=2),
+                          # the predicted catch test with the one period of delay of these runs
+                          monte_carlo(p, "energy_swingup", runs, 12.0, seed=2,
+                                      params={"energy_swingup.catch_delay": 1})]
     out["handout_swingup"] = handout_swingup()
     out["bench_seconds"] = time.perf_counter() - started
     return out
