@@ -50,8 +50,9 @@ attraction decide when it takes over:
   both arms within 0.02 rad of upright and both arm rates below 0.5 rad/s, the
   cart staying within half the rail less half the rail margin.  The
   ellipsoid is a small, correlated subset of the region the swing-up passes
-  through (lab: the swing-up's states are caught at V up to ~40 c); the
-  prediction is the estimate that the swing-up can actually reach.
+  through (lab, nominal: caught at V = 170 c, the shoulder still 2.3 rad
+  from upright and rising); the prediction is the estimate that the swing-up
+  can actually reach.
 
 Fall-back (hysteresis): a period counts as inside if V < c_out =
 fallback_scale c or the prediction converges; after ``fallback_steps``
