@@ -136,6 +136,14 @@ def test_predicted_catch_test_against_independent_simulations(ctrl):
                       force_limit=FLIM, method="rk4", dt=0.001, end_stops=STOPS)
         assert np.abs(tr.x[:, 0]).max() < RAIL / 2
         assert np.abs(wrap_angle(tr.x[-1, 1] - np.pi)) < 0.05 and np.abs(tr.x[-1, 2]) < 0.05
+    # the compiled test agrees with the numpy reference implementation (the fallback without numba)
+    from cartpend_control import swingup as sw
+    from cartpend_sim.integrate.stepper import rk4_step
+    pairs = list(zip(de, verdicts))
+    for d, ok in [q for q in pairs if q[1]][:4] + [q for q in pairs if not q[1]][:4]:
+        ref = sw._lqr_rollout_py(lambda xx, u, h: rk4_step(LAB, xx, u, h), ctrl.lqr.x_eq + d, K, DT, 2,
+                                 ctrl._predict_steps, FLIM, ctrl.predict_half_rail, 0.0, 0)
+        assert ref == ok
     # disabled: never predicts
     off = EnergySwingup(LAB, {**FAST, "energy_swingup.catch_horizon": 0.0}, dt=DT, force_limit=FLIM,
                         rail_length=RAIL)
