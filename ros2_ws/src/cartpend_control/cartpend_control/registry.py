@@ -3,8 +3,8 @@
 Every controller class has the constructor
 ``(plant, params, *, dt, force_limit, rail_length=None)`` (see
 :class:`cartpend_control.base.Controller`).  Classes are imported on first use,
-so that a controller with heavy dependencies (CasADi for ``trajopt_swingup``)
-costs nothing until it is chosen.
+so that a controller with heavy dependencies (CasADi for ``trajopt_swingup`` and
+``nmpc``) costs nothing until it is chosen.
 """
 from __future__ import annotations
 
@@ -25,6 +25,7 @@ _CLASSES: dict[str, tuple[str, str]] = {
     "energy_swingup": ("cartpend_control.swingup", "EnergySwingup"),
     "trajopt_swingup": ("cartpend_control.trajopt", "TrajoptSwingup"),
     "tip_tracking": ("cartpend_control.tip_tracking", "TipTracking"),
+    "nmpc": ("cartpend_control.nmpc", "NMPC"),
 }
 
 #: names of every controller, in order of increasing complexity

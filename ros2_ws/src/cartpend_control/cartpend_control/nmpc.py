@@ -1,0 +1,316 @@
+r"""``nmpc``: nonlinear model predictive control of the swing-up and the balance, with the limits.
+
+Reference: the swing-up nominal of ``trajopt_swingup`` (the same trajectory optimisation, configured
+by the ``trajopt_swingup.*`` parameters and read from the same cache), sampled at the control period,
+and its time-varying LQR (:mod:`cartpend_control.tvlqr`: stage weights Q, R and cost-to-go P_k);
+after the nominal's end the reference is upright at rest and P the upright discrete LQR's.
+
+At every control period the controller solves, from the measured state x at reference step j, the
+optimal control problem (direct multiple shooting, CasADi + IPOPT)::
+
+    min   sum_k  w_k ((x_k - x*_k)' Q (x_k - x*_k) + R (u_k - u*_k)^2)  +  e_N' P_{j+n_N} e_N
+          + rho sum_k s_k
+    s.t.  x_0 = x,   x_{k+1} = Phi_k(x_k, u_k)               (the nonlinear model)
+          |u_k| <= force_limit
+          |q1_k| <= rail_length / 2 - rail_margin + s_k,   s_k >= 0      (k >= 1)
+
+on N intervals: the first is the control period dt (its force u_0 is the one applied, held for dt),
+the other N - 1 are ``interval`` long; x*_k is the reference at the interval's start, u*_k the
+mean feed-forward over it, e_N = x_N - x*_N, and ``w_k = length_k / dt`` makes the stage cost the
+TVLQR's per-period cost whatever the interval lengths, so that the terminal weight, the TVLQR
+cost-to-go P at the horizon's end, is the cost of the rest of the swing-up.  ``Phi_k`` integrates
+the project model (the closed-form equations of :mod:`cartpend_sim.model.dynamics` in CasADi
+symbols, :func:`cartpend_control.trajopt.casadi_model`) with the force held, by RK4 steps of at
+most 12.5 ms.
+
+Consequence, tested: with ``interval = dt`` and a small deviation from the reference the force is
+the TVLQR's u*_j - K_j e (the finite-horizon problem with the exact cost-to-go is the
+infinite-horizon one, up to the linearisation); where the limits bind it is not, and that is the
+point: the force limit and the rail are constraints over the horizon, and the prediction is the
+nonlinear model, not its linearisation along the nominal.
+
+The rail constraint is soft (slacks with an exact L1 penalty ``rho``) so that the problem is
+feasible from any state, including one already past the usable rail; the force bound is hard.
+IPOPT is warm-started from the previous solution shifted by one period.
+
+A solve that IPOPT does not end with ``Solve_Succeeded`` or ``Solved_To_Acceptable_Level`` is
+counted and reported (``status().message``, ``solver_failures``); the force is then the previous
+solution's next one (it was computed for this very period) and, after ``max_failures`` failures in a
+row, zero (phase ``fault``) until a solve succeeds.  An arm further than ``max_deviation`` from the
+reference also gives zero force and phase ``fault``, latched until ``reset``, as in
+``trajopt_swingup``.  Phases: ``swingup`` (while the reference moves), ``balance``, ``fault``.  A
+reset near upright goes straight to ``balance``.
+
+Cost: one IPOPT solve per period (bench/bench_trajopt.py ``nmpc``: milliseconds to tens of ms on
+the development machine); at the default 200 Hz that can exceed the period, so in real time run the
+node at a lower ``control_rate`` (the reference and the NMPC follow it) or use ``trajopt_swingup``.
+In lockstep the simulator waits for the force and the loop is exact.  No rclpy.
+"""
+from __future__ import annotations
+
+import math
+import time
+from typing import Any, Mapping, NamedTuple
+
+import numpy as np
+
+from cartpend_sim.model import dynamics as dyn
+from cartpend_sim.model.params import PlantParams
+
+from .base import Controller, Param, ParameterError
+from .tvlqr import state_error
+
+__all__ = ["NMPC", "SolveInfo"]
+
+_ACCEPTED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+#: s, the longest RK4 step of the prediction (the fastest upright mode of lab is 16.7 1/s:
+#: h lambda = 0.21, well inside the stability and accuracy of RK4)
+_RK4_STEP = 0.0125
+
+
+class SolveInfo(NamedTuple):
+    """What the last IPOPT solve did."""
+
+    status: str         # IPOPT return status
+    iterations: int
+    solve_time: float   # wall time, s
+    cost: float         # optimal objective value
+
+
+class NMPC(Controller):
+    """Nonlinear MPC along the ``trajopt_swingup`` nominal, then about upright (module doc).
+
+    Attributes
+    ----------
+    reference : TrajoptSwingup   the nominal, its TVLQR (``reference.plan``) and its cache state
+    lengths : (N,)               interval lengths, s (lengths[0] = dt)
+    last_solve : SolveInfo       of the last solve (None before the first)
+    solver_failures : int        solves not accepted since construction
+    solve_times : list           wall time of every solve, s
+    prediction : (N + 1, 6)      the last predicted states
+    plan : (N,)                  the last optimal forces, N
+
+    Raises
+    ------
+    TrajectoryOptimizationError
+        If the nominal cannot be solved (no fallback), as ``trajopt_swingup``.
+    """
+
+    name = "nmpc"
+    PARAMS = {
+        "intervals": Param(10, "", "N, prediction intervals (the first is one control period)",
+                           kind="int", low=2, high=200),
+        "interval": Param(0.025, "s", "length of intervals 2..N, a multiple of the control period",
+                          low=0.0, low_open=True),
+        "rail_margin": Param(0.05, "m", "rail kept free at each end by the prediction", low=0.0),
+        "rail_penalty": Param(1.0e4, "1/m", "rho, exact L1 penalty on a predicted rail excess "
+                              "(cost units per m)", low=0.0, low_open=True),
+        "max_deviation": Param(1.0, "rad", "fault if an arm is further than this from the "
+                               "reference: 0 N until reset", low=0.0, low_open=True),
+        "max_iter": Param(50, "", "IPOPT iteration limit per solve", kind="int", low=1),
+        "tol": Param(1.0e-6, "", "IPOPT tolerance", low=0.0, low_open=True),
+        "max_failures": Param(5, "", "failed solves in a row after which the force is 0 "
+                              "(phase fault) until a solve succeeds", kind="int", low=1),
+    }
+
+    def __init__(self, plant: PlantParams, params: Mapping[str, Any], *, dt: float,
+                 force_limit: float, rail_length: float | None = None):
+        super().__init__(plant, params, dt=dt, force_limit=force_limit, rail_length=rail_length)
+        import casadi as ca
+
+        from .trajopt import TrajoptSwingup, casadi_model
+
+        pr = self.params
+        ratio = pr["interval"] / self.dt
+        if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
+            raise ParameterError(f"nmpc.interval must be a multiple of the control period "
+                                 f"{self.dt:g} s, got {pr['interval']:g} s")
+        self._stride = int(round(ratio))
+        self.rail_half = math.inf
+        if self.rail_length is not None:
+            self.rail_half = 0.5 * self.rail_length - pr["rail_margin"]
+            if not self.rail_half > 0:
+                raise ParameterError(f"nmpc.rail_margin ({pr['rail_margin']:g} m) must be < "
+                                     f"rail_length / 2 = {0.5 * self.rail_length:g} m")
+        self.reference = TrajoptSwingup(plant, params, dt=self.dt, force_limit=self.force_limit,
+                                        rail_length=self.rail_length)
+        ref = self.reference
+        Q = np.diag(ref.params["q"])
+        R = float(ref.params["r"])
+        N = int(pr["intervals"])
+        self._N = N
+        self.lengths = np.r_[self.dt, np.full(N - 1, pr["interval"])]
+        #: reference step of each knot, relative to the current step
+        self._offsets = np.r_[0, 1 + self._stride * np.arange(N)]
+        # the reference (with one period of padding past the end: upright, zero force, P_final)
+        plan = ref.plan
+        n = plan.n_steps
+        pad = int(self._offsets[-1]) + 1
+        self._x_ref = np.vstack([plan.x, np.repeat(plan.x[-1:], pad, axis=0)])
+        self._u_ref = np.r_[plan.u, np.zeros(pad + 1)]
+        self._P_ref = np.concatenate([plan.P, np.repeat(plan.P[-1:], pad, axis=0)])
+        self._n_steps = n
+        self._target_energy = float(dyn.total_energy(plant, plan.x[-1]))
+
+        f = casadi_model(plant)["state_derivative"]
+        xs, us = ca.SX.sym("x", 6), ca.SX.sym("u")
+
+        def flow(length):
+            steps = max(1, int(math.ceil(length / _RK4_STEP - 1e-9)))
+            h = length / steps
+            x = xs
+            for _ in range(steps):
+                k1 = f(x, us)
+                k2 = f(x + 0.5 * h * k1, us)
+                k3 = f(x + 0.5 * h * k2, us)
+                k4 = f(x + h * k3, us)
+                x = x + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+            return ca.Function("flow", [xs, us], [x])
+
+        flows = {length: flow(length) for length in set(self.lengths.tolist())}
+        X = ca.SX.sym("X", 6, N + 1)
+        U = ca.SX.sym("U", N)
+        S = ca.SX.sym("S", N)
+        Xr = ca.SX.sym("Xr", 6, N + 1)      # parameters: reference states at the knots,
+        Ur = ca.SX.sym("Ur", N)             # mean feed-forward per interval,
+        Pt = ca.SX.sym("Pt", 6, 6)          # terminal cost-to-go
+        Qd = ca.DM(Q)
+        J = 0
+        g = []
+        for k in range(N):
+            e = X[:, k] - Xr[:, k]
+            w = self.lengths[k] / self.dt
+            J += w * (ca.dot(e, ca.mtimes(Qd, e)) + R * (U[k] - Ur[k]) ** 2)
+            g.append(X[:, k + 1] - flows[float(self.lengths[k])](X[:, k], U[k]))
+        eN = X[:, N] - Xr[:, N]
+        J += ca.dot(eN, ca.mtimes(Pt, eN))
+        rail = math.isfinite(self.rail_half)
+        if rail:
+            J += pr["rail_penalty"] * ca.sum1(S)
+            g += [X[0, 1:].T - S, X[0, 1:].T + S]
+        w_all = ca.vertcat(ca.vec(X), U, S)
+        p_all = ca.vertcat(ca.vec(Xr), Ur, ca.vec(Pt))
+        self._nx = 6 * (N + 1)
+        n_w = int(w_all.shape[0])
+        self._lbx = np.full(n_w, -np.inf)
+        self._ubx = np.full(n_w, np.inf)
+        self._lbx[self._nx:self._nx + N] = -self.force_limit
+        self._ubx[self._nx:self._nx + N] = self.force_limit
+        self._lbx[self._nx + N:] = 0.0
+        if not rail:
+            self._ubx[self._nx + N:] = 0.0
+        self._lbg = np.zeros(6 * N)
+        self._ubg = np.zeros(6 * N)
+        if rail:
+            self._lbg = np.r_[self._lbg, np.full(N, -np.inf), np.full(N, -self.rail_half)]
+            self._ubg = np.r_[self._ubg, np.full(N, self.rail_half), np.full(N, np.inf)]
+        opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
+                "ipopt.max_iter": int(pr["max_iter"]), "ipopt.tol": float(pr["tol"])}
+        self._solver = ca.nlpsol("nmpc", "ipopt",
+                                 {"x": w_all, "p": p_all, "f": J, "g": ca.vertcat(*g)}, opts)
+        self.solver_failures = 0
+        self.solve_times: list[float] = []
+        self._t0 = None
+        self.reset(0.0, np.zeros(6))
+        self._t0 = None
+
+    # -- the interface -------------------------------------------------
+    def reset(self, t0: float, x0: np.ndarray) -> None:
+        self.reference.reset(t0, x0)
+        self._t0 = float(t0)
+        self._w = None
+        self._failures_in_row = 0
+        self.last_solve: SolveInfo | None = None
+        self.prediction = None
+        self.plan = None
+        self._saturated = False
+        self._phase = self.reference.status().phase
+        self._message = self.reference.status().message
+        self._balancing = self._phase == "balance"
+        self._latched = False
+
+    def reference_at(self, j: int):
+        """(x*, u*, P) of the problem at reference step j: knot states (N + 1, 6), interval
+        forces (N,), terminal cost (6, 6); past the nominal's end, upright at rest."""
+        if self._balancing:
+            j = self._n_steps
+        j = min(max(int(j), 0), self._n_steps)
+        idx = j + self._offsets
+        xr = self._x_ref[idx]
+        ur = np.array([self._u_ref[a:b].mean() for a, b in zip(idx[:-1], idx[1:])])
+        return xr, ur, self._P_ref[idx[-1]]
+
+    def _control(self, t: float, x: np.ndarray) -> float:
+        if self._t0 is None:
+            self.reset(t, x)
+        self._energy_error = float(dyn.total_energy(self.plant, x)) - self._target_energy
+        if self._latched:
+            return 0.0
+        j = int(round((t - self._t0) / self.dt))
+        if j >= self._n_steps:
+            self._balancing = True
+        xr, ur, P = self.reference_at(j)
+        e = state_error(x, xr[0])
+        lim = self.params["max_deviation"]
+        if np.max(np.abs(e[1:3])) > lim:
+            where = "upright" if self._balancing else "the reference"
+            self._phase, self._latched = "fault", True
+            self._message = (f"arm {np.max(np.abs(e[1:3])):.3g} rad from {where}, beyond "
+                             f"nmpc.max_deviation = {lim:g} rad at t = {t - self._t0:.3f} s; "
+                             "zero force until reset")
+            return 0.0
+        self._phase = "balance" if self._balancing else "swingup"
+        return self._solve(xr[0] + e, xr, ur, P)
+
+    # -- the optimisation ----------------------------------------------
+    def _initial_guess(self, x0: np.ndarray, xr: np.ndarray, ur: np.ndarray) -> np.ndarray:
+        N, nx = self._N, self._nx
+        if self._w is None:          # the reference, from the measured state
+            X = xr.T.copy()
+            X[:, 0] = x0
+            return np.r_[X.ravel(order="F"), np.clip(ur, -self.force_limit, self.force_limit),
+                         np.zeros(N)]
+        # the previous solution shifted by one period (knots move by dt along its prediction)
+        X_prev = self._w[:nx].reshape(6, N + 1, order="F")
+        U_prev = self._w[nx:nx + N]
+        t_prev = np.r_[0.0, np.cumsum(self.lengths)]
+        t_new = t_prev + self.dt
+        X = np.stack([np.interp(t_new, t_prev, X_prev[i]) for i in range(6)])
+        X[:, 0] = x0
+        idx = np.clip(np.searchsorted(t_prev, t_new[:-1], side="right") - 1, 0, N - 1)
+        return np.r_[X.ravel(order="F"), U_prev[idx], np.zeros(N)]
+
+    def _solve(self, x0, xr, ur, P) -> float:
+        N, nx = self._N, self._nx
+        lbx, ubx = self._lbx.copy(), self._ubx.copy()
+        lbx[:6] = ubx[:6] = x0
+        w0 = self._initial_guess(x0, xr, ur)
+        p = np.r_[xr.T.ravel(order="F"), ur, P.ravel(order="F")]
+        started = time.perf_counter()
+        sol = self._solver(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=self._lbg, ubg=self._ubg)
+        elapsed = time.perf_counter() - started
+        stats = self._solver.stats()
+        status = str(stats.get("return_status", "unknown"))
+        self.solve_times.append(elapsed)
+        self.last_solve = SolveInfo(status, int(stats.get("iter_count", -1)), elapsed,
+                                    float(sol["f"]))
+        if status in _ACCEPTED:
+            w = np.asarray(sol["x"], dtype=float).ravel()
+            self._w = w
+            self._failures_in_row = 0
+            self.prediction = w[:nx].reshape(6, N + 1, order="F").T.copy()
+            self.plan = w[nx:nx + N].copy()
+            self._message = ""
+            return float(self.plan[0])
+        self.solver_failures += 1
+        self._failures_in_row += 1
+        if self._w is None or self._failures_in_row >= self.params["max_failures"]:
+            self._w = None
+            self._phase = "fault"
+            self._message = (f"IPOPT: {status} ({self._failures_in_row} failed solve(s) in a row, "
+                             f"nmpc.max_failures = {self.params['max_failures']}): 0 N")
+            return 0.0
+        self._message = (f"IPOPT: {status}: the previous solution's force for this period "
+                         f"({self._failures_in_row} failed solve(s) in a row)")
+        self._w = w0
+        return float(w0[nx])
