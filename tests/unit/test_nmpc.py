@@ -191,3 +191,10 @@ def test_deviation_fault_is_latched_until_reset(ctrl):
 def test_invalid_parameters_are_rejected(params, words):
     with pytest.raises(ParameterError, match=words):
         NMPC(LAB, params, **KW)
+
+
+def test_default_interval_is_the_multiple_of_the_period_nearest_25_ms():
+    for dt, interval in ((0.01, 0.02), (0.04, 0.04)):          # (0.005: 0.025, the fixture)
+        c = NMPC(LAB, {}, dt=dt, force_limit=FORCE, rail_length=RAIL)
+        assert c.params["interval"] == pytest.approx(interval)
+        assert c.lengths[0] == dt and np.allclose(c.lengths[1:], interval)

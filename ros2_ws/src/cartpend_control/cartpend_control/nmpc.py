@@ -100,8 +100,9 @@ class NMPC(Controller):
     PARAMS = {
         "intervals": Param(10, "", "N, prediction intervals (the first is one control period)",
                            kind="int", low=2, high=200),
-        "interval": Param(0.025, "s", "length of intervals 2..N, a multiple of the control period",
-                          low=0.0, low_open=True),
+        "interval": Param(lambda p, dt: dt * max(1, round(0.025 / dt)), "s",
+                          "length of intervals 2..N, a multiple of the control period (default: "
+                          "the multiple nearest 25 ms)", low=0.0, low_open=True),
         "rail_margin": Param(0.05, "m", "rail kept free at each end by the prediction", low=0.0),
         "rail_penalty": Param(1.0e4, "1/m", "rho, exact L1 penalty on a predicted rail excess "
                               "(cost units per m)", low=0.0, low_open=True),
