@@ -197,6 +197,52 @@ def test_stale_state_on_the_wall_clock_gives_zero_force_and_fault(bench):
     assert b.rtc.spin_until(b.executor, lambda: b.status[-1].phase != "fault", timeout_sec=5.0)
 
 
+class _SlowClock:
+    """Stands in for the controller module's ``time``: every perf_counter() call advances 6 ms, so each
+    controller evaluation (two calls) takes 6 ms > the 5 ms period, deterministically."""
+
+    def __init__(self):
+        self.now = 0.0
+
+    def perf_counter(self):
+        self.now += 0.006
+        return self.now
+
+
+def _diag_values(b):
+    return [({kv.key: kv.value for kv in st.values}, st) for d in b.diags for st in d.status]
+
+
+def test_evaluations_longer_than_the_period_are_counted_and_warned_in_realtime(bench, monkeypatch):
+    """A controller slower than its period (nmpc at 200 Hz) is reported: counted in lockstep (harmless
+    there: the plant waits), counted and a WARN naming the remedy in realtime (the forces come late)."""
+    from diagnostic_msgs.msg import DiagnosticStatus
+
+    import cartpend_control.nodes.controller as node_module
+    monkeypatch.setattr(node_module, "time", _SlowClock())
+    b = bench(controller="lqr_upright", use_sim_time=True, control_rate=200.0, diagnostics_period=0.1)
+    b.set_clock(3.0)
+    x = [0.0, math.pi + 0.05, 0.0, 0.0, 0.0, 0.0]
+    for k in range(3):
+        assert b.send(3.0 + 0.005 * k, x) is not None
+    assert b.node.counts["over_period"] == 3
+    assert b.rtc.spin_until(b.executor, lambda: any(
+        v.get("evaluations_over_period") == "3" for v, _ in _diag_values(b)), timeout_sec=5.0)
+    v, st = [(v, st) for v, st in _diag_values(b) if v.get("evaluations_over_period") == "3"][-1]
+    assert float(v["evaluation_ms_max"]) == pytest.approx(6.0)
+    assert st.level == DiagnosticStatus.OK, (st.level, st.message)
+
+    r = bench(controller="lqr_upright", use_sim_time=False, mode="realtime", control_rate=200.0,
+              diagnostics_period=0.1)
+    now = r.node.get_clock().now().nanoseconds * 1e-9
+    r.js.publish(joint_state(now, x))
+
+    def warned():
+        return any(st.level == DiagnosticStatus.WARN and "longer than the control period" in st.message
+                   and "lower control_rate" in st.message for _, st in _diag_values(r))
+    assert r.rtc.spin_until(r.executor, warned, timeout_sec=5.0)
+
+
 def test_select_service_switches_and_rejects_unknown_names(bench):
     from cartpend_msgs.srv import SelectController
 

@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import math
 import sys
+import time
 from typing import Any
 
 import numpy as np
@@ -215,7 +216,8 @@ def _make_node_class():
             self._fault_message = ""
             self._last_status = -math.inf
             self.counts = dict(states=0, rejected=0, commands=0, saturated=0, stale_answers=0, errors=0,
-                               resets=0, jumps=0)
+                               resets=0, jumps=0, over_period=0)
+            self._eval_max = 0.0          # s, longest controller evaluation since the last diagnostics
             self._last_reject = ""
 
             self.ctrl = self._build(get("controller"))
@@ -376,6 +378,7 @@ def _make_node_class():
                 self._publish_status()
 
         def _evaluate(self) -> None:
+            started = time.perf_counter()
             try:
                 f = float(self.ctrl(self._t, self._x))
                 if not math.isfinite(f):
@@ -386,6 +389,13 @@ def _make_node_class():
                 self.get_logger().error(self._fault_message, throttle_duration_sec=1.0)
                 self._force = 0.0
                 return
+            finally:
+                # wall time of the evaluation: longer than the control period means that in realtime
+                # the force comes late (nmpc at 200 Hz, for instance); counted, and a warning
+                elapsed = time.perf_counter() - started
+                self._eval_max = max(self._eval_max, elapsed)
+                if elapsed > self.dt:
+                    self.counts["over_period"] += 1
             self._force = min(max(f, -self.force_limit), self.force_limit)
             self._fault_message = ""
             if self.ctrl.status().saturated:
@@ -441,13 +451,17 @@ def _make_node_class():
             DiagnosticArray, DiagnosticStatus, KeyValue = self._msg_types[2:5]
             st = DiagnosticStatus(name=f"{self.get_name()}: controller", hardware_id="cartpend_control")
             # levels describe the time since the last report; the counters below are totals
-            seen = getattr(self, "_reported", dict(rejected=0, errors=0))
+            seen = getattr(self, "_reported", dict(rejected=0, errors=0, over_period=0))
             new_rejected = self.counts["rejected"] - seen["rejected"]
             new_errors = self.counts["errors"] - seen["errors"]
-            self._reported = dict(rejected=self.counts["rejected"], errors=self.counts["errors"])
+            # late forces matter in realtime only: in lockstep the plant waits for them
+            new_late = 0 if self.lockstep else self.counts["over_period"] - seen["over_period"]
+            self._reported = dict(rejected=self.counts["rejected"], errors=self.counts["errors"],
+                                  over_period=self.counts["over_period"])
+            eval_max, self._eval_max = self._eval_max, 0.0
             if self._stale or self._fault_message or new_errors:
                 st.level = DiagnosticStatus.ERROR
-            elif self._x is None or new_rejected:
+            elif self._x is None or new_rejected or new_late:
                 st.level = DiagnosticStatus.WARN
             else:
                 st.level = DiagnosticStatus.OK
@@ -459,6 +473,10 @@ def _make_node_class():
                 st.message = "waiting for joint_states"
             elif new_rejected:
                 st.message = f"{new_rejected} malformed joint_states rejected since the last report: {self._last_reject}"
+            elif new_late:
+                st.message = (f"{new_late} evaluation(s) of {self.ctrl.name} took longer than the control period "
+                              f"since the last report (longest {eval_max * 1e3:.1f} ms > {self.dt * 1e3:g} ms): "
+                              "forces come late; lower control_rate")
             else:
                 st.message = f"{self.ctrl.name}: {self.phase()}"
             values = dict(controller=self.ctrl.name, phase=self.phase(),
@@ -469,7 +487,9 @@ def _make_node_class():
                           states_received=self.counts["states"], states_rejected=self.counts["rejected"],
                           commands_sent=self.counts["commands"], saturated_steps=self.counts["saturated"],
                           stale_answers=self.counts["stale_answers"], controller_errors=self.counts["errors"],
-                          controller_resets=self.counts["resets"], state_jumps=self.counts["jumps"])
+                          controller_resets=self.counts["resets"], state_jumps=self.counts["jumps"],
+                          evaluation_ms_max=f"{eval_max * 1e3:.3f}",
+                          evaluations_over_period=self.counts["over_period"])
             st.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
             arr = DiagnosticArray(status=[st])
             arr.header.stamp = self.get_clock().now().to_msg()
