@@ -187,6 +187,8 @@ def test_deviation_fault_is_latched_until_reset(ctrl):
     ({"nmpc.intervals": 1}, ">= 2"),
     ({"nmpc.tol": 0.0}, "> 0"),
     ({"nmpc.horizon": 1.0}, "valid names"),
+    ({"nmpc.latency": DT}, "must be < the control period"),
+    ({"nmpc.latency": -0.001}, ">= 0"),
 ])
 def test_invalid_parameters_are_rejected(params, words):
     with pytest.raises(ParameterError, match=words):
@@ -198,3 +200,51 @@ def test_default_interval_is_the_multiple_of_the_period_nearest_25_ms():
         c = NMPC(LAB, {}, dt=dt, force_limit=FORCE, rail_length=RAIL)
         assert c.params["interval"] == pytest.approx(interval)
         assert c.lengths[0] == dt and np.allclose(c.lengths[1:], interval)
+
+
+def test_latency_starts_from_the_state_predicted_under_the_acting_force():
+    # the answer to x at t is the latency-free answer to the state that the model (scipy DOP853
+    # here) predicts at t + latency under the force acting until then
+    lat = 0.004
+    c_lat = NMPC(LAB, {"nmpc.latency": lat}, **KW)
+    c0 = NMPC(LAB, {}, **KW)
+    plan = c0.reference.plan
+    x = plan.x[100] + [0.0, 0.03, -0.02, 0.0, 0.1, 0.0]
+    for c in (c_lat, c0):
+        c.reset(0.0, np.zeros(6))
+    for u_acting in (0.0, 7.5):
+        c_lat._u_acting = u_acting            # the force commanded last, acting until t + latency
+        u = c_lat(100 * DT, x)
+        pred = solve_ivp(lambda t, y: dyn.state_derivative(LAB, y, u_acting), (0.0, lat), x,
+                         method="DOP853", rtol=1e-11, atol=1e-11).y[:, -1]
+        c0.reset(0.0, np.zeros(6))
+        c_lat.reset(0.0, np.zeros(6))
+        assert u == pytest.approx(c0(100 * DT + lat, pred), abs=2e-3)
+
+
+def _run_with_latency(ctrl, dt, latency):
+    """1 kHz RK4 with end stops; the controller at 1/dt, each force acting `latency` after its state."""
+    from cartpend_sim.integrate.stepper import rk4_step
+    stops = EndStops.for_plant(LAB, RAIL)
+    x, u_now, pending, xs = np.zeros(6), 0.0, [], []
+    ctrl.reset(0.0, x.copy())
+    every, delay = int(round(dt / 1e-3)), int(round(latency / 1e-3))
+    for ms in range(4600):
+        if ms % every == 0:
+            pending.append((ms + delay, float(np.clip(ctrl(ms * 1e-3, x.copy()), -FORCE, FORCE))))
+        while pending and pending[0][0] <= ms:
+            u_now = pending.pop(0)[1]
+        x = rk4_step(LAB, x, u_now, 1e-3, stops)
+        xs.append(x)
+    xs = np.array(xs)
+    return _swingup_time(np.arange(len(xs)) * 1e-3, xs), np.max(np.abs(xs[:, 0]))
+
+
+def test_latency_compensation_keeps_the_swing_up_at_50_hz_with_10_ms_of_latency():
+    # the realtime node at 50 Hz: the solve (about 9 ms here) and transport delay every force; without
+    # the prediction the swing-up is lost (as it is for trajopt_swingup), with it it is not
+    kw = dict(dt=0.02, force_limit=FORCE, rail_length=RAIL)
+    t_plain, _ = _run_with_latency(NMPC(LAB, {}, **kw), 0.02, 0.010)
+    t_comp, q1 = _run_with_latency(NMPC(LAB, {"nmpc.latency": 0.010}, **kw), 0.02, 0.010)
+    assert t_plain == math.inf
+    assert t_comp <= 2.5 and q1 < RAIL / 2

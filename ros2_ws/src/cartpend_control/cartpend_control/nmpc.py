@@ -41,9 +41,15 @@ reference also gives zero force and phase ``fault``, latched until ``reset``, as
 ``trajopt_swingup``.  Phases: ``swingup`` (while the reference moves), ``balance``, ``fault``.  A
 reset near upright goes straight to ``balance``.
 
+Latency (``nmpc.latency``, s, default 0): in real time the force computed from the state stamped t
+acts only from t + latency (the solve, the transport).  The problem then starts from the state
+predicted at t + latency (RK4 of the model under the force commanded last, which acts until then)
+at the reference step of t + latency.  It must be shorter than the control period.
+
 Cost: one IPOPT solve per period (bench/bench_trajopt.py ``nmpc``: milliseconds to tens of ms on
 the development machine); at the default 200 Hz that can exceed the period, so in real time run the
-node at a lower ``control_rate`` (the reference and the NMPC follow it) or use ``trajopt_swingup``.
+node at a lower ``control_rate`` (the reference and the NMPC follow it) with ``nmpc.latency`` set
+(measured: 50 Hz and 12 ms swing up over topics in real time), or use ``trajopt_swingup``.
 In lockstep the simulator waits for the force and the loop is exact.  No rclpy.
 """
 from __future__ import annotations
@@ -112,6 +118,10 @@ class NMPC(Controller):
         "tol": Param(1.0e-6, "", "IPOPT tolerance", low=0.0, low_open=True),
         "max_failures": Param(5, "", "failed solves in a row after which the force is 0 "
                               "(phase fault) until a solve succeeds", kind="int", low=1),
+        "latency": Param(0.0, "s", "time from a state's stamp to its force acting (the solve, "
+                         "transport): the problem starts from the state predicted that far ahead "
+                         "under the force already acting; 0 in lockstep; < the control period",
+                         low=0.0),
     }
 
     def __init__(self, plant: PlantParams, params: Mapping[str, Any], *, dt: float,
@@ -127,6 +137,11 @@ class NMPC(Controller):
             raise ParameterError(f"nmpc.interval must be a multiple of the control period "
                                  f"{self.dt:g} s, got {pr['interval']:g} s")
         self._stride = int(round(ratio))
+        if not pr["latency"] < self.dt:
+            raise ParameterError(
+                f"nmpc.latency ({pr['latency']:g} s) must be < the control period {self.dt:g} s: "
+                "the prediction assumes that the force of the last period acts until t + latency; "
+                "lower control_rate")
         self.rail_half = math.inf
         if self.rail_length is not None:
             self.rail_half = 0.5 * self.rail_length - pr["rail_margin"]
@@ -169,6 +184,7 @@ class NMPC(Controller):
             return ca.Function("flow", [xs, us], [x])
 
         flows = {length: flow(length) for length in set(self.lengths.tolist())}
+        self._latency_flow = flow(pr["latency"]) if pr["latency"] > 0 else None
         X = ca.SX.sym("X", 6, N + 1)
         U = ca.SX.sym("U", N)
         S = ca.SX.sym("S", N)
@@ -220,6 +236,7 @@ class NMPC(Controller):
         self.reference.reset(t0, x0)
         self._t0 = float(t0)
         self._w = None
+        self._u_acting = 0.0
         self._failures_in_row = 0
         self.last_solve: SolveInfo | None = None
         self.prediction = None
@@ -246,8 +263,16 @@ class NMPC(Controller):
             self.reset(t, x)
         self._energy_error = float(dyn.total_energy(self.plant, x)) - self._target_energy
         if self._latched:
+            self._u_acting = 0.0
             return 0.0
-        j = int(round((t - self._t0) / self.dt))
+        latency = self.params["latency"]
+        if self._latency_flow is not None:
+            # the force computed now acts from t + latency: start from the state predicted there,
+            # under the force acting until then
+            x = np.asarray(self._latency_flow(x, self._u_acting), dtype=float).ravel()
+            if not np.all(np.isfinite(x)):
+                raise FloatingPointError("nmpc: the latency prediction is not finite")
+        j = int(round((t + latency - self._t0) / self.dt))
         if j >= self._n_steps:
             self._balancing = True
         xr, ur, P = self.reference_at(j)
@@ -259,9 +284,11 @@ class NMPC(Controller):
             self._message = (f"arm {np.max(np.abs(e[1:3])):.3g} rad from {where}, beyond "
                              f"nmpc.max_deviation = {lim:g} rad at t = {t - self._t0:.3f} s; "
                              "zero force until reset")
+            self._u_acting = 0.0
             return 0.0
         self._phase = "balance" if self._balancing else "swingup"
-        return self._solve(xr[0] + e, xr, ur, P)
+        self._u_acting = self._solve(xr[0] + e, xr, ur, P)
+        return self._u_acting
 
     # -- the optimisation ----------------------------------------------
     def _initial_guess(self, x0: np.ndarray, xr: np.ndarray, ur: np.ndarray) -> np.ndarray:
