@@ -24,6 +24,7 @@ from cartpend_sim.model.params import ParameterError, PlantParams  # noqa: E402
 from cartpend_control import registry  # noqa: E402
 from cartpend_control.nmpc import NMPC  # noqa: E402
 from cartpend_control.tvlqr import state_error  # noqa: E402
+from swingup_criterion import swingup_time  # noqa: E402
 
 LAB = PlantParams(
     cart_mass=1.2, link1_length=0.30, link1_mass=0.10, link1_com=0.15, link1_inertia=7.5e-4,
@@ -38,18 +39,6 @@ UPRIGHT = np.array([0.0, math.pi, 0.0, 0.0, 0.0, 0.0])
 @pytest.fixture(scope="module")
 def ctrl():
     return NMPC(LAB, {}, **KW)
-
-
-def _swingup_time(t, x, hold=2.0, tol=0.05):
-    e = np.abs(state_error(x, UPRIGHT)[:, 1:3])
-    ok = np.all(e < tol, axis=1)
-    n = int(round(hold / (t[1] - t[0])))
-    run = 0
-    for k, v in enumerate(ok):
-        run = run + 1 if v else 0
-        if run > n:
-            return t[k - n]
-    return math.inf
 
 
 def test_registered():
@@ -133,7 +122,7 @@ def test_closed_loop_swings_up_on_lab(ctrl):
     T = ctrl.reference.solution.duration
     tr = simulate(LAB, np.zeros(6), T + 2.2, dt_out=DT, controller=ctrl, control_period=DT,
                   force_limit=FORCE, method="rk4", dt=1e-3, end_stops=EndStops.for_plant(LAB, RAIL))
-    assert _swingup_time(tr.t, tr.x) <= 2.5
+    assert swingup_time(tr.t, tr.x) <= 2.5
     assert np.max(np.abs(tr.x[:, 0])) < RAIL / 2
     assert np.max(np.abs(tr.force)) <= FORCE
     assert ctrl.status().phase == "balance" and ctrl.status().controller == "nmpc"
@@ -237,7 +226,7 @@ def _run_with_latency(ctrl, dt, latency):
         x = rk4_step(LAB, x, u_now, 1e-3, stops)
         xs.append(x)
     xs = np.array(xs)
-    return _swingup_time(np.arange(len(xs)) * 1e-3, xs), np.max(np.abs(xs[:, 0]))
+    return swingup_time(np.arange(len(xs)) * 1e-3, xs), np.max(np.abs(xs[:, 0]))
 
 
 def test_latency_compensation_keeps_the_swing_up_at_50_hz_with_10_ms_of_latency():

@@ -22,6 +22,7 @@ from cartpend_control.base import wrap_angle
 from cartpend_control.design import estimate_roa_level, pendulum_energy, sample_ellipsoid, upright_energy
 from cartpend_control.registry import make_controller
 from cartpend_control.swingup import EnergySwingup
+from swingup_criterion import swingup_time  # noqa: E402
 
 LAB = load_preset("lab")[0]
 RAIL, FLIM, DT = 1.0, 40.0, 0.005
@@ -87,18 +88,6 @@ def test_energy_law_pumps_to_the_upright_energy_within_the_limits():
     assert c.status().phase == "swingup"
 
 
-def swingup_time(t, x, hold=2.0):
-    """First time from which |q2 - pi| and |q3| stay below 0.05 rad for `hold` s (None: never)."""
-    up = (np.abs(wrap_angle(x[:, 1] - np.pi)) < 0.05) & (np.abs(wrap_angle(x[:, 2])) < 0.05)
-    n = int(round(hold / (t[1] - t[0])))
-    run = 0
-    for k, ok in enumerate(up):
-        run = run + 1 if ok else 0
-        if run > n:
-            return t[k - n]
-    return None
-
-
 def test_swings_up_and_balances_from_hanging_at_rest(ctrl):
     """The nominal lab plant (1 kHz RK4 physics, end stops, 200 Hz ZOH control): from hanging at
     rest the hybrid controller swings up and balances within 6 s, within the force limit, the cart
@@ -106,7 +95,7 @@ def test_swings_up_and_balances_from_hanging_at_rest(ctrl):
     tr = simulate(LAB, np.zeros(6), 8.5, dt_out=DT, controller=ctrl, control_period=DT,
                   force_limit=FLIM, method="rk4", dt=0.001, end_stops=STOPS)
     ts = swingup_time(tr.t, tr.x)
-    assert ts is not None and ts < 6.0
+    assert ts < 6.0
     assert ctrl.status().phase == "balance" and ctrl.catch_attempts >= 1
     assert np.abs(tr.force).max() <= FLIM
     assert np.abs(tr.x[:, 0]).max() < RAIL / 2 - 0.05

@@ -26,6 +26,7 @@ from cartpend_control import trajopt  # noqa: E402
 from cartpend_control.trajopt import (  # noqa: E402
     TrajectoryOptimizationError, TrajoptSwingup, casadi_model, solve_count, solve_swingup)
 from cartpend_control.tvlqr import dlqr, state_error, tvlqr, zoh_discretize  # noqa: E402
+from swingup_criterion import swingup_time  # noqa: E402
 
 LAB = PlantParams(
     cart_mass=1.2, link1_length=0.30, link1_mass=0.10, link1_com=0.15, link1_inertia=7.5e-4,
@@ -184,23 +185,11 @@ def test_plan_samples_the_nominal(ctrl):
 
 # ---- closed loop ----------------------------------------------------------------------------------
 
-def _swingup_time(t, x, hold=2.0, tol=0.05):
-    ok = (np.abs(state_error(x, [0, math.pi, 0, 0, 0, 0])[:, 1]) < tol) & (np.abs(
-        state_error(x, [0, math.pi, 0, 0, 0, 0])[:, 2]) < tol)
-    n = int(round(hold / (t[1] - t[0])))
-    run = 0
-    for k, v in enumerate(ok):
-        run = run + 1 if v else 0
-        if run > n:
-            return t[k - n]
-    return math.inf
-
-
 def test_closed_loop_swings_up_on_lab(ctrl):
     T = ctrl.solution.duration
     tr = simulate(LAB, np.zeros(6), T + 2.5, dt_out=DT, controller=ctrl, control_period=DT,
                   force_limit=FORCE, method="rk4", dt=1e-3, end_stops=EndStops.for_plant(LAB, RAIL))
-    ts = _swingup_time(tr.t, tr.x)
+    ts = swingup_time(tr.t, tr.x)
     assert ts <= 2.5                                     # the target on lab
     assert np.max(np.abs(tr.x[:, 0])) < RAIL / 2         # never reaches the end stops
     assert np.max(np.abs(tr.force)) <= FORCE
