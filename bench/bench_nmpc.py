@@ -26,6 +26,7 @@ rail
 from __future__ import annotations
 
 import argparse
+import importlib
 import math
 import multiprocessing as mp
 import os
@@ -113,8 +114,12 @@ def monte_carlo(lab, runs: int = 200, workers: int = 2, seed: int = SEED) -> lis
     jobs = [(i, p, s) for i, (p, s) in enumerate(draws(lab, runs, seed))]
     cache = os.environ.get("CARTPEND_CACHE_DIR") or tempfile.mkdtemp(prefix="cartpend_bench_")
     if workers > 1:
-        with mp.get_context("spawn").Pool(workers, initializer=_init, initargs=(cache,)) as pool:
-            rows = pool.map(_one, jobs, chunksize=1)
+        # the workers unpickle _init and _one by module name: bench/run_all.py loads this file without
+        # registering it in sys.modules, so take the functions of the importable module (bench/ is on
+        # sys.path above, and spawn passes sys.path to the children)
+        mod = importlib.import_module("bench_nmpc")
+        with mp.get_context("spawn").Pool(workers, initializer=mod._init, initargs=(cache,)) as pool:
+            rows = pool.map(mod._one, jobs, chunksize=1)
     else:
         _init(cache)
         rows = [_one(j) for j in jobs]
