@@ -227,9 +227,8 @@ class NMPC(Controller):
                                  {"x": w_all, "p": p_all, "f": J, "g": ca.vertcat(*g)}, opts)
         self.solver_failures = 0
         self.solve_times: list[float] = []
-        self._t0 = None
         self.reset(0.0, np.zeros(6))
-        self._t0 = None
+        self._t0 = None          # until reset() is called, the first call resets at its own t and x
 
     # -- the interface -------------------------------------------------
     def reset(self, t0: float, x0: np.ndarray) -> None:
