@@ -90,9 +90,8 @@ class NMPC(Controller):
     ----------
     reference : TrajoptSwingup   the nominal, its TVLQR (``reference.plan``) and its cache state
     lengths : (N,)               interval lengths, s (lengths[0] = dt)
-    last_solve : SolveInfo       of the last solve (None before the first)
+    last_solve : SolveInfo       of the last solve, with its wall time (None before the first)
     solver_failures : int        solves not accepted since construction
-    solve_times : list           wall time of every solve, s
     prediction : (N + 1, 6)      the last predicted states
     plan : (N,)                  the last optimal forces, N
 
@@ -226,7 +225,6 @@ class NMPC(Controller):
         self._solver = ca.nlpsol("nmpc", "ipopt",
                                  {"x": w_all, "p": p_all, "f": J, "g": ca.vertcat(*g)}, opts)
         self.solver_failures = 0
-        self.solve_times: list[float] = []
         self.reset(0.0, np.zeros(6))
         self._t0 = None          # until reset() is called, the first call resets at its own t and x
 
@@ -318,7 +316,6 @@ class NMPC(Controller):
         elapsed = time.perf_counter() - started
         stats = self._solver.stats()
         status = str(stats.get("return_status", "unknown"))
-        self.solve_times.append(elapsed)
         self.last_solve = SolveInfo(status, int(stats.get("iter_count", -1)), elapsed,
                                     float(sol["f"]))
         if status in _ACCEPTED:
