@@ -23,11 +23,12 @@ RUN apt-get update \
  && apt-get install -y --no-install-recommends python3-pip ros-jazzy-rosbag2-storage-mcap \
  && rosdep update --rosdistro jazzy \
  && rosdep install --from-paths ros2_ws/src --ignore-src -y --rosdistro jazzy \
-      --skip-keys "python3-casadi python3-control python3-rosbags python3-mujoco python3-numba" \
+      --skip-keys "python3-casadi python3-control python3-rosbags python3-mujoco python3-numba python3-dask python3-distributed python3-tqdm" \
  && rm -rf /var/lib/apt/lists/*
 
 # pip only for what apt lacks (versions as in requirements.txt).
-RUN python3 -m pip install casadi==3.8.2 control==0.10.2 rosbags==0.11.9 mujoco==4.0.1 numba==0.68.1
+RUN python3 -m pip install casadi==3.8.2 control==0.10.2 rosbags==0.11.9 mujoco==4.0.1 numba==0.68.1 \
+      dask==2026.11.0 distributed==2026.11.0 tqdm==4.70.2
 
 COPY ros2_ws/src ros2_ws/src
 RUN . /opt/ros/jazzy/setup.bash \

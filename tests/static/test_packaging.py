@@ -34,6 +34,9 @@ MODULE_TO_ROSDEP = {
     "control": "python3-control",
     "rosbags": "python3-rosbags",
     "mujoco": "python3-mujoco",
+    "dask": "python3-dask",
+    "distributed": "python3-distributed",
+    "tqdm": "python3-tqdm",
     "rclpy": "rclpy",
     "ament_index_python": "ament_index_python",
     "launch": "launch",
@@ -53,6 +56,9 @@ PIP_ONLY_KEYS = {
     "python3-rosbags": "rosbags",
     "python3-mujoco": "mujoco",
     "python3-numba": "numba",
+    "python3-dask": "dask",
+    "python3-distributed": "distributed",
+    "python3-tqdm": "tqdm",
 }
 
 # Console scripts whose module is written by another issue and may not exist yet. Keep this short:

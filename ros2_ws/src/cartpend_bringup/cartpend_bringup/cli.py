@@ -122,6 +122,8 @@ COMMANDS = {
     "check-driver": (_lazy("cartpend_bringup.check_driver"),
                      "check a running simulator or cart driver against the driver contract"),
     "presets": (_presets, "list the preset configuration files"),
+    "evaluate": (_lazy("cartpend_bringup.evaluate"),
+                 "robustness campaign of controllers (offline; in process or on Dask); docs/evaluate.md"),
 }
 
 

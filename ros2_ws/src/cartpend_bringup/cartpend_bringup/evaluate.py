@@ -1,0 +1,789 @@
+"""``cartpend evaluate``: robustness campaigns of closed-loop runs, in this process or on Dask.
+
+    cartpend evaluate --preset lab --controller nmpc,trajopt_swingup --runs 200 --seed 1 --out DIR
+                      [--campaign FILE.yaml] [--workers N | --scheduler tcp://HOST:PORT |
+                      --scheduler-file FILE] [--resume]
+    cartpend evaluate --replay DIR --run K [--controller NAME] [--plot OUT.png] [--csv OUT.csv]
+
+Library: :func:`load_campaign` (a YAML file and/or keyword overrides -> a normalised campaign dict),
+:func:`run_campaign` (campaign, out dir -> summary dict), :func:`replay` (one run re-simulated from
+its seed). The campaign format, the outputs and the engine are described in docs/evaluate.md; the
+draws and the closed loop of one run are in :mod:`cartpend_bringup.evaluate_run`.
+
+Outputs in DIR: ``campaign.json`` (the normalised campaign: the same file gives the same runs),
+``runs.csv`` (one row per controller and run: run index, seed, stream, perturbation, metrics; rows are
+appended as runs finish, one flushed line each, and sorted when the campaign completes),
+``summary.json`` (per controller: runs, successes, success rate and its 95 % Wilson interval, swing-up
+time quantiles, means of the metrics) and the PNG figures of :mod:`cartpend_bringup.evaluate_plots`.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import logging
+import math
+import os
+import pathlib
+import sys
+import time
+from typing import Any, Iterable
+
+import numpy as np
+
+from cartpend_bringup.evaluate_run import STREAMS, RunSpec, draw_runs, simulate_spec
+
+#: the benchmarks' measurement noise sigma on [q1 q2 q3 q1' q2' q3'] (m, rad, rad, m/s, rad/s, rad/s)
+BENCH_NOISE = [0.5e-3, 1e-3, 1e-3, 5e-3, 20e-3, 20e-3]
+INITIAL = {"hanging": [0.0] * 6, "upright": [0.0, math.pi, 0.0, 0.0, 0.0, 0.0]}
+DEFAULTS = {
+    "preset": "lab", "controllers": ["nmpc"], "runs": 200, "seed": 1, "stream": "per_run",
+    "stream_steps": None, "t_final": 4.6, "dt": None, "substeps": None, "levels": None,
+    "perturb": {"plant": 0.10, "noise": 1.0, "delay": 1, "force_scale": 1.0, "push": None},
+    "initial": "hanging",
+    "success": {"criterion": "within", "within": 2.5, "hold": 2.0, "tol": 0.05},
+}
+CAMPAIGN_KEYS = set(DEFAULTS) | {"params"}
+
+
+class CampaignError(ValueError):
+    """A campaign that cannot run: the message names the rule and the value."""
+
+
+# ---- campaign -------------------------------------------------------------------------------------
+
+def _num(name, v, *, lo=None, lo_open=False, integer=False):
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
+        raise CampaignError(f"{name} must be a finite number, got {v!r}")
+    if integer and float(v) != int(v):
+        raise CampaignError(f"{name} must be a whole number, got {v!r}")
+    if lo is not None and (v <= lo if lo_open else v < lo):
+        raise CampaignError(f"{name} must be {'>' if lo_open else '>='} {lo}, got {v!r}")
+    return int(v) if integer else float(v)
+
+
+def _range(name, v, *, lo=None, integer=False):
+    """A number, or [lo, hi] with lo <= hi."""
+    if isinstance(v, (list, tuple)):
+        if len(v) != 2:
+            raise CampaignError(f"{name} must be a number or [low, high], got {v!r}")
+        a, b = (_num(name, x, lo=lo, integer=integer) for x in v)
+        if a > b:
+            raise CampaignError(f"{name}: low must be <= high, got {v!r}")
+        return [a, b]
+    return _num(name, v, lo=lo, integer=integer)
+
+
+def _controllers(value) -> list[dict]:
+    if isinstance(value, str):
+        value = [s.strip() for s in value.split(",") if s.strip()]
+    if not isinstance(value, (list, tuple)) or not value:
+        raise CampaignError(f"controllers must be a non-empty list of names, got {value!r}")
+    out = []
+    for item in value:
+        if isinstance(item, str):
+            item = {"name": item}
+        if not isinstance(item, dict) or not isinstance(item.get("name"), str):
+            raise CampaignError(f"a controller is a name or {{name, label, params}}, got {item!r}")
+        unknown = set(item) - {"name", "label", "params"}
+        if unknown:
+            raise CampaignError(f"controller entry {item['name']!r}: unknown keys {sorted(unknown)}")
+        params = dict(item.get("params") or {})
+        out.append({"name": item["name"], "label": str(item.get("label") or item["name"]),
+                    "params": params})
+    labels = [c["label"] for c in out]
+    if len(set(labels)) != len(labels):
+        raise CampaignError(f"controller labels must be unique, got {labels} (give each a label)")
+    return out
+
+
+def load_campaign(path=None, **overrides) -> dict:
+    """The normalised campaign dict of a YAML file ``path`` (optional) with ``overrides`` on top.
+
+    Every key is validated (:class:`CampaignError` names the rule); the preset fills the control
+    period, physics steps, force limit and rail. Keys: see docs/evaluate.md.
+    """
+    raw: dict[str, Any] = {}
+    if path is not None:
+        import yaml
+
+        try:
+            raw = yaml.safe_load(pathlib.Path(path).read_text()) or {}
+        except OSError as exc:
+            raise CampaignError(f"cannot read campaign file {path}: {exc.strerror}") from None
+        except yaml.YAMLError as exc:
+            raise CampaignError(f"campaign file {path} is not valid YAML: {exc}") from None
+        if not isinstance(raw, dict):
+            raise CampaignError(f"campaign file {path} must be a mapping of keys, got {type(raw).__name__}")
+    unknown = set(raw) - CAMPAIGN_KEYS
+    if unknown:
+        raise CampaignError(f"unknown campaign keys {sorted(unknown)}; valid: {sorted(CAMPAIGN_KEYS)}")
+    c = json.loads(json.dumps(DEFAULTS))
+    perturb_raw = raw.pop("perturb", {}) or {}
+    success_raw = raw.pop("success", {}) or {}
+    c.update(raw)
+    for k, v in overrides.items():
+        if v is None:
+            continue
+        if k in ("plant", "noise", "delay", "force_scale", "push"):
+            perturb_raw[k] = v
+        elif k in ("within", "criterion"):
+            success_raw[k] = v
+        else:
+            c[k] = v
+    unknown = set(perturb_raw) - set(DEFAULTS["perturb"])
+    if unknown:
+        raise CampaignError(f"unknown perturb keys {sorted(unknown)}; valid: {sorted(DEFAULTS['perturb'])}")
+    c["perturb"].update(perturb_raw)
+    unknown = set(success_raw) - set(DEFAULTS["success"])
+    if unknown:
+        raise CampaignError(f"unknown success keys {sorted(unknown)}; valid: {sorted(DEFAULTS['success'])}")
+    c["success"].update(success_raw)
+    return _normalise(c)
+
+
+def _normalise(c: dict) -> dict:
+    from cartpend_bringup import presets
+    from cartpend_sim.model.params import PlantParams
+
+    try:
+        nominal, flat = presets.load_preset(str(c["preset"]))
+    except ValueError as exc:
+        raise CampaignError(f"preset {c['preset']!r}: {exc} (available: "
+                            f"{', '.join(presets.available_presets())})") from None
+    c["runs"] = _num("runs", c["runs"], lo=0, integer=True)
+    c["seed"] = _num("seed", c["seed"], lo=0, integer=True)
+    if c["stream"] not in STREAMS:
+        raise CampaignError(f"stream must be one of {', '.join(STREAMS)}, got {c['stream']!r}")
+    if c.get("stream_steps") is not None:
+        c["stream_steps"] = _num("stream_steps", c["stream_steps"], lo=1, integer=True)
+    c["t_final"] = _num("t_final", c["t_final"], lo=0, lo_open=True)
+    rate = float(flat.get("control_rate", 200.0))
+    c["dt"] = _num("dt", c["dt"] if c["dt"] is not None else 1.0 / rate, lo=0, lo_open=True)
+    phys = float(flat.get("physics_rate", 1000.0))
+    c["substeps"] = _num("substeps", c["substeps"] if c["substeps"] is not None
+                         else max(1, round(phys * c["dt"])), lo=1, integer=True)
+    c["force_limit"] = _num("force_limit", c.get("force_limit", flat.get("force_limit", 40.0)),
+                            lo=0, lo_open=True)
+    rail = c.get("rail_length", flat.get("rail_length", 0.0))
+    c["rail_length"] = None if not rail else _num("rail_length", rail, lo=0, lo_open=True)
+    c["controllers"] = _controllers(c["controllers"])
+    for ctl in c["controllers"]:
+        ctl["params"] = {**{k: v for k, v in flat.items() if k.startswith(ctl["name"] + ".")},
+                         **ctl.pop("params")}
+    extra = c.pop("params", None) or {}
+    if not isinstance(extra, dict):
+        raise CampaignError(f"params must map controller labels to parameter mappings, got {extra!r}")
+    for label, prm in extra.items():
+        match = [x for x in c["controllers"] if x["label"] == label]
+        if not match:
+            raise CampaignError(f"params given for {label!r}, which is not among the controllers")
+        match[0]["params"].update(prm)
+    p = c["perturb"]
+    plant = p["plant"]
+    if isinstance(plant, dict):
+        bad = set(plant) - set(PlantParams.names())
+        if bad:
+            raise CampaignError(f"perturb.plant: unknown parameters {sorted(bad)}; valid: "
+                                f"{', '.join(PlantParams.names())}")
+        p["plant"] = {k: _num(f"perturb.plant.{k}", v, lo=0) for k, v in plant.items()}
+    else:
+        p["plant"] = _num("perturb.plant", plant, lo=0)
+    noise = p["noise"]
+    if noise is None or noise is False or noise == 0:
+        p["noise"] = None
+    elif noise is True:
+        p["noise"] = list(BENCH_NOISE)
+    elif isinstance(noise, (int, float)):
+        p["noise"] = [_num("perturb.noise", noise, lo=0) * s for s in BENCH_NOISE]
+    elif isinstance(noise, (list, tuple)) and len(noise) == 6:
+        p["noise"] = [_num("perturb.noise", s, lo=0) for s in noise]
+    else:
+        raise CampaignError(f"perturb.noise must be a multiple of the bench sigma, six sigmas or "
+                            f"false, got {noise!r}")
+    p["delay"] = _range("perturb.delay", p["delay"], lo=0, integer=True)
+    p["force_scale"] = _range("perturb.force_scale", p["force_scale"], lo=0)
+    if (min(p["force_scale"]) if isinstance(p["force_scale"], list) else p["force_scale"]) <= 0:
+        raise CampaignError(f"perturb.force_scale must be > 0, got {p['force_scale']!r}")
+    if p["push"] is not None:
+        push = p["push"]
+        if not isinstance(push, dict) or set(push) - {"time", "impulse"} or "impulse" not in push:
+            raise CampaignError(f"perturb.push must be {{time: T or [lo, hi] s, impulse: J or [lo, hi] "
+                                f"N s}}, got {push!r}")
+        p["push"] = {"time": _range("perturb.push.time", push.get("time", [0.0, c["t_final"]]), lo=0),
+                     "impulse": _range("perturb.push.impulse", push["impulse"])}
+    init = c["initial"]
+    if isinstance(init, str):
+        if init not in INITIAL:
+            raise CampaignError(f"initial must be one of {', '.join(INITIAL)}, a state, "
+                                f"{{cycle: [states]}} or {{centre, half_width}}, got {init!r}")
+        init = {"centre": INITIAL[init]}
+    elif isinstance(init, (list, tuple)):
+        init = {"centre": list(init)}
+    if not isinstance(init, dict) or not ({"cycle"} <= set(init) or {"centre"} <= set(init)):
+        raise CampaignError(f"initial must be hanging, upright, a state, {{cycle: [states]}} or "
+                            f"{{centre, half_width}}, got {init!r}")
+    states = init["cycle"] if "cycle" in init else [init["centre"], init.get("half_width", [0.0] * 6)]
+    for s in states:
+        if not isinstance(s, (list, tuple)) or len(s) != 6:
+            raise CampaignError(f"initial: every state needs six numbers [q1 q2 q3 q1' q2' q3'], got {s!r}")
+        for v in s:
+            _num("initial", v)
+    c["initial"] = {k: [[float(v) for v in s] for s in init[k]] if k == "cycle"
+                    else [float(v) for v in init[k]] for k in init}
+    if c["levels"] is not None:
+        if not isinstance(c["levels"], (list, tuple)) or not c["levels"]:
+            raise CampaignError(f"levels must be a non-empty list of numbers, got {c['levels']!r}")
+        c["levels"] = [_num("levels", v, lo=0) for v in c["levels"]]
+    s = c["success"]
+    if s["criterion"] not in ("within", "final"):
+        raise CampaignError(f"success.criterion must be 'within' or 'final', got {s['criterion']!r}")
+    s["within"] = None if s["within"] is None else _num("success.within", s["within"], lo=0)
+    s["hold"] = _num("success.hold", s["hold"], lo=0, lo_open=True)
+    s["tol"] = _num("success.tol", s["tol"], lo=0, lo_open=True)
+    if s["hold"] >= c["t_final"]:
+        raise CampaignError(f"success.hold ({s['hold']} s) must be shorter than t_final ({c['t_final']} s)")
+    return c
+
+
+# ---- one task -------------------------------------------------------------------------------------
+
+_CTRL_CACHE: dict = {}
+
+
+def _nominal(c: dict):
+    from cartpend_bringup import presets
+
+    return presets.load_preset(c["preset"])[0]
+
+
+def make_controller(c: dict, ctl: dict):
+    """The controller ``ctl`` ({name, label, params}) designed on the campaign's nominal plant; one per
+    process and design (cached), reset before every run."""
+    from cartpend_control.registry import make_controller as make
+
+    key = json.dumps([c["preset"], ctl["name"], ctl["params"], c["dt"], c["force_limit"],
+                      c["rail_length"]], sort_keys=True, default=str)
+    if key not in _CTRL_CACHE:
+        _CTRL_CACHE[key] = make(ctl["name"], ctl["params"], _nominal(c), dt=c["dt"],
+                                force_limit=c["force_limit"], rail_length=c["rail_length"])
+    return _CTRL_CACHE[key]
+
+
+def run_one(c: dict, ctl: dict, spec: RunSpec, t_min: float | None = None) -> dict:
+    """The runs.csv row of run ``spec`` with controller ``ctl``: the Dask task (pure, no I/O)."""
+    from cartpend_control import metrics
+
+    row = {"controller": ctl["label"], "run": spec.index, "seed": c["seed"], "stream": c["stream"],
+           **spec.perturbation()}
+    timing: list = []
+    try:
+        ctrl = make_controller(c, ctl)
+        before = getattr(ctrl, "solver_failures", 0)
+        x, f = simulate_spec(c, spec, ctrl, timing=timing)
+        s = c["success"]
+        row.update(metrics.run_metrics(x, f, c["dt"], force_limit=c["force_limit"] * spec.force_scale,
+                                       rail_length=c["rail_length"], hold=s["hold"], tol=s["tol"],
+                                       within=s["within"], criterion=s["criterion"]))
+        row["solver_failures"] = getattr(ctrl, "solver_failures", 0) - before
+        row["catch_attempts"] = getattr(ctrl, "catch_attempts", math.nan)
+        row["error"] = ""
+    except Exception as exc:  # noqa: BLE001 - a failing run is a failed run, reported in its row
+        from cartpend_control.metrics import METRICS
+
+        row.update({k: (False if METRICS[k] == "-" else math.nan) for k in METRICS})
+        row.update({"solver_failures": math.nan, "catch_attempts": math.nan,
+                    "error": f"{type(exc).__name__}: {exc}"[:300]})
+    t = np.asarray(timing) * 1e3
+    row["call_ms_mean"] = float(t.mean()) if t.size else math.nan
+    row["call_ms_max"] = float(t.max()) if t.size else math.nan
+    ts = row.get("swingup_time_s", math.nan)
+    row["t_min_ratio"] = ts / t_min if t_min and math.isfinite(ts) else math.nan
+    return row
+
+
+def run_batch(c: dict, ctl: dict, specs: list, t_min: float | None = None) -> list[dict]:
+    """Several runs in one task (fewer tasks for cheap runs)."""
+    return [run_one(c, ctl, s, t_min) for s in specs]
+
+
+# ---- minimum time (helper C's planner, when it is there) ------------------------------------------
+
+def minimum_time(c: dict) -> float | None:
+    """The rig's minimum swing-up time (s) from cartpend_control's minimum-time planner, if one is
+    importable; None otherwise (then the t_min_ratio column stays empty)."""
+    import importlib
+
+    for module, attr in (("cartpend_control.min_time", "minimum_time"),
+                         ("cartpend_control.mintime", "minimum_time"),
+                         ("cartpend_control.trajopt", "minimum_time")):
+        try:
+            fn = getattr(importlib.import_module(module), attr)
+        except (ImportError, AttributeError):
+            continue
+        try:
+            value = fn(_nominal(c), force_limit=c["force_limit"], rail_length=c["rail_length"])
+            value = float(getattr(value, "duration", value))
+            return value if math.isfinite(value) and value > 0 else None
+        except Exception:  # noqa: BLE001 - no ratio rather than no campaign
+            return None
+    return None
+
+
+# ---- runs.csv -------------------------------------------------------------------------------------
+
+def columns(c: dict) -> list[str]:
+    from cartpend_control.metrics import METRICS
+    from cartpend_sim.model.params import PlantParams
+
+    pert = ["scale", "delay_periods", "force_scale", "push_time_s", "push_impulse_Ns"] + \
+        [f"x0_{n}" for n in ("q1", "q2", "q3", "q1d", "q2d", "q3d")] + \
+        [f"rel_{n}" for n in PlantParams.names()]
+    return ["controller", "run", "seed", "stream"] + pert + list(METRICS) + \
+        ["solver_failures", "catch_attempts", "t_min_ratio", "call_ms_mean", "call_ms_max", "error"]
+
+
+def _cell(v) -> str:
+    if isinstance(v, bool):
+        return "1" if v else "0"
+    if isinstance(v, float):
+        return "" if math.isnan(v) else repr(v)
+    return str(v)
+
+
+def read_runs(path) -> tuple[list[str], list[dict]]:
+    """(header, rows) of a runs.csv; a torn last line (a killed writer) is dropped."""
+    path = pathlib.Path(path)
+    if not path.exists():
+        return [], []
+    text = path.read_text()
+    lines = text.splitlines(keepends=True)
+    if lines and not lines[-1].endswith("\n"):
+        lines = lines[:-1]
+    if not lines:
+        return [], []
+    reader = csv.reader(lines)
+    header = next(reader)
+    rows = [dict(zip(header, r)) for r in reader if len(r) == len(header)]
+    return header, rows
+
+
+class RunsFile:
+    """runs.csv, appended one flushed line per finished run; sorted on :meth:`finish`."""
+
+    def __init__(self, path: pathlib.Path, cols: list[str], resume: bool):
+        self.path, self.cols = path, cols
+        header, rows = read_runs(path) if resume else ([], [])
+        if header and header != cols:
+            raise CampaignError(f"{path} has other columns than this campaign writes: start a new "
+                                f"--out directory")
+        self.done = {(r["controller"], int(r["run"])) for r in rows}
+        # rewrite what survived (drops a torn line), then append
+        tmp = path.with_suffix(".csv.tmp")
+        with tmp.open("w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(cols)
+            for r in rows:
+                w.writerow([r[k] for k in cols])
+        os.replace(tmp, path)
+        self.fh = path.open("a", newline="")
+
+    def append(self, row: dict) -> bool:
+        key = (row["controller"], int(row["run"]))
+        if key in self.done:
+            return False            # a retried task that had finished after all: keep one
+        buf = io.StringIO()
+        csv.writer(buf).writerow([_cell(row.get(k, "")) for k in self.cols])
+        self.fh.write(buf.getvalue())
+        self.fh.flush()
+        self.done.add(key)
+        return True
+
+    def finish(self, order: list[str]) -> list[dict]:
+        self.fh.close()
+        header, rows = read_runs(self.path)
+        rank = {lab: i for i, lab in enumerate(order)}
+        rows.sort(key=lambda r: (rank.get(r["controller"], len(rank)), int(r["run"])))
+        tmp = self.path.with_suffix(".csv.tmp")
+        with tmp.open("w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(header)
+            for r in rows:
+                w.writerow([r[k] for k in header])
+        os.replace(tmp, self.path)
+        return rows
+
+    def close(self):
+        if not self.fh.closed:
+            self.fh.close()
+
+
+# ---- summary --------------------------------------------------------------------------------------
+
+def _f(v) -> float:
+    try:
+        return float(v) if v != "" else math.nan
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def summarise(c: dict, rows: list[dict]) -> dict:
+    """summary.json content from the runs.csv rows (strings, as read back)."""
+    from cartpend_control.metrics import METRICS, wilson_interval
+
+    out = {}
+    for ctl in c["controllers"]:
+        mine = [r for r in rows if r["controller"] == ctl["label"]]
+        n = len(mine)
+        ok = sum(1 for r in mine if r["success"] == "1")
+        lo, hi = wilson_interval(ok, n)
+        ts = np.array([_f(r["swingup_time_s"]) for r in mine])
+        fin = ts[np.isfinite(ts)]
+        entry = {"name": ctl["name"], "params": ctl["params"], "runs": n, "successes": ok,
+                 "success_rate": ok / n if n else math.nan,
+                 "success_rate_wilson95": [lo, hi],
+                 "errors": sum(1 for r in mine if r["error"]),
+                 "swung_up": int(fin.size),
+                 "swingup_time_median_s": float(np.median(fin)) if fin.size else None,
+                 "swingup_time_p95_s": float(np.percentile(fin, 95)) if fin.size else None}
+        for k, unit in METRICS.items():
+            if unit == "-" or k == "swingup_time_s":
+                continue
+            v = np.array([_f(r[k]) for r in mine])
+            v = v[np.isfinite(v)]
+            entry[f"{k}_mean"] = float(v.mean()) if v.size else None
+            if k in ("peak_force_N", "max_abs_q1_m", "cart_travel_m"):
+                entry[f"{k}_max"] = float(v.max()) if v.size else None
+        for k in ("call_ms_mean", "call_ms_max", "solver_failures", "t_min_ratio"):
+            v = np.array([_f(r[k]) for r in mine])
+            v = v[np.isfinite(v)]
+            if k == "solver_failures":
+                entry[k] = int(v.sum()) if v.size else 0
+            elif k == "t_min_ratio":
+                entry["t_min_ratio_median"] = float(np.median(v)) if v.size else None
+            else:
+                entry[f"{k}_median"] = float(np.median(v)) if v.size else None
+        out[ctl["label"]] = entry
+    return {"controllers": out}
+
+
+# ---- engine ---------------------------------------------------------------------------------------
+
+def _default_workers() -> int:
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover
+        return max(1, os.cpu_count() or 1)
+
+
+class _Progress:
+    def __init__(self, total: int, enabled: bool):
+        self.bar = None
+        if enabled and total:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, unit="run", file=sys.stderr, dynamic_ncols=True,
+                            desc="cartpend evaluate")
+
+    def update(self, n=1):
+        if self.bar is not None:
+            self.bar.update(n)
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _connect(scheduler: str | None, scheduler_file: str | None, workers: int, timeout: float):
+    """(client, cluster or None): an existing cluster, or a LocalCluster on 127.0.0.1 only."""
+    from distributed import Client, LocalCluster
+
+    if scheduler or scheduler_file:
+        where = scheduler or f"scheduler file {scheduler_file}"
+        if scheduler_file and not pathlib.Path(scheduler_file).is_file():
+            raise CampaignError(f"scheduler file {scheduler_file} does not exist")
+        try:
+            if scheduler:
+                client = Client(scheduler, timeout=timeout)
+            else:
+                client = Client(scheduler_file=scheduler_file, timeout=timeout)
+        except (OSError, TimeoutError, ValueError) as exc:
+            raise CampaignError(f"cannot reach the Dask scheduler at {where} within {timeout:g} s "
+                                f"({type(exc).__name__}: {exc})") from None
+        return client, None
+    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                           host="127.0.0.1", dashboard_address=None, scheduler_port=0,
+                           silence_logs=logging.ERROR)
+    return Client(cluster), cluster
+
+
+def _check_controllers(c: dict) -> None:
+    from cartpend_control.registry import CONTROLLERS
+
+    for ctl in c["controllers"]:
+        if ctl["name"] not in CONTROLLERS:
+            raise CampaignError(f"unknown controller {ctl['name']!r}; available: {', '.join(CONTROLLERS)}")
+        try:
+            make_controller(c, ctl)
+        except Exception as exc:  # noqa: BLE001 - a design that fails is bad input, named
+            raise CampaignError(f"controller {ctl['label']!r} cannot be built on preset "
+                                f"{c['preset']}: {exc}") from None
+
+
+def run_campaign(c: dict, out, *, workers: int | None = None, scheduler: str | None = None,
+                 scheduler_file: str | None = None, resume: bool = False, progress: bool = True,
+                 figures: bool = True, timeout: float = 10.0, batch: int | None = None,
+                 log=None) -> dict:
+    """Run campaign ``c`` (from :func:`load_campaign`) into directory ``out``; the summary dict.
+
+    ``workers`` 0: in this process, no Dask; N >= 1: a LocalCluster of N single-thread worker
+    processes on 127.0.0.1 (default: one per core); ``scheduler`` / ``scheduler_file``: an existing
+    Dask cluster (``timeout`` s to reach it). ``resume``: keep the runs of ``out/runs.csv`` and run
+    only the missing ones (the campaign must be the same). ``batch``: runs per task (default: 1, or
+    more so that there are at most about 50 tasks per worker for cheap campaigns).
+    """
+    t_start = time.perf_counter()
+    say = log or (lambda msg: print(msg, file=sys.stderr))
+    out = pathlib.Path(out)
+    if workers is not None and (scheduler or scheduler_file):
+        raise CampaignError("give --workers or --scheduler/--scheduler-file, not both")
+    if workers is not None and (isinstance(workers, bool) or int(workers) != workers or workers < 0):
+        raise CampaignError(f"workers must be a whole number >= 0, got {workers!r}")
+    _check_controllers(c)
+    out.mkdir(parents=True, exist_ok=True)
+    camp_path = out / "campaign.json"
+    text = json.dumps(c, indent=2, sort_keys=True) + "\n"
+    if resume and camp_path.exists():
+        if json.loads(camp_path.read_text()) != json.loads(text):
+            raise CampaignError(f"{out} holds a different campaign ({camp_path}): --resume continues the "
+                                f"same campaign only")
+    elif not resume and (out / "runs.csv").exists():
+        raise CampaignError(f"{out / 'runs.csv'} exists: add --resume to continue that campaign, or "
+                            f"choose another --out")
+    tmp = camp_path.with_suffix(".json.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, camp_path)
+    runs_file = RunsFile(out / "runs.csv", columns(c), resume)
+    t_min = minimum_time(c)
+    try:
+        todo = [(ctl, i) for ctl in c["controllers"] for i in range(c["runs"])
+                if (ctl["label"], i) not in runs_file.done]
+        if resume:
+            say(f"cartpend evaluate: resuming, {len(runs_file.done)} runs done, {len(todo)} to go")
+        need = sorted({i for _, i in todo})
+        specs = {s.index: s for s in draw_runs(c, _nominal(c), need)} if need else {}
+        n_workers = workers if workers is not None else (None if scheduler or scheduler_file
+                                                         else min(_default_workers(), 64))
+        if batch is None:
+            batch = 1
+        groups: list[tuple[dict, list]] = []
+        for ctl in c["controllers"]:
+            idx = [i for cc, i in todo if cc is ctl]
+            for j in range(0, len(idx), batch):
+                groups.append((ctl, [specs[i] for i in idx[j:j + batch]]))
+        bar = _Progress(len(todo), progress)
+        try:
+            if n_workers == 0:
+                for ctl, group in groups:
+                    for row in run_batch(c, ctl, group, t_min):
+                        runs_file.append(row)
+                    bar.update(len(group))
+                engine = "in process"
+            else:
+                engine = _run_dask(c, groups, runs_file, bar, n_workers, scheduler, scheduler_file,
+                                   timeout, t_min)
+        finally:
+            bar.close()
+        rows = runs_file.finish([ctl["label"] for ctl in c["controllers"]])
+    finally:
+        runs_file.close()
+    missing = [(ctl["label"], i) for ctl in c["controllers"] for i in range(c["runs"])
+               if (ctl["label"], i) not in {(r["controller"], int(r["run"])) for r in rows}]
+    if missing:
+        raise RuntimeError(f"campaign incomplete: {len(missing)} runs have no result")
+    summary = summarise(c, rows)
+    summary["campaign"] = {k: c[k] for k in ("preset", "runs", "seed", "stream", "t_final", "dt")}
+    summary["t_min_s"] = t_min
+    summary["engine"] = engine
+    summary["runs_this_call"] = len(todo)
+    summary["wall_time_s"] = time.perf_counter() - t_start
+    tmp = (out / "summary.json.tmp")
+    tmp.write_text(json.dumps(summary, indent=2, default=str) + "\n")
+    os.replace(tmp, out / "summary.json")
+    if figures:
+        from cartpend_bringup import evaluate_plots
+
+        summary["figures"] = [str(p) for p in evaluate_plots.write_figures(c, rows, out)]
+    return summary
+
+
+def _run_dask(c, groups, runs_file, bar, n_workers, scheduler, scheduler_file, timeout, t_min) -> str:
+    from distributed import as_completed
+
+    client, cluster = _connect(scheduler, scheduler_file, n_workers, timeout)
+    try:
+        engine = (f"dask LocalCluster, {n_workers} worker processes" if cluster is not None
+                  else f"dask scheduler {scheduler or scheduler_file}, "
+                       f"{len(client.scheduler_info().get('workers', {}))} workers")
+        futures = [client.submit(run_batch, c, ctl, group, t_min, pure=False, retries=2,
+                                 key=f"cartpend-run-{ctl['label']}-{group[0].index}-{len(group)}-"
+                                     f"{c['seed']}-{os.getpid()}")
+                   for ctl, group in groups]
+        for fut in as_completed(futures):
+            rows = fut.result()
+            for row in rows:
+                runs_file.append(row)
+            bar.update(len(rows))
+            fut.release()
+        return engine
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+# ---- replay ---------------------------------------------------------------------------------------
+
+def replay(out, run: int, controller: str | None = None):
+    """Re-simulate run ``run`` of the campaign in ``out`` from its seed: (t, x, f, row, recorded row).
+
+    ``row`` are the metrics recomputed now, ``recorded`` the runs.csv row (None if absent)."""
+    out = pathlib.Path(out)
+    try:
+        c = json.loads((out / "campaign.json").read_text())
+    except OSError:
+        raise CampaignError(f"{out} holds no campaign.json: not a cartpend evaluate directory") from None
+    labels = [x["label"] for x in c["controllers"]]
+    label = controller or labels[0]
+    if label not in labels:
+        raise CampaignError(f"controller {label!r} is not in that campaign ({', '.join(labels)})")
+    if not (0 <= run < c["runs"]):
+        raise CampaignError(f"run must be in 0..{c['runs'] - 1}, got {run}")
+    ctl = next(x for x in c["controllers"] if x["label"] == label)
+    spec = draw_runs(c, _nominal(c), [run])[0]
+    ctrl = make_controller(c, ctl)
+    x, f = simulate_spec(c, spec, ctrl)
+    row = run_one(c, ctl, spec)
+    _, rows = read_runs(out / "runs.csv")
+    recorded = next((r for r in rows if r["controller"] == label and int(r["run"]) == run), None)
+    t = np.arange(x.shape[0]) * c["dt"]
+    return t, x, f, row, recorded
+
+
+# ---- command line ---------------------------------------------------------------------------------
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="cartpend evaluate",
+        description="Robustness campaign: closed-loop runs of controllers on a preset with perturbations "
+                    "drawn per run from a seed (offline, no ROS); in this process, on a local Dask cluster "
+                    "or on an existing one. Writes DIR/runs.csv, DIR/summary.json and PNG figures. "
+                    "Flags override the --campaign file. See docs/evaluate.md.")
+    ap.add_argument("--campaign", metavar="FILE.yaml", help="campaign file (keys: docs/evaluate.md)")
+    ap.add_argument("--preset", help="preset name (default lab)")
+    ap.add_argument("--controller", help="controller name(s), comma separated (default nmpc)")
+    ap.add_argument("--runs", type=int, help="runs per controller (default 200)")
+    ap.add_argument("--seed", type=int, help="campaign seed (default 1)")
+    ap.add_argument("--out", metavar="DIR", help="output directory (required unless --replay)")
+    ap.add_argument("--t-final", type=float, help="run length, s (default 4.6)")
+    ap.add_argument("--stream", choices=STREAMS, help="random stream layout (default per_run)")
+    ap.add_argument("--plant", type=float, metavar="REL",
+                    help="relative range of every nonzero plant parameter (default 0.10 = +-10 %%)")
+    ap.add_argument("--noise", type=float, metavar="K", help="measurement noise, K x the bench sigma (0: off)")
+    ap.add_argument("--delay", type=int, metavar="N", help="control periods of delay (default 1)")
+    ap.add_argument("--initial", help="hanging | upright (default hanging)")
+    ap.add_argument("--within", type=float, metavar="S", help="success: swung up within S s (default 2.5)")
+    eng = ap.add_argument_group("engine")
+    eng.add_argument("--workers", type=int, metavar="N",
+                     help="local Dask worker processes (default: one per core); 0: in this process")
+    eng.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="an existing Dask scheduler")
+    eng.add_argument("--scheduler-file", metavar="FILE", help="an existing Dask scheduler's file")
+    eng.add_argument("--timeout", type=float, default=10.0, help="s to reach the scheduler (default 10)")
+    eng.add_argument("--batch", type=int, metavar="N", help="runs per Dask task (default 1)")
+    eng.add_argument("--resume", action="store_true", help="keep DIR's finished runs, run the others")
+    eng.add_argument("--no-progress", action="store_true", help="no progress bar")
+    eng.add_argument("--no-figures", action="store_true", help="no PNG figures")
+    rep = ap.add_argument_group("replay one run")
+    rep.add_argument("--replay", metavar="DIR", help="re-simulate a run of the campaign in DIR")
+    rep.add_argument("--run", type=int, metavar="K", help="run index to replay")
+    rep.add_argument("--plot", metavar="OUT.png", help="replay: plot of the run (states, force)")
+    rep.add_argument("--csv", metavar="OUT.csv",
+                     help="replay: t,q1,q2,q3,q1d,q2d,q3d,effort (cartpend plot/animate read it)")
+    return ap
+
+
+def _replay_main(a, ap) -> int:
+    if a.run is None:
+        ap.error("--replay needs --run K")
+    t, x, f, row, recorded = replay(a.replay, a.run, a.controller)
+    keys = ("success", "swingup_time_s", "energy_J", "force_squared_integral_N2s", "peak_force_N",
+            "max_abs_q1_m")
+    same = recorded is not None and all(_cell(row[k]) == recorded[k] for k in keys)
+    print(f"run {a.run} ({row['controller']}): " + ", ".join(f"{k} {row[k]}" for k in keys))
+    if recorded is None:
+        print("runs.csv has no row for this run yet")
+    else:
+        print("matches runs.csv" if same else "DIFFERS from runs.csv: " + ", ".join(
+            f"{k} {recorded[k]}" for k in keys))
+    effort = np.append(f, f[-1])
+    if a.csv:
+        with open(a.csv, "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(["t", "q1", "q2", "q3", "q1d", "q2d", "q3d", "effort"])
+            for k in range(len(t)):
+                w.writerow([repr(float(t[k]))] + [repr(float(v)) for v in x[k]] + [repr(float(effort[k]))])
+        print(f"wrote {a.csv}")
+    if a.plot:
+        from cartpend_bringup.plotting import Run, plot_run
+        from cartpend_sim.model.params import PlantParams
+        from cartpend_bringup.evaluate_run import draw_runs as _draws
+
+        c = json.loads((pathlib.Path(a.replay) / "campaign.json").read_text())
+        spec = _draws(c, _nominal(c), [a.run])[0]
+        plot_run(Run(t=t, x=x, effort=effort, source=f"{a.replay} run {a.run}"), a.plot,
+                 plant=PlantParams(**spec.plant),
+                 title=f"cartpend evaluate: {row['controller']}, run {a.run} (seed {c['seed']})")
+        print(f"wrote {a.plot}")
+    return 0 if recorded is None or same else 1
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = build_parser()
+    a = ap.parse_args(argv)
+    try:
+        if a.replay:
+            return _replay_main(a, ap)
+        if not a.out:
+            ap.error("--out DIR is required")
+        if a.runs is not None and a.runs < 0:
+            ap.error(f"--runs must be >= 0, got {a.runs}")
+        if a.workers is not None and a.workers < 0:
+            ap.error(f"--workers must be >= 0, got {a.workers}")
+        if a.workers is not None and (a.scheduler or a.scheduler_file):
+            ap.error("give --workers or --scheduler/--scheduler-file, not both")
+        if a.batch is not None and a.batch < 1:
+            ap.error(f"--batch must be >= 1, got {a.batch}")
+        c = load_campaign(a.campaign, preset=a.preset, controllers=a.controller, runs=a.runs,
+                          seed=a.seed, t_final=a.t_final, stream=a.stream, plant=a.plant,
+                          noise=a.noise, delay=a.delay, initial=a.initial, within=a.within)
+        s = run_campaign(c, a.out, workers=a.workers, scheduler=a.scheduler,
+                         scheduler_file=a.scheduler_file, resume=a.resume,
+                         progress=not a.no_progress, figures=not a.no_figures, timeout=a.timeout,
+                         batch=a.batch)
+    except CampaignError as exc:
+        print(f"cartpend evaluate: error: {exc}", file=sys.stderr)
+        return 2
+    for label, e in s["controllers"].items():
+        lo, hi = e["success_rate_wilson95"]
+        med = e["swingup_time_median_s"]
+        print(f"{label}: {e['successes']}/{e['runs']} = {e['success_rate']:.1%} success "
+              f"(95 % Wilson {lo:.1%}-{hi:.1%}), swing-up median "
+              f"{'-' if med is None else f'{med:.2f} s'}, errors {e['errors']}")
+    print(f"{s['engine']}: {s['runs_this_call']} runs in {s['wall_time_s']:.1f} s; wrote {a.out}/runs.csv, "
+          f"summary.json" + (f", {len(s.get('figures', []))} figures" if s.get("figures") else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
