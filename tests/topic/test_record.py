@@ -151,8 +151,9 @@ def test_record_named_topics_sigint_custom_types(tmp_path, multiproc_env, probe_
     assert msgs["tip_position"][3].header.frame_id == "world"
 
 
-def _timer_source(context, period, stop):
-    """A ForceCommand source counting 0, 1, 2, ... every ``period`` s, spun in a thread."""
+def _timer_source(context, period, stop, sent_at=None):
+    """A ForceCommand source counting 0, 1, 2, ... every ``period`` s, spun in a thread (``sent_at``, if
+    given, gets the monotonic time of each publish)."""
     import rclpy.node
     from cartpend_msgs.msg import ForceCommand
     from rclpy.executors import SingleThreadedExecutor
@@ -164,6 +165,8 @@ def _timer_source(context, period, stop):
     def tick():
         if pub.get_subscription_count() >= 1:
             pub.publish(ForceCommand(force=float(len(sent))))
+            if sent_at is not None:
+                sent_at.append(time.monotonic())
             sent.append(len(sent))
     node.create_timer(period, tick)
     executor = SingleThreadedExecutor(context=context)
@@ -218,3 +221,52 @@ def test_killed_recorder_leaves_no_half_bag(tmp_path, multiproc_env):
     again = subprocess.run([cartpend(), "record", "-o", str(bag)], env=multiproc_env, capture_output=True,
                            text=True, timeout=60)
     assert again.returncode == 1 and "killed.partial" in again.stderr and "Traceback" not in again.stderr
+
+
+def test_sigkill_then_recover_loses_at_most_the_last_second(tmp_path, multiproc_env, probe_context):
+    """SIGKILL mid-recording, then `cartpend record --recover DIR.partial`: the recovered bag is complete
+    (metadata.yaml, readable by an independent reader) and holds the counts 0, 1, 2, ... without a gap, at
+    least up to every message published one second before the kill."""
+    bag = tmp_path / "killed"
+    partial = tmp_path / "killed.partial"
+    rec = subprocess.Popen([cartpend(), "record", "-o", str(bag), f"{NS}/force_command", "--quiet"],
+                           env=multiproc_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                           start_new_session=True)
+    stop = threading.Event()
+    sent_at = []
+    th, sent = _timer_source(probe_context, 0.002, stop, sent_at)
+    try:
+        end = time.monotonic() + 60.0
+        # at least 2.5 s of publishing (five flush periods) and 600 messages
+        while (len(sent) < 600 or time.monotonic() - sent_at[0] < 2.5) and time.monotonic() < end:
+            time.sleep(0.05)
+        assert len(sent) >= 600, "nobody subscribed to the counting source"
+        t_kill = time.monotonic()
+        rec.kill()
+        rec.communicate(timeout=10)
+    finally:
+        if rec.poll() is None:
+            rec.kill()
+        stop.set()
+        th.join(timeout=5.0)
+    assert partial.is_dir() and not bag.exists()
+    plot = subprocess.run([cartpend(), "plot", str(partial), "-o", str(tmp_path / "p.png")], env=multiproc_env,
+                          capture_output=True, text=True, timeout=120)
+    assert plot.returncode == 1 and "--recover" in plot.stderr and "Traceback" not in plot.stderr
+    published_1s_before = sum(1 for t in sent_at if t <= t_kill - 1.0)
+    published_at_kill = sum(1 for t in sent_at if t <= t_kill)
+    done = subprocess.run([cartpend(), "record", "--recover", str(partial)], env=multiproc_env,
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert "Traceback" not in done.stderr and "recovered" in done.stderr
+    assert (bag / "metadata.yaml").is_file() and partial.is_dir()
+    msgs, types = read_independently(bag)
+    assert types == {f"{NS}/force_command": "cartpend_msgs/msg/ForceCommand"}
+    forces = [m.force for m in msgs[f"{NS}/force_command"]]
+    assert forces == [float(k) for k in range(len(forces))], "not the counts 0, 1, 2, ... without a gap"
+    assert published_1s_before <= len(forces) <= published_at_kill, \
+        f"recovered {len(forces)}; published {published_1s_before} until 1 s before the kill, {published_at_kill} in all"
+    # the recovered bag is a complete bag: `cartpend record --recover` refuses to overwrite it
+    again = subprocess.run([cartpend(), "record", "--recover", str(partial)], env=multiproc_env,
+                           capture_output=True, text=True, timeout=60)
+    assert again.returncode == 1 and "exists already" in again.stderr

@@ -236,3 +236,106 @@ def test_bag_type_store_carries_the_cartpend_messages():
     assert msgdefs.known_type("/ns/joint_states", "/ns") == "sensor_msgs/msg/JointState"
     assert msgdefs.resolve_known("/clock", "/ns") == "/clock"
     assert msgdefs.resolve_known("/joint_states", "/ns") == "/ns/joint_states"
+
+
+class _FakeNode:
+    """Just enough of an rclpy node for BagRecorder: subscriptions are callbacks the test calls itself."""
+
+    def __init__(self):
+        self.callbacks, self.timers = {}, []
+
+    def get_namespace(self):
+        return "/"
+
+    def get_topic_names_and_types(self):
+        return []
+
+    def get_publishers_info_by_topic(self, topic):
+        return []
+
+    def create_timer(self, period, callback, clock=None):
+        self.timers.append((period, callback))
+        return callback
+
+    def destroy_timer(self, timer):
+        pass
+
+    def create_subscription(self, cls, topic, callback, qos, raw=False):
+        assert raw
+        self.callbacks[topic] = callback
+        return topic
+
+    def destroy_subscription(self, sub):
+        pass
+
+
+def _snapshot_and_recover(partial_dir, tmp_path, name, cut=None):
+    """What a kill at this moment leaves (the .mcap's bytes, optionally cut to ``cut`` bytes), recovered."""
+    import pathlib
+    from cartpend_bringup import record
+
+    src = next(pathlib.Path(partial_dir).glob("*.mcap")).read_bytes()
+    snap = tmp_path / f"{name}.partial"
+    snap.mkdir()
+    (snap / f"{name}.partial.mcap").write_bytes(src if cut is None else src[:cut])
+    result = record.recover(snap)
+    assert result["path"] == tmp_path / name and (tmp_path / name / "metadata.yaml").is_file()
+    return result, len(src)
+
+
+def test_recorder_flushes_chunks_on_time_and_a_cut_file_recovers_to_its_last_chunk(tmp_path, monkeypatch):
+    """The recorder's chunk flush (fake clock, fake node: no ROS), and recover() of what a kill leaves: after
+    flush_period s every message written is recoverable; a file cut inside a chunk gives the chunks before."""
+    pytest.importorskip("rosbags")
+    from rosbags.rosbag2 import Reader
+
+    from cartpend_bringup import msgdefs, record
+
+    clock = [100.0]
+    monkeypatch.setattr(record.time, "monotonic", lambda: clock[0])
+    store = msgdefs.typestore()
+    FC = store.types["cartpend_msgs/msg/ForceCommand"]
+
+    def cdr(k):
+        return bytes(store.serialize_cdr(FC(header=store.types["std_msgs/msg/Header"](
+            stamp=store.types["builtin_interfaces/msg/Time"](sec=k, nanosec=0), frame_id=""), force=float(k)),
+            "cartpend_msgs/msg/ForceCommand"))
+
+    node = _FakeNode()
+    rec = record.BagRecorder(node, tmp_path / "bag", ["/force_command"], flush_period=0.5)
+    assert [p for p, _ in node.timers] == [0.5, 0.25]          # discovery, flush check at half the period
+    write = node.callbacks["/force_command"]
+    for k in range(100):                                        # 0.4 s: no flush due yet
+        clock[0] += 0.004
+        write(cdr(k))
+    res, _ = _snapshot_and_recover(rec.partial, tmp_path, "early")
+    assert res["counts"] == {}                                  # (the old recorder: never anything until 1 MiB)
+    clock[0] += 0.2
+    write(cdr(100))                                             # 0.6 s since the start: this write flushes
+    res, size_a = _snapshot_and_recover(rec.partial, tmp_path, "a")
+    assert res["counts"] == {"/force_command": 101} and res["dropped_bytes"] == 0
+    for k in range(101, 151):
+        write(cdr(k))
+    clock[0] += 0.49
+    node.timers[1][1]()                                          # not due yet
+    assert _snapshot_and_recover(rec.partial, tmp_path, "not_yet")[0]["counts"] == {"/force_command": 101}
+    clock[0] += 0.02
+    node.timers[1][1]()                                          # 0.51 s since the last flush: the timer flushes
+    res, size_b = _snapshot_and_recover(rec.partial, tmp_path, "b")
+    assert res["counts"] == {"/force_command": 151} and res["chunks"] == 2
+    # cut in the message index after the second chunk: the chunk is whole; cut inside it: the first only
+    for name, cut, n in (("cut1", size_b - 1, 151), ("cut2", (size_a + size_b) // 2, 101), ("cut3", size_a + 5, 101)):
+        res, _ = _snapshot_and_recover(rec.partial, tmp_path, name, cut=cut)
+        assert res["counts"] == {"/force_command": n} and res["dropped_bytes"] > 0, name
+    with Reader(tmp_path / "b") as reader:                      # the recovered bag, by rosbags
+        got = [store.deserialize_cdr(raw, c.msgtype).force for c, _t, raw in reader.messages()]
+        assert reader.connections[0].msgtype == "cartpend_msgs/msg/ForceCommand"
+    assert got == [float(k) for k in range(151)]
+    assert rec.close() == tmp_path / "bag"
+    with Reader(tmp_path / "bag") as reader:
+        assert reader.message_count == 151
+    with pytest.raises(record.RecoveryError, match="not an MCAP file"):
+        bad = tmp_path / "junk.partial"
+        bad.mkdir()
+        (bad / "junk.partial.mcap").write_bytes(b"hello")
+        record.recover(bad)

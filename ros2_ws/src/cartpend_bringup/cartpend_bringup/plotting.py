@@ -181,6 +181,9 @@ def load_run(path) -> Run:
         return load_bag(path)
     if path.suffix.lower() == ".csv":
         return load_csv(path)
+    if path.is_dir() and path.name.endswith(".partial"):
+        raise ValueError(f"{path} is a recording that was interrupted (killed): make a complete bag of it with "
+                         f"'cartpend record --recover {path}' and plot that")
     raise ValueError(f"{path} is neither a bag (a directory with metadata.yaml, or .mcap) nor a .csv file")
 
 

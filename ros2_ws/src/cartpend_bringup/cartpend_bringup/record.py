@@ -5,6 +5,13 @@ summary and ``metadata.yaml`` written), so ``DIR`` is either absent or a complet
 (killed) run leaves only ``DIR.partial`` behind.  SIGINT (Ctrl-C), SIGTERM and SIGHUP stop recording
 cleanly: every message received until then is in the bag.
 
+A kill (SIGKILL, a crash, a power cut of the process) loses at most the last ``FLUSH_PERIOD`` s: the pending
+MCAP chunk is closed and written to the file (with its message index) every ``FLUSH_PERIOD`` s of wall time
+whatever the message rate (and also when it reaches 1 MiB), so ``DIR.partial`` holds every message received
+until then in complete chunks.  ``cartpend record --recover DIR.partial`` (:func:`recover`, like ``ros2 bag
+reindex``) reads the complete records of such a file and writes a complete bag ``DIR`` with its summary and
+``metadata.yaml``; an incomplete record at the end (the write the kill interrupted) is dropped.
+
 Messages are taken from the middleware already serialised (raw subscriptions), so the bag holds the exact
 CDR bytes that were on the wire; the message definitions of cartpend_msgs are registered from their
 ``.msg`` text (see :mod:`cartpend_bringup.msgdefs`).  Time stamps in the bag are the receive times (system
@@ -13,6 +20,7 @@ clock, ns), as ros2 bag records them.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import pathlib
 import shutil
@@ -21,6 +29,9 @@ import sys
 import time
 
 from cartpend_bringup import msgdefs
+
+#: s of wall time between chunk flushes: a killed recorder loses at most about this much
+FLUSH_PERIOD = 0.5
 
 
 def _partial(path: pathlib.Path) -> pathlib.Path:
@@ -78,6 +89,9 @@ class BagRecorder:
     presubscribe : bool
         With ``topics=None``: subscribe to the cartpend topics (``msgdefs.KNOWN_TOPICS``) at once, before
         anyone publishes them, so that a run started after the recorder is recorded from its first message.
+    flush_period : float
+        s of wall time (steady clock) between closing the pending chunk and flushing the file: bounds
+        what a kill loses (see the module docstring).
 
     Attributes
     ----------
@@ -85,7 +99,7 @@ class BagRecorder:
     """
 
     def __init__(self, node, out_dir, topics=None, *, discover_period: float = 0.5, log=None,
-                 presubscribe: bool = False, on_message=None):
+                 presubscribe: bool = False, on_message=None, flush_period: float = FLUSH_PERIOD):
         from rclpy.clock import Clock, ClockType
         from rosbags.rosbag2 import StoragePlugin, Writer
 
@@ -95,13 +109,25 @@ class BagRecorder:
         if self.path.exists():
             raise FileExistsError(f"{self.path} exists already: choose another output directory or remove it")
         if self.partial.exists():
-            raise FileExistsError(f"{self.partial} exists (left by an interrupted run): remove it first")
+            raise FileExistsError(f"{self.partial} exists (left by an interrupted run): recover it with "
+                                  f"'cartpend record --recover {self.partial}', or remove it")
+        if not (isinstance(flush_period, (int, float)) and 0 < flush_period <= 10):
+            raise ValueError(f"flush_period must be in (0, 10] s, got {flush_period!r}")
         self.partial.parent.mkdir(parents=True, exist_ok=True)
         self.log = log or (lambda text: print(text, file=sys.stderr))
         self.on_message = on_message
         self.typestore = msgdefs.typestore()
         self._writer = Writer(self.partial, version=9, storage_plugin=StoragePlugin.MCAP)
         self._writer.open()
+        self._storage = self._writer.storage
+        if not (hasattr(self._storage, "close_chunk") and hasattr(self._storage, "chunk")
+                and hasattr(self._storage, "bio")):
+            raise RuntimeError("this rosbags version's MCAP writer has no close_chunk(): "
+                               "install the rosbags version of requirements.txt")
+        self._storage.bio.flush()          # the MCAP header is on disk at once
+        self.flush_period = float(flush_period)
+        self._last_flush = time.monotonic()
+        self.flushes = 0
         self._closed = False
         self.counts: dict[str, int] = {}
         self._subs: dict[str, object] = {}
@@ -121,6 +147,27 @@ class BagRecorder:
         self.discover()
         self._timer = node.create_timer(discover_period, self.discover,
                                         clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self._flush_timer = node.create_timer(self.flush_period / 2, self._flush_if_due,
+                                              clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+    # ---- bounded loss -------------------------------------------------------------------
+    def flush(self) -> None:
+        """Close the pending chunk (if it holds anything) and push the file to the OS.
+
+        After this every message written so far survives a kill of the process.
+        """
+        if self._closed:
+            return
+        storage = self._storage
+        if storage.chunk.bio.tell():
+            storage.close_chunk()
+        storage.bio.flush()
+        self._last_flush = time.monotonic()
+        self.flushes += 1
+
+    def _flush_if_due(self) -> None:
+        if not self._closed and time.monotonic() - self._last_flush >= self.flush_period:
+            self.flush()
 
     # ---- subscriptions ------------------------------------------------------------------
     def discover(self) -> None:
@@ -157,6 +204,8 @@ class BagRecorder:
                 return
             self._writer.write(conn, time.time_ns(), data)
             self.counts[topic] += 1
+            if time.monotonic() - self._last_flush >= self.flush_period:   # also under a flood
+                self.flush()
             if self.on_message is not None:
                 self.on_message(topic, data)
 
@@ -181,10 +230,11 @@ class BagRecorder:
         if self._closed:
             return self.path
         self._closed = True
-        try:
-            self.node.destroy_timer(self._timer)
-        except Exception:
-            pass
+        for timer in (self._timer, self._flush_timer):
+            try:
+                self.node.destroy_timer(timer)
+            except Exception:
+                pass
         for sub in self._subs.values():
             try:
                 self.node.destroy_subscription(sub)
@@ -193,6 +243,198 @@ class BagRecorder:
         self._writer.close()
         os.replace(self.partial, self.path)
         return self.path
+
+
+# ---- recovery of a killed recording ---------------------------------------------------------------
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+class RecoveryError(ValueError):
+    """The directory or file given to :func:`recover` holds no recoverable MCAP data."""
+
+
+def _mcap_records(buf: bytes, start: int, end: int):
+    """Yield ``(opcode, body)`` of the complete records in ``buf[start:end]``; stop at an incomplete one.
+
+    Returns (as the generator's value) the offset where reading stopped."""
+    pos = start
+    while pos + 9 <= end:
+        op = buf[pos]
+        length = int.from_bytes(buf[pos + 1:pos + 9], "little")
+        if pos + 9 + length > end:
+            break
+        yield op, memoryview(buf)[pos + 9:pos + 9 + length]
+        pos += 9 + length
+    return pos
+
+
+class _Body:
+    """Little-endian reader of one MCAP record body."""
+
+    def __init__(self, data):
+        self.data, self.pos = data, 0
+
+    def take(self, n: int):
+        if self.pos + n > len(self.data):
+            raise RecoveryError("a record is shorter than its fields")
+        out = self.data[self.pos:self.pos + n]
+        self.pos += n
+        return out
+
+    def uint(self, n: int) -> int:
+        return int.from_bytes(self.take(n), "little")
+
+    def string(self) -> str:
+        return bytes(self.take(self.uint(4))).decode("utf-8")
+
+    def bytes_(self) -> bytes:
+        return bytes(self.take(self.uint(4)))
+
+    def string_map(self) -> dict:
+        raw = _Body(self.take(self.uint(4)))
+        out = {}
+        while raw.pos < len(raw.data):
+            key = raw.string()
+            out[key] = raw.string()
+        return out
+
+
+def scan_mcap(path) -> dict:
+    """Everything complete in an MCAP file, also one without summary or footer (a killed writer's).
+
+    Returns ``{"schemas": {id: (name, encoding, data)}, "channels": {id: (topic, schema_id, encoding,
+    metadata)}, "messages": [(channel_id, log_time_ns, bytes)], "chunks": n, "complete": bool (footer
+    reached), "dropped_bytes": size of the incomplete tail}``.  Chunks are decompressed ('' or zstd/lz4
+    through rosbags) and their CRC checked when it is set.
+    """
+    buf = pathlib.Path(path).read_bytes()
+    if not buf.startswith(MCAP_MAGIC):
+        raise RecoveryError(f"{path} is not an MCAP file (no MCAP magic at its start)")
+    out = {"schemas": {}, "channels": {}, "messages": [], "chunks": 0, "complete": False, "dropped_bytes": 0}
+
+    def handle(op, body, inside_chunk):
+        b = _Body(body)
+        if op == 0x03:
+            sid = b.uint(2)
+            out["schemas"][sid] = (b.string(), b.string(), b.bytes_().decode("utf-8"))
+        elif op == 0x04:
+            cid, sid = b.uint(2), b.uint(2)
+            out["channels"][cid] = (b.string(), sid, b.string(), b.string_map())
+        elif op == 0x05:
+            cid, _seq, log_time, _pub_time = b.uint(2), b.uint(4), b.uint(8), b.uint(8)
+            out["messages"].append((cid, log_time, bytes(body[b.pos:])))
+        elif op == 0x06 and not inside_chunk:
+            _t0, _t1, size, crc = b.uint(8), b.uint(8), b.uint(8), b.uint(4)
+            compression = b.string()
+            data = bytes(b.take(b.uint(8)))
+            try:
+                from rosbags.rosbag2.storage_mcap import decompress
+                raw = decompress(data, compression, size, crc)
+            except Exception as exc:
+                raise RecoveryError(f"a chunk of {path} cannot be read: {exc}") from None
+            gen = _mcap_records(raw, 0, len(raw))
+            for inner_op, inner in gen:
+                handle(inner_op, inner, True)
+            out["chunks"] += 1
+        elif op in (0x02, 0x0F):      # footer / data end: the rest is the summary
+            out["complete"] = True
+            return True
+        return False
+
+    gen = _mcap_records(buf, len(MCAP_MAGIC), len(buf))
+    stop = len(MCAP_MAGIC)
+    while True:
+        try:
+            op, body = next(gen)
+        except StopIteration as end:
+            stop = end.value
+            break
+        if handle(op, body, False):
+            stop = len(buf)
+            break
+    out["dropped_bytes"] = len(buf) - stop
+    return out
+
+
+def _find_mcap(path: pathlib.Path) -> pathlib.Path:
+    if path.is_file():
+        return path
+    if not path.is_dir():
+        raise RecoveryError(f"{path} does not exist")
+    files = sorted(path.glob("*.mcap"))
+    if len(files) != 1:
+        raise RecoveryError(f"{path} must hold exactly one .mcap file, found {len(files)}")
+    return files[0]
+
+
+def recover(partial, out_dir=None) -> dict:
+    """Write the messages of an interrupted recording into a complete bag (like ``ros2 bag reindex``).
+
+    ``partial`` is the ``DIR.partial`` directory (or its .mcap file) a killed ``cartpend record`` left;
+    ``out_dir`` defaults to ``DIR``.  Every message in a complete chunk is kept, in order, with its topic,
+    type, message definition, QoS and receive time; the incomplete record at the end is dropped.  The new
+    bag is written to ``out_dir.partial`` and renamed when complete; ``partial`` is not changed.
+
+    Returns ``{"path", "counts": {topic: n}, "chunks", "dropped_bytes"}``.
+    """
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.rosbag2.storage_mcap import get_qos
+    from rosbags.typesys import get_types_from_msg
+
+    partial = pathlib.Path(partial)
+    mcap = _find_mcap(partial)
+    if out_dir is None:
+        base = partial if partial.is_dir() else partial.parent
+        if not base.name.endswith(".partial"):
+            raise RecoveryError(f"{base} does not end in .partial: give the output directory with -o")
+        out_dir = base.with_name(base.name[:-len(".partial")])
+    out_dir = pathlib.Path(out_dir)
+    if out_dir.exists():
+        raise FileExistsError(f"{out_dir} exists already: choose another output directory or remove it")
+    tmp = _partial(out_dir)
+    if tmp.resolve() == (partial if partial.is_dir() else partial.parent).resolve():
+        tmp = out_dir.with_name(out_dir.name + ".recovering")
+    if tmp.exists():
+        raise FileExistsError(f"{tmp} exists: remove it first")
+    found = scan_mcap(mcap)
+    store = msgdefs.typestore()
+    writer = Writer(tmp, version=9, storage_plugin=StoragePlugin.MCAP)
+    writer.open()
+    conns, counts = {}, {}
+    try:
+        for cid, (topic, sid, encoding, meta) in sorted(found["channels"].items()):
+            name, _fmt, data = found["schemas"].get(sid, (None, None, None))
+            if name is None:
+                raise RecoveryError(f"channel {topic} refers to schema {sid}, which is not in the file")
+            if name not in store.fielddefs:   # a type only the bag knows: register its own definition
+                try:
+                    store.register(get_types_from_msg(data, name))
+                except Exception as exc:
+                    raise RecoveryError(f"type {name} of {topic} cannot be registered: {exc}") from None
+            qos = []
+            if "offered_qos_profiles" in meta:
+                mb = b"".join(len(s.encode()).to_bytes(4, "little") + s.encode()
+                              for s in ("offered_qos_profiles", meta["offered_qos_profiles"]))
+                qos = get_qos(mb)
+            conns[cid] = writer.add_connection(topic, name, msgdef=data, rihs01=store.hash_rihs01(name),
+                                               serialization_format=encoding or "cdr",
+                                               offered_qos_profiles=qos)
+            counts[topic] = 0
+        for cid, stamp, data in found["messages"]:
+            conn = conns.get(cid)
+            if conn is None:
+                raise RecoveryError(f"a message on channel {cid}, which is not in the file")
+            writer.write(conn, stamp, data)
+            counts[conn.topic] += 1
+        writer.close()
+    except BaseException:
+        if writer.storage is not None:
+            writer.abort()
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    os.replace(tmp, out_dir)
+    return {"path": out_dir, "counts": counts, "chunks": found["chunks"],
+            "dropped_bytes": found["dropped_bytes"], "complete": found["complete"]}
 
 
 def make_executor(context=None):
@@ -211,8 +453,12 @@ def build_parser() -> argparse.ArgumentParser:
         description="Record topics into a rosbag2 bag (MCAP storage) until Ctrl-C or SIGTERM. "
                     "With no TOPICS, every topic in the graph (checked periodically) is recorded.")
     p.add_argument("topics", nargs="*", metavar="TOPIC", help="topics to record (default: all)")
-    p.add_argument("-o", "--output", required=True, metavar="DIR",
-                   help="bag directory to create (must not exist)")
+    p.add_argument("-o", "--output", metavar="DIR",
+                   help="bag directory to create (must not exist); with --recover: default DIR.partial "
+                        "without .partial")
+    p.add_argument("--recover", metavar="DIR.partial",
+                   help="do not record: write the messages a killed recording left in DIR.partial into a "
+                        "complete bag (like 'ros2 bag reindex'); DIR.partial is left as it is")
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="stop after S seconds of wall time (default: until interrupted)")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
@@ -220,9 +466,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str]) -> int:
-    args = build_parser().parse_args(argv)
-    if args.duration is not None and not args.duration > 0:
-        build_parser().error(f"--duration must be > 0 s, got {args.duration}")
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.recover is not None:
+        if args.topics or args.duration is not None:
+            parser.error("--recover takes no TOPICS and no --duration")
+        return _recover_main(args)
+    if args.output is None:
+        parser.error("the following arguments are required: -o/--output")
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        parser.error(f"--duration must be > 0 s and finite, got {args.duration}")
     msgdefs.ensure_localhost_discovery()
     import rclpy
     from rclpy.signals import SignalHandlerOptions
@@ -276,6 +529,21 @@ def main(argv: list[str]) -> int:
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
+
+
+def _recover_main(args) -> int:
+    try:
+        result = recover(args.recover, args.output)
+    except (RecoveryError, FileExistsError, OSError, UnicodeDecodeError) as exc:
+        print(f"cartpend record: error: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 1
+    total = sum(result["counts"].values())
+    tail = f"; an incomplete tail of {result['dropped_bytes']} bytes was dropped" if result["dropped_bytes"] else ""
+    print(f"cartpend record: recovered {total} messages on {len(result['counts'])} topics from "
+          f"{result['chunks']} chunks into {result['path']}{tail}", file=sys.stderr)
+    for topic, n in sorted(result["counts"].items()):
+        print(f"  {topic}: {n}", file=sys.stderr)
+    return 0
 
 
 def read_bag(path, topics=None):
