@@ -358,6 +358,107 @@ def test_runtime_parameter_changes_are_validated_and_applied(rig):
     assert sim.core.plant.bob_mass == 0.25 and sim.core.config.mode == "lockstep"
 
 
+def _param_client(rig):
+    from rclpy.parameter_client import AsyncParameterClient
+    client = AsyncParameterClient(rig.probe.node, "simulator")
+    rig.spin_until(lambda: client.services_are_ready(), what="parameter services")
+
+    def set_(*params):
+        future = client.set_parameters(list(params))
+        rig.spin_until(future.done, what="set_parameters")
+        return future.result().results
+    return set_
+
+
+def test_runtime_parameters_that_overflowed_or_published_inf_are_refused_naming_the_rule(rig):
+    """Issue 12, items 1 and 3: command_delay = 1e308 ended the process (round(inf) in the parameter
+    service); sensor_noise_std = 1e308 was accepted and then states carried inf."""
+    from rclpy.parameter import Parameter
+    sim = rig.start(command_timeout=10.0)
+    probe = rig.probe
+    probe.policy = lambda msg: 1.0
+    rig.run_until_states(3)
+    set_ = _param_client(rig)
+    [r] = set_(Parameter("command_delay", value=1e308))
+    assert not r.successful and r.reason == "command_delay must be within [0, 5] s, got 1e+308"
+    [r] = set_(Parameter("sensor_noise_std", value=1e308))
+    assert not r.successful and "sensor_noise_std must be within [0, 10] state units" in r.reason
+    [r] = set_(Parameter("sensor_noise_std", value=[0.0, 0.0, 0.0, 0.0, 0.0, float("inf")]))
+    assert not r.successful and "sensor_noise_std must be finite" in r.reason
+    [r] = set_(Parameter("command_timeout", value=1e300))
+    assert not r.successful and "command_timeout must be within" in r.reason
+    n = len(probe.states)
+    rig.run_until_states(n + 20)                   # still alive and stepping
+    assert sim.core.config.command_delay == 0.0 and sim.core.config.sensor_noise_std == (0.0,) * 6
+    assert all(math.isfinite(v) for m in probe.states for v in list(m.position) + list(m.velocity))
+
+
+def test_a_non_finite_measurement_is_never_published_but_counted(rig):
+    """The last line of defence: whatever goes wrong, joint_states never carries a non-finite value."""
+    sim = rig.start(command_timeout=10.0)
+    probe = rig.probe
+    probe.policy = lambda msg: 0.0
+    rig.run_until_states(3)
+    real = sim.core.measure
+    sim.core.measure = lambda: np.append(real()[:5], np.inf)   # a broken sensor model
+    published = sim.publish_count
+    rig.spin_until(lambda: sim.suppressed_nonfinite >= 1, what="a suppressed state")
+    assert sim.publish_count == published
+    sim.core.measure = real
+    rig.spin_until(lambda: latest_diag(probe, "integration") is not None
+                   and latest_diag(probe, "integration").level == b"\x01", what="a WARN diagnostic")
+    assert "non-finite" in latest_diag(probe, "integration").message
+    assert all(math.isfinite(v) for m in probe.states for v in list(m.position) + list(m.velocity))
+
+
+def test_a_cart_in_an_end_stop_refuses_only_rail_changes_that_leave_it_outside(rig):
+    """Issue 12, item 4: every change (even force_limit) was refused while the cart rested on a stop."""
+    from rclpy.parameter import Parameter
+    sim = rig.start(command_timeout=10.0, initial_state=[0.45, 0, 0, 0.5, 0, 0])
+    probe = rig.probe
+    probe.policy = lambda msg: 30.0
+    rig.spin_until(lambda: sim.core.rail_contact, what="the cart to reach the end stop")
+    set_ = _param_client(rig)
+    [r] = set_(Parameter("force_limit", value=35.0))
+    assert r.successful, r.reason
+    [r] = set_(Parameter("plant.bob_mass", value=0.2))
+    assert r.successful, r.reason
+    [r] = set_(Parameter("rail_length", value=0.95))
+    assert not r.successful and "rail_length = 0.95 m would leave the cart" in r.reason
+    [r] = set_(Parameter("rail_length", value=1.5))
+    assert r.successful, r.reason
+    assert sim.core.config.force_limit == 35.0 and sim.core.config.rail_length == 1.5
+
+
+def test_unknown_names_strings_and_an_empty_reset(rig):
+    """Issue 12, item 10: plant.foo was refused with rclpy's "Invalid access to undeclared parameter(s): []";
+    a list sent as a string (ros2param does that for mixed lists) as "got 22: ['[', '0', ...]"; an empty
+    reset request was refused."""
+    from rclpy.parameter import Parameter
+    sim = rig.start(command_timeout=10.0, initial_state=[0.1, 0.2, 0, 0, 0, 0])
+    probe = rig.probe
+    probe.policy = lambda msg: None
+    rig.run_until_states(1)
+    set_ = _param_client(rig)
+    [r] = set_(Parameter("plant.foo", value=1.0))
+    assert not r.successful and r.reason.startswith("unknown plant parameter plant.foo; valid names: ")
+    assert "plant.bob_mass" in r.reason and "plant.link2_inertia" in r.reason
+    [r] = set_(Parameter("forse_limit", value=1.0))
+    assert not r.successful and "unknown parameter forse_limit" in r.reason and "force_limit" in r.reason
+    [r] = set_(Parameter("initial_state", value="[0.0, 0.3, 0, 0, 0, 0]"))
+    assert r.successful, r.reason
+    assert sim.core.config.initial_state == (0.0, 0.3, 0.0, 0.0, 0.0, 0.0)
+    [r] = set_(Parameter("initial_state", value="[0.0, 0.3"))
+    assert not r.successful and "got 2: [0.0, 0.3]" in r.reason
+    [r] = set_(Parameter("initial_state", value="upright"))
+    assert not r.successful and "not a list of numbers" in r.reason
+    n = len(probe.states)
+    answer = rig.call(probe.reset, probe.Reset.Request())          # use_initial_state false, no state
+    assert answer.success, answer.message
+    rig.run_until_states(n + 1)
+    assert list(probe.states[-1].position) == [0.0, 0.3, 0.0]
+
+
 # ============================================================================================ faults
 def test_non_finite_state_halts_publishes_no_nan_and_reset_recovers(rig):
     sim = rig.start()

@@ -25,6 +25,11 @@ def _simulator_exe() -> str:
     (["-p", "physics_rate:=-1"], "physics_rate must be > 0 Hz, got -1"),
     (["-p", "plant.bob_mas:=1.0"], "unknown plant parameter(s) plant.bob_mas; valid names: "),
     (["-p", "initial_state:=[0.0, 1.0]"], "initial_state must have 6 numbers"),
+    # issue 12 item 2: these gave a traceback and exit 1 (round(inf), timers of 1e12 s)
+    (["-p", "command_delay:=1e308"], "command_delay must be within [0, 5] s, got 1e+308"),
+    (["-p", "status_rate:=1e-12"], "status_rate must be within [0.1, 1000] Hz, got 1e-12"),
+    (["-p", "diagnostics_rate:=1e-300"], "diagnostics_rate must be within [0.1, 1000] Hz, got 1e-300"),
+    (["-p", "sensor_noise_std:=1e308"], "sensor_noise_std must be within [0, 10] state units"),
 ])
 def test_invalid_start_up_parameters_give_one_line_and_a_non_zero_exit(multiproc_env, ros_args, message):
     proc = subprocess.run([_simulator_exe(), "--ros-args", *ros_args], env=multiproc_env, capture_output=True,
@@ -43,6 +48,17 @@ def test_unknown_plant_parameter_in_a_params_file_is_an_error(multiproc_env, tmp
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == [proc.stderr.strip()]
     assert "unknown plant parameter(s) plant.cart_mas" in proc.stderr
+
+
+def test_a_params_file_that_is_not_yaml_gives_one_error_line(multiproc_env, tmp_path):
+    params = tmp_path / "broken.yaml"
+    params.write_text("simulator:\n  ros__parameters: [mode: lockstep\n  - : :\n")
+    proc = subprocess.run([_simulator_exe(), "--ros-args", "--params-file", str(params)], env=multiproc_env,
+                          capture_output=True, text=True, timeout=60)
+    lines = [ln for ln in (proc.stdout + proc.stderr).splitlines() if ln.strip()]
+    assert proc.returncode == 2, lines
+    assert len(lines) == 1, lines          # not rcl's "[ERROR] [rcl]: Failed to parse global arguments" too
+    assert lines[0].startswith("[simulator] error: ") and "params file" in lines[0], lines
 
 
 def test_lockstep_across_two_processes_and_a_clean_exit_on_sigint(multiproc_env):

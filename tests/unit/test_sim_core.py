@@ -67,6 +67,24 @@ def reference(plant, x0, t_final, force=lambda t: 0.0, breaks=()):
     (dict(command_delay=-0.001), "command_delay must be >= 0 s"),
     (dict(end_stops="yes"), "end_stops must be true or false"),
     (dict(realtime_priority=120), "realtime_priority must be an integer in 0..99"),
+    # bounds that make physical sense (issue 12, items 1-3): values that overflowed or made timers of 1e12 s
+    (dict(command_delay=1e308), "command_delay must be within [0, 5] s, got 1e+308"),
+    (dict(status_rate=1e-12), "status_rate must be within [0.1, 1000] Hz, got 1e-12"),
+    (dict(diagnostics_rate=1e-300), "diagnostics_rate must be within [0.1, 1000] Hz, got 1e-300"),
+    (dict(status_rate=2000.0), "status_rate must be within [0.1, 1000] Hz"),
+    (dict(sensor_noise_std=1e308), "sensor_noise_std must be within [0, 10] state units"),
+    (dict(physics_rate=1e9, publish_rate=1e9), "physics_rate must be within [10, 100000] Hz, got 1e+09"),
+    (dict(physics_rate=10 ** 400), "physics_rate must be finite"),
+    (dict(publish_rate=0.5, physics_rate=1000.0), "publish_rate must be within [1, 1000] Hz"),
+    (dict(force_limit=1e300), "force_limit must be within [0, 100000] N"),
+    (dict(rail_length=1e300), "rail_length must be within [0, 100] m"),
+    (dict(command_timeout=1e300), "command_timeout must be within [0, 3600] s"),
+    (dict(max_realtime_factor=-1.0), "max_realtime_factor must be 0 (unpaced) or within [0.01, 1000]"),
+    (dict(max_realtime_factor=1e9), "max_realtime_factor must be 0 (unpaced) or within [0.01, 1000]"),
+    (dict(initial_state="[0, 1]"), "initial_state must have 6 numbers [q1 q2 q3 q1d q2d q3d], got 2: [0.0, 1.0]"),
+    (dict(initial_state="zero please"), "initial_state must be 6 numbers [q1 q2 q3 q1d q2d q3d] (m, rad, rad, "
+                                        "m/s, rad/s, rad/s), got the string 'zero please', which is not a list"),
+    (dict(initial_state="[0, nan, 0, 0, 0, 0]"), "initial_state[1] must be finite"),
 ])
 def test_invalid_config_says_what_and_what_is_allowed(changes, message):
     with pytest.raises(ConfigError, match=None) as info:
@@ -82,6 +100,34 @@ def test_config_from_mapping_rejects_unknown_names_and_accepts_integers():
                                 "initial_state": [0, 1, 0, 0, 0, 0], "command_delay": 0.003})
     assert c.substeps == 4 and c.delay_steps == 3
     assert c.sensor_noise_std == (0.01,) * 6 and c.initial_state == (0.0, 1.0, 0.0, 0.0, 0.0, 0.0)
+
+
+def test_a_list_given_as_a_string_is_parsed_as_numbers():
+    # `ros2 param set /simulator initial_state "[0.0, 0.1, 0, 0, 0, 0]"` sends a STRING (mixed list)
+    c = SimConfig(initial_state="[0.0, 0.1, 0, 0, 0, 0]", sensor_noise_std="0.01 0.02 0.03 0.1 0.2 0.3")
+    assert c.initial_state == (0.0, 0.1, 0.0, 0.0, 0.0, 0.0)
+    assert c.sensor_noise_std == (0.01, 0.02, 0.03, 0.1, 0.2, 0.3)
+    assert SimConfig(sensor_noise_std="[0.5]").sensor_noise_std == (0.5,) * 6
+
+
+def test_a_cart_resting_in_an_end_stop_blocks_only_changes_that_move_the_stops():
+    core = make(rail_length=1.0, initial_state=[0.45, 0, 0, 0, 0, 0], command_timeout=10.0)
+    core.apply_command(30.0)
+    core.step(2000)                     # 2 s pushing: at rest in the right stop
+    q1 = core.state[0]
+    assert core.rail_contact and q1 > 0.5
+    core.set_params({"bob_mass": 0.2}, {"force_limit": 35.0, "command_timeout": 5.0,
+                                        "initial_state": [0, 0.1, 0, 0, 0, 0]})   # none moves a stop
+    assert core.config.force_limit == 35.0 and core.plant.bob_mass == 0.2
+    with pytest.raises(ConfigError, match=r"rail_length = 0.9 m would leave the cart \(q1 = 0.50\d+ m\) beyond "
+                                          r"an end stop at \+-0.45 m"):
+        core.set_params(config_changes={"rail_length": 0.9})
+    core.set_params(config_changes={"rail_length": 1.0})          # the same value: not a move
+    core.set_params(config_changes={"end_stops": False})
+    with pytest.raises(ConfigError, match="end_stops = true would leave the cart"):
+        core.set_params(config_changes={"end_stops": True})
+    core.set_params(config_changes={"rail_length": 2.0, "end_stops": True})   # moved out, then on: fine
+    assert core.config.rail_length == 2.0 and core.end_stops is not None
 
 
 # ------------------------------------------------------------------------------------------------ physics
@@ -206,9 +252,9 @@ def test_time_is_exact_integer_nanoseconds():
     core = make(physics_rate=1000.0, publish_rate=500.0)
     core.step(12347)
     assert core.time_ns == 12347 * MS
-    odd = make(physics_rate=3.0, publish_rate=1.0, command_timeout=1.0)
+    odd = make(physics_rate=30.0, publish_rate=10.0, command_timeout=1.0)
     odd.step(4)
-    assert odd.time_ns == 1_333_333_333   # round(4 / 3 s)
+    assert odd.time_ns == 133_333_333   # round(4 / 30 s)
 
 
 def test_tip_position_is_the_model_kinematics_of_the_true_state():

@@ -70,10 +70,26 @@ class ConfigError(ParameterError):
 # --------------------------------------------------------------------------------------------------
 # Configuration
 
+# Bounds of the real-valued settings, (low, high) in the setting's unit.  They keep every derived quantity
+# (step counts, timer periods, noise samples) finite and meaningful; docs/simulator.md states them.
+PHYSICS_RATE_RANGE = (10.0, 100_000.0)       # Hz: RK4 steps per simulated second
+PUBLISH_RATE_MIN = 1.0                       # Hz; at most physics_rate
+FORCE_LIMIT_MAX = 100_000.0                  # N
+RAIL_LENGTH_MAX = 100.0                      # m
+COMMAND_TIMEOUT_MAX = 3600.0                 # s; at least one control period
+COMMAND_DELAY_MAX = 5.0                      # s; a whole number of physics steps
+REPORT_RATE_RANGE = (0.1, 1000.0)            # Hz: status_rate and diagnostics_rate (wall-clock timers)
+SENSOR_NOISE_MAX = 10.0                      # state units (m, rad, m/s, rad/s)
+MAX_REALTIME_FACTOR_MAX = 1000.0             # lockstep pacing: 0 (unpaced) or up to this
+
+
 def _number(name: str, value: Any, unit: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise ConfigError(f"{name} must be a number in {unit}, got {value!r} ({type(value).__name__})")
-    v = float(value)
+    try:
+        v = float(value)
+    except OverflowError:   # an integer beyond the float range
+        raise ConfigError(f"{name} must be finite, got {value!r}") from None
     if not math.isfinite(v):
         raise ConfigError(f"{name} must be finite, got {value!r}")
     return v
@@ -86,21 +102,58 @@ def _positive(name: str, value: Any, unit: str) -> float:
     return v
 
 
-def _state6(name: str, value: Any) -> tuple[float, ...]:
+def _within(name: str, v: float, unit: str, low: float, high: float) -> float:
+    """``v`` if ``low <= v <= high``, else a ConfigError stating the range."""
+    if not low <= v <= high:
+        raise ConfigError(f"{name} must be within [{low:g}, {high:g}] {unit}, got {v:g}")
+    return v
+
+
+def parse_number_list(text: str) -> list:
+    """The numbers of a string such as ``"[0.0, 0.1, 0, 0, 0, 0]"`` (what ``ros2 param set`` sends for a
+    list mixing integers and floats): brackets optional, separated by commas and/or blanks.
+
+    Raises
+    ------
+    ValueError
+        If an item is not a number.
+    """
+    body = text.strip()
+    body = body[1:] if body[:1] in ("[", "(") else body
+    body = body[:-1] if body[-1:] in ("]", ")") else body
+    items = body.replace(",", " ").split()
+    return [float(t) for t in items]
+
+
+def _as_sequence(name: str, value: Any, what: str) -> list:
+    """``value`` as a list: a string is parsed as a list of numbers (``parse_number_list``)."""
+    if isinstance(value, str):
+        try:
+            return parse_number_list(value)
+        except ValueError:
+            raise ConfigError(f"{name} must be {what}, got the string {value!r}, which is not a list of "
+                              f"numbers") from None
     try:
-        seq = list(value)
+        return list(value)
     except TypeError:
-        raise ConfigError(f"{name} must be 6 numbers [q1 q2 q3 q1d q2d q3d] (m, rad, rad, m/s, rad/s, "
-                          f"rad/s), got {value!r}") from None
+        raise ConfigError(f"{name} must be {what}, got {value!r}") from None
+
+
+def _state6(name: str, value: Any) -> tuple[float, ...]:
+    seq = _as_sequence(name, value, "6 numbers [q1 q2 q3 q1d q2d q3d] (m, rad, rad, m/s, rad/s, rad/s)")
     if len(seq) != 6:
         raise ConfigError(f"{name} must have 6 numbers [q1 q2 q3 q1d q2d q3d], got {len(seq)}: {seq!r}")
     out = []
     for i, v in enumerate(seq):
         if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
             raise ConfigError(f"{name}[{i}] must be a number, got {v!r}")
-        if not math.isfinite(float(v)):
+        try:
+            f = float(v)
+        except OverflowError:
+            f = math.inf
+        if not math.isfinite(f):
             raise ConfigError(f"{name}[{i}] must be finite, got {v!r}")
-        out.append(float(v))
+        out.append(f)
     return tuple(out)
 
 
@@ -147,6 +200,16 @@ class SimConfig:
         What paces the realtime mode: ``"thread"`` (default), a pacing thread of the node's own that
         sleeps to absolute deadlines (:func:`sleep_until_ns`), or ``"timer"``, an executor timer at
         ``physics_rate``.  Both follow the same :class:`RealtimeSchedule`; lockstep ignores it.
+    max_realtime_factor : float
+        Lockstep only: 0 (default) advances as fast as the controller answers; a positive value also
+        never lets simulated time run faster than this many simulated seconds per wall second
+        (:class:`LockstepPacer`; 1: simulated time paced to the wall clock at most, as Gazebo does).
+        Realtime mode ignores it.
+
+    Bounds (``ConfigError`` outside them): physics_rate [10, 100000] Hz; publish_rate [1, physics_rate]
+    Hz; force_limit (0, 1e5] N; rail_length (0, 100] m; command_timeout [1/publish_rate, 3600] s;
+    command_delay [0, 5] s; status_rate and diagnostics_rate [0.1, 1000] Hz; sensor_noise_std
+    [0, 10] per component; max_realtime_factor 0 or [0.01, 1000].
 
     Raises
     ------
@@ -169,28 +232,34 @@ class SimConfig:
     diagnostics_rate: float = 2.0
     realtime_priority: int = 0
     realtime_scheduler: str = "thread"
+    max_realtime_factor: float = 0.0
 
     def __post_init__(self) -> None:
         set_ = lambda name, v: object.__setattr__(self, name, v)  # noqa: E731
         if self.mode not in MODES:
             raise ConfigError(f"mode must be one of {' | '.join(MODES)}, got {self.mode!r}")
-        set_("physics_rate", _positive("physics_rate", self.physics_rate, "Hz"))
+        set_("physics_rate", _within("physics_rate", _positive("physics_rate", self.physics_rate, "Hz"), "Hz",
+                                     *PHYSICS_RATE_RANGE))
         set_("publish_rate", _positive("publish_rate", self.publish_rate, "Hz"))
         if self.publish_rate > self.physics_rate:
             raise ConfigError(f"publish_rate must be <= physics_rate = {self.physics_rate:g} Hz, "
                               f"got {self.publish_rate:g} Hz")
+        _within("publish_rate", self.publish_rate, "Hz", PUBLISH_RATE_MIN, self.physics_rate)
         ratio = self.physics_rate / self.publish_rate
         if abs(ratio - round(ratio)) > 1e-9 * ratio:
             raise ConfigError(
                 f"physics_rate / publish_rate must be a whole number of RK4 steps per control period, "
                 f"got {self.physics_rate:g} / {self.publish_rate:g} = {ratio:.6g}")
-        set_("force_limit", _positive("force_limit", self.force_limit, "N"))
-        set_("rail_length", _positive("rail_length", self.rail_length, "m"))
+        set_("force_limit", _within("force_limit", _positive("force_limit", self.force_limit, "N"), "N",
+                                    0.0, FORCE_LIMIT_MAX))
+        set_("rail_length", _within("rail_length", _positive("rail_length", self.rail_length, "m"), "m",
+                                    0.0, RAIL_LENGTH_MAX))
         set_("command_timeout", _positive("command_timeout", self.command_timeout, "s"))
         if self.command_timeout < 1.0 / self.publish_rate * (1 - 1e-9):
             raise ConfigError(
                 f"command_timeout must be at least one control period 1/publish_rate = "
                 f"{1.0 / self.publish_rate:g} s, got {self.command_timeout:g} s")
+        _within("command_timeout", self.command_timeout, "s", 0.0, COMMAND_TIMEOUT_MAX)
         if not isinstance(self.end_stops, (bool, np.bool_)):
             raise ConfigError(f"end_stops must be true or false, got {self.end_stops!r}")
         set_("end_stops", bool(self.end_stops))
@@ -202,16 +271,16 @@ class SimConfig:
         noise = self.sensor_noise_std
         if isinstance(noise, (int, float, np.integer, np.floating)) and not isinstance(noise, bool):
             noise = (noise,) * 6
-        try:
-            noise = tuple(noise)
-        except TypeError:
-            raise ConfigError(f"sensor_noise_std must be a number or 6 numbers, got {noise!r}") from None
+        noise = tuple(_as_sequence("sensor_noise_std", noise, "a number or 6 numbers"))
         if len(noise) not in (1, 6):
             raise ConfigError(f"sensor_noise_std must be a number or 6 numbers (one per state), "
                               f"got {len(noise)}: {list(noise)!r}")
         noise = tuple(_number("sensor_noise_std", v, "state units") for v in noise) * (6 // len(noise))
         if any(v < 0 for v in noise):
             raise ConfigError(f"sensor_noise_std must be >= 0, got {list(noise)!r}")
+        if any(v > SENSOR_NOISE_MAX for v in noise):
+            raise ConfigError(f"sensor_noise_std must be within [0, {SENSOR_NOISE_MAX:g}] state units "
+                              f"(m, rad, m/s, rad/s), got {list(noise)!r}")
         set_("sensor_noise_std", noise)
         if isinstance(self.noise_seed, bool) or not isinstance(self.noise_seed, (int, np.integer)) \
                 or self.noise_seed < 0:
@@ -220,13 +289,19 @@ class SimConfig:
         delay = _number("command_delay", self.command_delay, "s")
         if delay < 0:
             raise ConfigError(f"command_delay must be >= 0 s, got {delay:g}")
+        _within("command_delay", delay, "s", 0.0, COMMAND_DELAY_MAX)
         steps = delay * self.physics_rate
         if abs(steps - round(steps)) > 1e-6:
             raise ConfigError(f"command_delay must be a whole number of physics steps "
                               f"1/physics_rate = {1.0 / self.physics_rate:g} s, got {delay:g} s")
         set_("command_delay", delay)
-        set_("status_rate", _positive("status_rate", self.status_rate, "Hz"))
-        set_("diagnostics_rate", _positive("diagnostics_rate", self.diagnostics_rate, "Hz"))
+        for name in ("status_rate", "diagnostics_rate"):
+            set_(name, _within(name, _positive(name, getattr(self, name), "Hz"), "Hz", *REPORT_RATE_RANGE))
+        rtf = _number("max_realtime_factor", self.max_realtime_factor, "")
+        if rtf != 0.0 and not 0.01 <= rtf <= MAX_REALTIME_FACTOR_MAX:
+            raise ConfigError(f"max_realtime_factor must be 0 (unpaced) or within [0.01, "
+                              f"{MAX_REALTIME_FACTOR_MAX:g}] (sim seconds per wall second), got {rtf:g}")
+        set_("max_realtime_factor", rtf)
         prio = self.realtime_priority
         if isinstance(prio, bool) or not isinstance(prio, (int, np.integer)) or not 0 <= prio <= 99:
             raise ConfigError(f"realtime_priority must be an integer in 0..99 (0: normal scheduling), got {prio!r}")
@@ -260,6 +335,7 @@ class SimConfig:
         "diagnostics_rate": "diagnostics_rate is read at start-up; restart the simulator to change it",
         "realtime_priority": "realtime_priority is applied at start-up; restart the simulator to change it",
         "realtime_scheduler": "realtime_scheduler is chosen at start-up; restart the simulator to change it",
+        "max_realtime_factor": "max_realtime_factor is read at start-up; restart the simulator to change it",
     }
 
     @classmethod
@@ -413,9 +489,15 @@ class SimCore:
         if unknown:
             raise ConfigError(f"unknown simulator parameter(s) {', '.join(unknown)}")
         config = replace(self.config, **config_changes) if config_changes else self.config
-        if config.end_stops and abs(self._x[0]) > config.rail_length / 2:
-            raise ConfigError(f"rail_length = {config.rail_length:g} m would leave the cart (q1 = "
-                              f"{self._x[0]:.4g} m) beyond an end stop; move it first (simulator/reset)")
+        # Only a change that moves the end stops (a new rail_length, or end stops switched on) is checked
+        # against the cart: a cart resting in a stop must not block every other change.
+        stops_move = config.end_stops and (config.rail_length != self.config.rail_length
+                                           or not self.config.end_stops)
+        if stops_move and abs(self._x[0]) > config.rail_length / 2:
+            what = (f"rail_length = {config.rail_length:g} m" if config.rail_length != self.config.rail_length
+                    else "end_stops = true")
+            raise ConfigError(f"{what} would leave the cart (q1 = {self._x[0]:.4g} m) beyond an end stop at "
+                              f"+-{config.rail_length / 2:g} m; move it first (simulator/reset)")
         return plant, config
 
     def set_params(self, plant_changes: Mapping[str, Any] | None = None,

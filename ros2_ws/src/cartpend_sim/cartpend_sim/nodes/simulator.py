@@ -73,6 +73,8 @@ _DESCRIPTIONS = {
     "realtime_priority": "0: normal scheduling; 1..99: SCHED_FIFO priority of the thread that paces realtime mode",
     "realtime_scheduler": "thread | timer: realtime paced by a thread sleeping to deadlines, or by an executor "
                           "timer (start-up only)",
+    "max_realtime_factor": "lockstep: 0 = unpaced; > 0 = sim time never faster than this times wall time "
+                           "(start-up only)",
 }
 
 
@@ -131,6 +133,9 @@ class Simulator(Node):
 
     def __init__(self, **kwargs):
         kwargs.setdefault("automatically_declare_parameters_from_overrides", True)
+        # Undeclared names reach _on_set_parameters, which refuses them naming the valid ones (rclpy's own
+        # refusal would be "Invalid access to undeclared parameter(s): []").
+        kwargs.setdefault("allow_undeclared_parameters", True)
         super().__init__(NODE_NAME, **kwargs)
         self._lock = threading.RLock()      # held by every callback and by each pacing-thread tick
         self._pacing_thread = None
@@ -172,6 +177,8 @@ class Simulator(Node):
         self._rtf_mark = (time.monotonic_ns(), self.core.time)
         self.real_time_factor = 0.0
         self._reported_rejections = 0
+        self.suppressed_nonfinite = 0   # values that would have been published non-finite (dropped instead)
+        self._suppressed_reported = 0
 
         self._stamp_offset_ns = 0       # realtime: ROS time of sim time 0 (stamps = offset + sim time)
         if self._lockstep:
@@ -256,20 +263,41 @@ class Simulator(Node):
 
     @_callback
     def _on_set_parameters(self, params) -> SetParametersResult:
+        """Runtime parameter changes: validated as a whole, applied between two steps, or refused with the
+        rule.  Never raises: an unexpected error refuses the change instead of ending the node."""
+        try:
+            return self._set_parameters(params)
+        except Exception as exc:   # noqa: BLE001 - the last line of defence of the parameter service
+            names = ", ".join(p.name for p in params)
+            reason = f"parameter change of {names} rejected: {type(exc).__name__}: {exc}"
+            self.get_logger().warn(reason)
+            return SetParametersResult(successful=False, reason=reason)
+
+    def _refuse(self, reason: str) -> SetParametersResult:
+        self.get_logger().warn(f"parameter change rejected: {reason}")
+        return SetParametersResult(successful=False, reason=reason)
+
+    def _set_parameters(self, params) -> SetParametersResult:
         plant_changes, config_changes = {}, {}
+        plant_names = PlantParams.names()
         for prm in params:
             name, value = prm.name, _plain(prm.value)
             if name.startswith(PLANT_PREFIX):
+                if name[len(PLANT_PREFIX):] not in plant_names:
+                    return self._refuse(f"unknown plant parameter {name}; valid names: "
+                                        f"{', '.join(PLANT_PREFIX + n for n in plant_names)}")
                 plant_changes[name[len(PLANT_PREFIX):]] = value
             elif name in SimConfig.names():
                 config_changes[name] = value
+            elif not self.has_parameter(name):
+                return self._refuse(f"unknown parameter {name}; the simulator's parameters are "
+                                    f"{', '.join(SimConfig.names())} and plant.* ({', '.join(plant_names)})")
         if not plant_changes and not config_changes:
             return SetParametersResult(successful=True)
         try:
             self.core.set_params(plant_changes, config_changes)
-        except (ConfigError, ParameterError, ValueError, TypeError) as exc:
-            self.get_logger().warn(f"parameter change rejected: {exc}")
-            return SetParametersResult(successful=False, reason=str(exc))
+        except (ConfigError, ParameterError, ValueError, TypeError, OverflowError) as exc:
+            return self._refuse(str(exc))
         changed = ", ".join(f"{k}={v}" for k, v in {**{PLANT_PREFIX + k: v for k, v in plant_changes.items()},
                                                      **config_changes}.items())
         self.get_logger().info(f"parameters changed between steps at t = {self.core.time:.6g} s: {changed}")
@@ -293,10 +321,13 @@ class Simulator(Node):
         if repeat:
             if self._pub_clock is not None:
                 self._pub_clock.publish(self._clock_msg)
-            self._pub_js.publish(self._js)
-            self._tip.header.stamp = self._js.header.stamp
-            self._tip.point.x, self._tip.point.y = core.tip_position()
-            self._pub_tip.publish(self._tip)
+            if self.publish_count:     # the last state was published (finite): repeat it as it was
+                self._pub_js.publish(self._js)
+                tip = core.tip_position()
+                if math.isfinite(tip[0]) and math.isfinite(tip[1]):
+                    self._tip.header.stamp = self._js.header.stamp
+                    self._tip.point.x, self._tip.point.y = tip
+                    self._pub_tip.publish(self._tip)
             self._last_pub_wall = time.monotonic_ns()
             return
         stamp = self._stamp_of_state()
@@ -305,6 +336,15 @@ class Simulator(Node):
             if self._pub_clock.get_subscription_count():   # a publish costs ~5x the count query
                 self._pub_clock.publish(self._clock_msg)
         x = core.measure().tolist()
+        x.append(float(core.applied_force))
+        if not all(map(math.isfinite, x)):
+            # last line of defence (the state is finite and the noise bounded, so this should not happen):
+            # nothing non-finite is ever published; the state is dropped, counted and reported
+            self.suppressed_nonfinite += 1
+            self.get_logger().error(f"a non-finite measured state at t = {core.time:.6g} s was not published "
+                                    f"({self.suppressed_nonfinite} so far)", throttle_duration_sec=1.0)
+            return
+        x.pop()
         js = self._js
         js.header.stamp = stamp
         js.position = x[:3]
@@ -314,9 +354,13 @@ class Simulator(Node):
         self.publish_log[self.publish_count % PUBLISH_LOG_SIZE] = time.monotonic_ns()
         self.publish_count += 1
         if self._pub_tip.get_subscription_count():
-            self._tip.header.stamp = stamp
-            self._tip.point.x, self._tip.point.y = core.tip_position()
-            self._pub_tip.publish(self._tip)
+            tip = core.tip_position()
+            if math.isfinite(tip[0]) and math.isfinite(tip[1]):
+                self._tip.header.stamp = stamp
+                self._tip.point.x, self._tip.point.y = tip
+                self._pub_tip.publish(self._tip)
+            else:
+                self.suppressed_nonfinite += 1
         if self._lockstep:
             self._last_pub_wall = time.monotonic_ns()
 
@@ -336,7 +380,10 @@ class Simulator(Node):
         msg.header.stamp = self._stamp_of_state()
         msg.header.frame_id = FRAME_ID
         msg.sim_time = core.time
-        msg.energy = core.energy()
+        energy = core.energy()
+        msg.energy = energy if math.isfinite(energy) else 0.0   # never publish a non-finite value
+        if not math.isfinite(energy):
+            self.suppressed_nonfinite += 1
         msg.real_time_factor = float(self.real_time_factor)
         msg.commanded_force = float(core.commanded_force)
         msg.applied_force = float(core.applied_force)
@@ -416,11 +463,16 @@ class Simulator(Node):
         self._reported_rejections = rejected
         entry("timing", *self._timing_report())
         vals = [("mode", c.mode), ("stepper", core.stepper_name), ("physics_rate_Hz", c.physics_rate),
-                ("sim_time_s", core.time), ("steps_since_reset", core.steps), ("paused", core.paused)]
+                ("sim_time_s", core.time), ("steps_since_reset", core.steps), ("paused", core.paused),
+                ("suppressed_nonfinite", self.suppressed_nonfinite)]
         if core.halted:
             entry("integration", ERROR, core.halt_reason, vals)
+        elif self.suppressed_nonfinite > self._suppressed_reported:
+            entry("integration", WARN, f"{self.suppressed_nonfinite - self._suppressed_reported} non-finite "
+                  "value(s) not published since the last report (dropped, never sent)", vals)
         else:
             entry("integration", OK, "paused" if core.paused else "integrating", vals)
+        self._suppressed_reported = self.suppressed_nonfinite
         msg = DiagnosticArray(status=out)
         msg.header.stamp = self._stamp_of_state()   # sim time in lockstep, ~ROS time in realtime
         self._pub_diag.publish(msg)
@@ -606,7 +658,8 @@ class Simulator(Node):
     @_callback
     def _on_reset(self, request: Reset.Request, response: Reset.Response) -> Reset.Response:
         core = self.core
-        state = None if request.use_initial_state else list(request.state)
+        # an empty request (use_initial_state false, no state) resets to initial_state as well
+        state = None if request.use_initial_state or len(request.state) == 0 else list(request.state)
         try:
             core.reset(state, skip_steps=self._substeps if self._lockstep else 0)
         except (ConfigError, ValueError) as exc:
@@ -696,11 +749,37 @@ def spin(executor, context=None) -> None:
         executor.spin_once(timeout_sec=0.25)
 
 
+def _init_holding_back_rcl_errors(args) -> None:
+    """``rclpy.init(args=args)`` with what rcl writes to stderr meanwhile held back: if init fails (a params
+    file that is not YAML, malformed --ros-args), rcl's own "[ERROR] [rcl]: Failed to parse ..." line is
+    dropped, since the exception carries the same message and main() prints it as the one error line; if
+    init succeeds, anything held back is written out."""
+    import tempfile
+
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as held:
+        os.dup2(held.fileno(), 2)
+        ok = False
+        try:
+            rclpy.init(args=args)
+            ok = True
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            if ok:
+                held.seek(0)
+                text = held.read()
+                if text:
+                    sys.stderr.buffer.write(text)
+                    sys.stderr.flush()
+
+
 def main(args=None) -> int:
     """Run the simulator until Ctrl-C or shutdown; invalid parameters give one line and exit code 2."""
     try:
-        rclpy.init(args=args)
-    except Exception as exc:  # malformed --ros-args: one line, no traceback
+        _init_holding_back_rcl_errors(args)
+    except Exception as exc:  # malformed --ros-args or params file: one line, no traceback
         print(f"[simulator] error: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}", file=sys.stderr)
         return 2
     node = executor = None
@@ -709,7 +788,7 @@ def main(args=None) -> int:
         executor = make_executor()
         executor.add_node(node)
         spin(executor)
-    except (ConfigError, ParameterError, ValueError) as exc:
+    except (ConfigError, ParameterError, ValueError, OverflowError) as exc:
         print(f"[simulator] error: {exc}", file=sys.stderr)
         return 2
     except (KeyboardInterrupt, ExternalShutdownException):
