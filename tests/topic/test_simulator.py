@@ -324,6 +324,48 @@ def test_pause_and_step_advance_exactly_the_requested_control_periods(rig):
     rig.run_until_states(n + 20)
 
 
+def test_step_requests_are_bounded_and_realtime_stamps_never_run_ahead_of_ros_time(rig):
+    """Issue 12, item 5: simulator/step with 100000 periods blocked the node for 15-40 s, and in realtime the
+    stamps ran ~200 s ahead of ROS time for good afterwards."""
+    from cartpend_sim.nodes.simulator import MAX_STEP_PERIODS
+    sim = rig.start(mode="realtime")
+    probe = rig.probe
+    probe.policy = lambda msg: None
+    rig.run_until_states(3)
+    assert rig.call(probe.pause, probe.SetBool.Request(data=True)).success
+    answer = rig.call(probe.step, probe.Step.Request(steps=100_000))
+    assert not answer.success and f"steps must be 1..{MAX_STEP_PERIODS} control periods per call" in answer.message
+    answer = rig.call(probe.step, probe.Step.Request(steps=MAX_STEP_PERIODS))   # 4 s: more than the pause
+    assert not answer.success and "realtime stamps follow ROS time" in answer.message, answer.message
+    t0 = sim.core.time_ns
+    answer = rig.call(probe.step, probe.Step.Request(steps=2))
+    assert answer.success, answer.message
+    assert sim.core.time_ns == t0 + 2 * 2_000_000
+    assert rig.call(probe.pause, probe.SetBool.Request(data=False)).success
+    n = len(probe.states)
+    received = []
+    probe.policy = lambda msg: received.append((ns(msg.header.stamp), probe.node.get_clock().now().nanoseconds))
+    rig.run_until_states(n + 20)
+    stamps = [ns(m.header.stamp) for m in probe.states]
+    assert all(b > a for a, b in zip(stamps[:-1], stamps[1:]))          # never backwards
+    assert all(stamp <= now + 1_000_000 for stamp, now in received)     # never ahead of ROS time
+
+
+def test_lockstep_step_requests_up_to_the_bound_are_exact(rig):
+    from cartpend_sim.nodes.simulator import MAX_STEP_PERIODS
+    sim = rig.start(command_timeout=10.0)
+    probe = rig.probe
+    probe.policy = lambda msg: None
+    rig.run_until_states(1)
+    assert rig.call(probe.pause, probe.SetBool.Request(data=True)).success
+    assert sim.max_step_request() == MAX_STEP_PERIODS
+    t0 = sim.core.time_ns
+    answer = rig.call(probe.step, probe.Step.Request(steps=MAX_STEP_PERIODS))
+    assert answer.success, answer.message
+    assert sim.core.time_ns == t0 + MAX_STEP_PERIODS * PERIOD_NS
+    assert not rig.call(probe.step, probe.Step.Request(steps=MAX_STEP_PERIODS + 1)).success
+
+
 def test_runtime_parameter_changes_are_validated_and_applied(rig):
     from rclpy.parameter import Parameter
     from rclpy.parameter_client import AsyncParameterClient

@@ -46,7 +46,11 @@ __all__ = ["Simulator", "main", "make_executor", "spin"]
 
 NODE_NAME = "simulator"
 FRAME_ID = "world"
-MAX_STEP_REQUEST = 100_000          # control periods one simulator/step call may ask for
+# The work of one simulator/step call is bounded (the executor does nothing else meanwhile): at most
+# MAX_STEP_PERIODS control periods and at most MAX_STEP_PHYSICS physics steps (measured: 2000 periods of
+# the default rates take 0.1-0.6 s, bench/bench_simulator.py).
+MAX_STEP_PERIODS = 2_000
+MAX_STEP_PHYSICS = 10_000
 CATCHUP_SECONDS = 0.1               # realtime: at most this much physics is caught up at one tick
 PUBLISH_LOG_SIZE = 1 << 16          # publish instants kept for the timing statistics
 PACING_SPIN_NS = 200_000            # realtime, thread scheduler: yield-loop this long before a deadline
@@ -696,6 +700,10 @@ class Simulator(Node):
                 self._anchor_realtime()
         return response
 
+    def max_step_request(self) -> int:
+        """Largest number of control periods one simulator/step call may ask for."""
+        return max(1, min(MAX_STEP_PERIODS, MAX_STEP_PHYSICS // self._substeps))
+
     @_callback
     def _on_step(self, request: Step.Request, response: Step.Response) -> Step.Response:
         core = self.core
@@ -708,10 +716,25 @@ class Simulator(Node):
         if core.halted:
             response.success, response.message = False, "halted: " + core.halt_reason
             return response
-        if not 1 <= n <= MAX_STEP_REQUEST:
+        most = self.max_step_request()
+        if not 1 <= n <= most:
             response.success = False
-            response.message = f"steps must be 1..{MAX_STEP_REQUEST} control periods, got {n}"
+            response.message = (f"steps must be 1..{most} control periods per call (at most {MAX_STEP_PERIODS} "
+                                 f"periods and {MAX_STEP_PHYSICS} physics steps; {self._substeps} per period), "
+                                 f"got {n}; call again to go further")
             return response
+        if not self._lockstep:
+            # realtime stamps follow ROS time: stepped states must not be stamped ahead of the clock (they
+            # would stay ahead for good, since stamps never run backwards); the pause is the budget
+            period_ns = core.step_time_ns(self._substeps)
+            ahead_ns = self.get_clock().now().nanoseconds - (self._stamp_offset_ns + core.time_ns)
+            budget = max(0, ahead_ns // period_ns)
+            if n > budget:
+                response.success = False
+                response.message = (f"realtime stamps follow ROS time: {budget} control period(s) can be stepped "
+                                    f"now ({ahead_ns * 1e-9:.3f} s paused; {n} would stamp states ahead of the "
+                                    f"clock); wait longer, or run with mode lockstep to step freely")
+                return response
         for i in range(n):
             if core.advance_period() < self._substeps:
                 self._on_halt()
