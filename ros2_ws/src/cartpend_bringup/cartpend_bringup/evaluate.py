@@ -128,7 +128,7 @@ def load_campaign(path=None, **overrides) -> dict:
             continue
         if k in ("plant", "noise", "delay", "force_scale", "push"):
             perturb_raw[k] = v
-        elif k in ("within", "criterion"):
+        elif k in ("within", "criterion", "hold", "tol"):
             success_raw[k] = v
         else:
             c[k] = v

@@ -32,6 +32,11 @@ def _rate(ok):
     return (k / n if n else math.nan), lo, hi
 
 
+def _err(b):
+    """Asymmetric error bars from (x, rate, low, high) rows (clipped at 0 against rounding)."""
+    return np.clip([b[:, 1] - b[:, 2], b[:, 3] - b[:, 1]], 0.0, None)
+
+
 def _binned(xs, ok, bins):
     """Equal-count bins of xs: centres, rates, lows, highs."""
     order = np.argsort(xs)
@@ -92,7 +97,7 @@ def write_figures(c: dict, rows: list[dict], out) -> list[pathlib.Path]:
                 else:
                     b = _binned(xs[keep], ok[keep], bins)
                 if b.size:
-                    ax.errorbar(b[:, 0], b[:, 1], yerr=[b[:, 1] - b[:, 2], b[:, 3] - b[:, 1]],
+                    ax.errorbar(b[:, 0], b[:, 1], yerr=_err(b),
                                 marker="o", capsize=2, label=name)
             ax.set_xlabel(label, fontsize=8)
             ax.set_ylim(-0.05, 1.05)
@@ -145,7 +150,7 @@ def write_figures(c: dict, rows: list[dict], out) -> list[pathlib.Path]:
             b = _binned(xs, ok, bins)
             xlabel = "largest relative plant error / campaign range"
         if b.size:
-            ax.errorbar(b[:, 0], b[:, 1], yerr=[b[:, 1] - b[:, 2], b[:, 3] - b[:, 1]], marker="o",
+            ax.errorbar(b[:, 0], b[:, 1], yerr=_err(b), marker="o",
                         capsize=3, label=name)
     ax.set_xlabel(xlabel)
     ax.set_ylabel("success rate")

@@ -200,7 +200,7 @@ def bob_impulse(p: PlantParams, x, impulse: float) -> np.ndarray:
     from cartpend_sim.model.kinematics import tip_jacobian
 
     x = np.array(x, dtype=float)
-    J = np.asarray(tip_jacobian(p, x[:3]))            # (2, 3): d tip / d q
+    J = np.asarray(tip_jacobian(p, x[:3]))[:2]        # (2, 3): d [x_B, y_B] / d q
     H = np.asarray(mass_matrix(p, x[:3]))
     x[3:] += np.linalg.solve(H, J.T @ np.array([impulse, 0.0]))
     return x

@@ -1,0 +1,249 @@
+"""cartpend evaluate (cartpend_bringup.evaluate, evaluate_run): draws, reproducibility, resume, bad input.
+
+Small campaigns of lqr_upright from near upright (cheap), in this process (workers = 0); the Dask
+engine with an external scheduler and a killed worker is tests/multiproc/test_evaluate_dask.py.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from cartpend_bringup import evaluate as ev
+from cartpend_bringup.evaluate_run import bob_impulse, draw_runs, simulate_spec
+from cartpend_sim.integrate.stepper import EndStops, rk4_step
+from cartpend_sim.model.dynamics import horizontal_momentum
+from cartpend_sim.model.params import PlantParams
+
+TIMING = {"call_ms_mean", "call_ms_max"}      # wall time: the only columns that may differ
+
+CAMPAIGN = """\
+preset: lab
+controllers: [lqr_upright]
+runs: 6
+seed: 5
+t_final: 1.5
+initial: {centre: [0, 3.141592653589793, 0, 0, 0, 0], half_width: [0.02, 0.05, 0.05, 0, 0, 0]}
+perturb: {plant: 0.1, noise: 1.0, delay: [0, 1], force_scale: [0.9, 1.0],
+          push: {time: [0.2, 0.6], impulse: [-0.02, 0.02]}}
+success: {criterion: final, hold: 0.5}
+"""
+
+
+def _rows(path):
+    with open(path, newline="") as fh:
+        return [{k: v for k, v in r.items() if k not in TIMING} for r in csv.DictReader(fh)]
+
+
+@pytest.fixture
+def campaign_file(tmp_path):
+    p = tmp_path / "campaign.yaml"
+    p.write_text(CAMPAIGN)
+    return p
+
+
+def test_same_campaign_file_gives_the_same_runs(campaign_file, tmp_path):
+    c = ev.load_campaign(campaign_file)
+    s1 = ev.run_campaign(c, tmp_path / "a", workers=0, progress=False, figures=False)
+    s2 = ev.run_campaign(ev.load_campaign(campaign_file), tmp_path / "b", workers=0, progress=False,
+                         figures=True)
+    a, b = _rows(tmp_path / "a" / "runs.csv"), _rows(tmp_path / "b" / "runs.csv")
+    assert len(a) == 6 and a == b
+    assert [int(r["run"]) for r in a] == list(range(6))
+    assert all(r["error"] == "" for r in a)
+    # every perturbation was drawn, and differs between runs
+    for col in ("rel_cart_mass", "x0_q2", "push_time_s", "push_impulse_Ns", "force_scale"):
+        assert len({r[col] for r in a}) == 6, col
+    assert {r["delay_periods"] for r in a} <= {"0", "1"}
+    e = s1["controllers"]["lqr_upright"]
+    assert e["runs"] == 6 and e["successes"] == sum(r["success"] == "1" for r in a)
+    lo, hi = e["success_rate_wilson95"]
+    assert lo <= e["success_rate"] <= hi
+    assert s1["controllers"] == s2["controllers"] or all(
+        s1["controllers"]["lqr_upright"][k] == s2["controllers"]["lqr_upright"][k]
+        for k in ("runs", "successes", "success_rate", "swingup_time_median_s", "energy_J_mean"))
+    summary = json.loads((tmp_path / "a" / "summary.json").read_text())
+    assert summary["controllers"]["lqr_upright"]["successes"] == e["successes"]
+    for name in ("success_vs_parameters.png", "swingup_time_hist.png", "robustness.png"):
+        assert (tmp_path / "b" / name).stat().st_size > 10_000
+    # another seed: other draws
+    c3 = ev.load_campaign(campaign_file, seed=6)
+    ev.run_campaign(c3, tmp_path / "c", workers=0, progress=False, figures=False)
+    assert _rows(tmp_path / "c" / "runs.csv")[0]["rel_cart_mass"] != a[0]["rel_cart_mass"]
+
+
+def test_per_run_stream_does_not_depend_on_the_number_of_runs(campaign_file):
+    c6 = ev.load_campaign(campaign_file)
+    c20 = ev.load_campaign(campaign_file, runs=20)
+    nominal = ev._nominal(c6)
+    a = draw_runs(c6, nominal)
+    b = draw_runs(c20, nominal, [0, 3, 5])
+    for s in b:
+        assert s.plant == a[s.index].plant and s.x0 == a[s.index].x0
+        assert s.noise_state == a[s.index].noise_state
+
+
+def test_resume_after_an_interrupt_loses_and_repeats_nothing(campaign_file, tmp_path, monkeypatch):
+    c = ev.load_campaign(campaign_file)
+    ev.run_campaign(c, tmp_path / "full", workers=0, progress=False, figures=False)
+    real = ev.run_one
+    calls = []
+
+    def interrupted(c, ctl, spec, t_min=None):
+        if spec.index == 4:
+            raise KeyboardInterrupt
+        calls.append(spec.index)
+        return real(c, ctl, spec, t_min)
+
+    monkeypatch.setattr(ev, "run_one", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        ev.run_campaign(c, tmp_path / "cut", workers=0, progress=False, figures=False)
+    cut = tmp_path / "cut" / "runs.csv"
+    assert [int(r["run"]) for r in _rows(cut)] == [0, 1, 2, 3]
+    # a writer killed in the middle of a line leaves a torn last line: it is dropped, the run redone
+    with cut.open("a") as fh:
+        fh.write("lqr_upright,4,5,per_run,1.0,0,0.93")
+    monkeypatch.setattr(ev, "run_one", lambda c, ctl, spec, t_min=None: (calls.append(spec.index),
+                                                                         real(c, ctl, spec, t_min))[1])
+    calls.clear()
+    s = ev.run_campaign(c, tmp_path / "cut", workers=0, progress=False, figures=False, resume=True,
+                        log=lambda m: None)
+    assert calls == [4, 5]                         # only the missing runs ran
+    assert s["runs_this_call"] == 2
+    assert _rows(cut) == _rows(tmp_path / "full" / "runs.csv")
+    # resuming a complete campaign runs nothing
+    calls.clear()
+    ev.run_campaign(c, tmp_path / "cut", workers=0, progress=False, figures=False, resume=True,
+                    log=lambda m: None)
+    assert calls == []
+
+
+def test_resume_refuses_another_campaign_and_a_rerun_without_resume(campaign_file, tmp_path):
+    c = ev.load_campaign(campaign_file, runs=2)
+    ev.run_campaign(c, tmp_path / "d", workers=0, progress=False, figures=False)
+    with pytest.raises(ev.CampaignError, match="different campaign"):
+        ev.run_campaign(ev.load_campaign(campaign_file, runs=2, seed=9), tmp_path / "d", workers=0,
+                        progress=False, figures=False, resume=True)
+    with pytest.raises(ev.CampaignError, match="--resume"):
+        ev.run_campaign(c, tmp_path / "d", workers=0, progress=False, figures=False)
+
+
+def test_replay_resimulates_a_run_from_its_seed(campaign_file, tmp_path):
+    c = ev.load_campaign(campaign_file, runs=3)
+    ev.run_campaign(c, tmp_path / "r", workers=0, progress=False, figures=False)
+    t, x, f, row, recorded = ev.replay(tmp_path / "r", 2)
+    assert recorded is not None
+    for k in ("success", "swingup_time_s", "energy_J", "peak_force_N", "max_abs_q1_m", "rel_gravity"):
+        assert ev._cell(row[k]) == recorded[k], k
+    assert x.shape == (301, 6) and f.shape == (300,) and t[-1] == pytest.approx(1.5)
+    out = subprocess.run([sys.executable, "-m", "cartpend_bringup.evaluate", "--replay",
+                          str(tmp_path / "r"), "--run", "2", "--csv", str(tmp_path / "r2.csv")],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "matches runs.csv" in out.stdout
+    assert (tmp_path / "r2.csv").read_text().startswith("t,q1,q2,q3,q1d,q2d,q3d,effort\n")
+
+
+def _reference_loop(p, ctrl, x0, K, dt, sub, F, rail, z):
+    """An independent closed loop: numpy RK4 with end stops, noise z (K, 6) * sigma, one period of delay."""
+    sigma = np.array(ev.BENCH_NOISE)
+    stops = EndStops.for_plant(p, rail)
+    x = np.array(x0, dtype=float)
+    ctrl.reset(0.0, x.copy())
+    pending, xs = 0.0, [x]
+    for k in range(K):
+        u = float(np.clip(ctrl(k * dt, x + z[k] * sigma), -F, F))
+        u, pending = pending, u
+        for _ in range(sub):
+            x = rk4_step(p, x, u, dt / sub, stops)
+        xs.append(x)
+    return np.array(xs)
+
+
+def _perturb(p, rng):
+    kw = {n: getattr(p, n) * (1 + rng.uniform(-0.1, 0.1)) for n in PlantParams.names() if getattr(p, n)}
+    for i in (1, 2):
+        kw[f"link{i}_com"] = min(kw[f"link{i}_com"], kw[f"link{i}_length"])
+    return p.replace(**kw)
+
+
+@pytest.mark.parametrize("stream", ["sequential", "batched"])
+def test_bench_stream_layouts(stream):
+    """The two benchmark layouts (module docstring of evaluate_run), re-implemented here from their
+    description: the same plants and noise give the same trajectories (to the numba/numpy stepper
+    difference)."""
+    R, T = 3, 0.5
+    x0 = [0.0, math.pi + 0.1, -0.1, 0.0, 0.0, 0.0]
+    c = ev.load_campaign(None, controllers="lqr_upright", runs=R, seed=11, stream=stream, t_final=T,
+                         initial=x0, within=None, hold=0.2)
+    ctrl = ev.make_controller(c, c["controllers"][0])
+    nominal = ev._nominal(c)
+    K = int(round(T / c["dt"]))
+    rng = np.random.default_rng(11)
+    if stream == "sequential":
+        plants, zs = [], []
+        for _ in range(R):
+            plants.append(_perturb(nominal, rng))
+            zs.append(rng.standard_normal((K, 6)))
+    else:
+        plants = [_perturb(nominal, rng) for _ in range(R)]
+        nrng = np.random.default_rng(12)
+        z = np.array([nrng.standard_normal((R, 6)) for _ in range(K)])
+        zs = [z[:, i] for i in range(R)]
+    for i, spec in enumerate(draw_runs(c, nominal)):
+        assert PlantParams(**spec.plant) == plants[i]
+        x, _ = simulate_spec(c, spec, ctrl)
+        ref = _reference_loop(plants[i], ctrl, x0, K, c["dt"], c["substeps"], c["force_limit"],
+                              c["rail_length"], zs[i])
+        assert np.max(np.abs(x - ref)) < 1e-9
+
+
+def test_push_adds_its_impulse_to_the_horizontal_momentum():
+    p = ev._nominal(ev.load_campaign(None, controllers="lqr_upright"))
+    x = np.array([0.1, 0.4, -0.3, 0.2, -1.0, 0.5])
+    y = bob_impulse(p, x, 0.03)
+    assert np.all(y[:3] == x[:3])
+    assert horizontal_momentum(p, y) - horizontal_momentum(p, x) == pytest.approx(0.03, rel=1e-10)
+
+
+def _cli(*args, timeout=120):
+    return subprocess.run([sys.executable, "-m", "cartpend_bringup.cli", "evaluate", *args],
+                          capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--controller", "no_such_controller"], "unknown controller 'no_such_controller'"),
+    (["--runs", "-3"], "--runs must be >= 0"),
+    (["--workers", "-1"], "--workers must be >= 0"),
+    (["--preset", "no_such_preset"], "preset 'no_such_preset'"),
+    (["--initial", "sideways"], "initial must be one of"),
+])
+def test_bad_input_is_one_clear_error(tmp_path, args, message):
+    out = _cli("--out", str(tmp_path / "o"), "--controller", "lqr_upright", *args)
+    assert out.returncode == 2
+    assert message in out.stderr and "Traceback" not in out.stderr
+
+
+def test_bad_campaign_file_and_unreachable_scheduler(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("runs: 3\nperturbs: {plant: 0.1}\n")
+    out = _cli("--campaign", str(bad), "--out", str(tmp_path / "o"), "--controller", "lqr_upright")
+    assert out.returncode == 2 and "unknown campaign keys ['perturbs']" in out.stderr
+    bad.write_text("perturb: {delay: [2, 1]}\n")
+    out = _cli("--campaign", str(bad), "--out", str(tmp_path / "o"), "--controller", "lqr_upright")
+    assert out.returncode == 2 and "low must be <= high" in out.stderr
+    import socket
+
+    with socket.socket() as s:                     # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = _cli("--controller", "lqr_upright", "--initial", "upright", "--runs", "2", "--out",
+               str(tmp_path / "s"), "--scheduler", f"tcp://127.0.0.1:{port}", "--timeout", "2")
+    assert out.returncode == 2, out.stderr
+    assert f"cannot reach the Dask scheduler at tcp://127.0.0.1:{port} within 2 s" in out.stderr
+    assert "Traceback" not in out.stderr
