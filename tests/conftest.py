@@ -1,18 +1,31 @@
 """Shared fixtures of the cartpend test suite.
 
-Isolation (see ../shared notes on ROS 2 from PyPI): every ROS participant a test creates uses
-``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` (or OFF) so that no discovery packet leaves loopback, and
-its own ``ROS_DOMAIN_ID`` so that tests, and test runs, do not see each other's nodes.
+Isolation: a test run must neither meet another test run nor a user's ROS 2 system (by default in domain 0)
+nor anybody else's processes on this machine, and nothing may send discovery traffic off this machine.
+
+* **In one process: discovery OFF.**  This module sets ``ROS_AUTOMATIC_DISCOVERY_RANGE=OFF`` in the test
+  process before rclpy is imported, so that every rclpy context a test initialises (the fixtures' and any
+  a test makes itself) talks only within this process: no other process can reach it, whatever its domain.
+* **Across processes: LOCALHOST on a reserved domain.**  The ``multiproc_env`` fixture reserves a ROS
+  domain id for the test and switches this process to ``LOCALHOST`` for the test's duration (its probe
+  contexts must find the test's subprocesses).  A reserved id is never 0 (the default domain of every ROS 2
+  system) nor the ``ROS_DOMAIN_ID`` the caller exported; it is held with an exclusive ``flock`` on
+  ``<tmp>/cartpend_test_domains/<id>.lock`` (released when the test ends, and by the kernel when the
+  process dies, so a killed run leaves no stale reservation), so two concurrent test runs on this machine
+  never share one; and it is taken only if a LOCALHOST probe sees no ROS node in it (somebody else's
+  system running there).  Ids are tried in 215..232 first, then 1..101 (the ranges whose DDS ports stay
+  out of Linux's ephemeral port range).
 
 Fixtures
 --------
 ros_context
-    A fresh, initialised ``rclpy.context.Context`` on its own domain id; nodes and executors created
-    with :func:`make_node` / :func:`make_executor` (attributes of the fixture value) are destroyed after.
+    A fresh, initialised ``rclpy.context.Context`` (discovery OFF) on a domain id of its own; nodes and
+    executors created with :func:`make_node` / :func:`make_executor` (attributes of the fixture value) are
+    destroyed after.
 multiproc_env
-    A ``dict`` environment for the ROS subprocesses of a test: LOCALHOST discovery, a domain id of the
-    test's own, UDP only (no Fast DDS shared-memory segments left in /dev/shm by killed processes),
-    and the session's ``CARTPEND_CACHE_DIR``.
+    A ``dict`` environment for the ROS subprocesses of one test: LOCALHOST discovery, the reserved domain
+    id, UDP only (no Fast DDS shared-memory segments left in /dev/shm by killed processes), and the
+    session's ``CARTPEND_CACHE_DIR``.
 
 Cache
 -----
@@ -29,8 +42,11 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import errno
+import fcntl
 import itertools
 import os
+import pathlib
 import shutil
 import tempfile
 import time
@@ -39,9 +55,10 @@ from typing import Callable
 import pytest
 
 # ---- environment, before rclpy is imported anywhere ------------------------------------------------
-if os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE") not in ("LOCALHOST", "OFF"):
-    # Unset, or SUBNET/SYSTEM_DEFAULT from a shell set up for a real cart: tests never open discovery.
-    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+# The caller's domain (a user's running system is likely there): never reserved for a test.
+_CALLER_DOMAIN = int(os.environ["ROS_DOMAIN_ID"]) if os.environ.get("ROS_DOMAIN_ID", "").isdigit() else 0
+# Every context of this process: discovery OFF (multiproc_env opens LOCALHOST for one test at a time).
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "OFF"
 os.environ.pop("ROS_STATIC_PEERS", None)
 
 # A cache of this session's own (e.g. trajopt_swingup's solved trajectories): always set, an outer
@@ -50,16 +67,115 @@ _CACHE_DIR = tempfile.mkdtemp(prefix="cartpend_test_cache_")
 atexit.register(shutil.rmtree, _CACHE_DIR, ignore_errors=True)
 os.environ["CARTPEND_CACHE_DIR"] = _CACHE_DIR
 
-# Domain ids 1..100: the session's first id is derived from the pid (or ROS_DOMAIN_ID when the caller
-# set one), and every fixture call takes the next one, so that each test has a domain of its own.
-_FIRST_DOMAIN = int(os.environ["ROS_DOMAIN_ID"]) if os.environ.get("ROS_DOMAIN_ID", "").isdigit() else os.getpid()
-_domain_ids = (1 + (_FIRST_DOMAIN + i) % 100 for i in itertools.count())
-os.environ["ROS_DOMAIN_ID"] = str(1 + _FIRST_DOMAIN % 100)
+# ---- domain ids --------------------------------------------------------------------------------------
+LOCK_DIR = pathlib.Path(tempfile.gettempdir()) / "cartpend_test_domains"
+#: candidate ids: 215..232 then 1..101 (DDS ports below Linux's ephemeral range), never 0, never the caller's
+DOMAIN_CANDIDATES = tuple(d for d in (*range(215, 233), *range(1, 102)) if d != _CALLER_DOMAIN)
+_FIRST_BLOCK = sum(1 for d in DOMAIN_CANDIDATES if d >= 215)
+#: s a LOCALHOST probe waits for another participant's node to show up before a domain counts as empty
+GRAPH_CHECK_SEC = 1.0
 
 
-def next_domain_id() -> int:
-    """A ROS domain id (1..100) not used by any other fixture call of this session (until 100 wrap)."""
-    return next(_domain_ids)
+class DomainReservation:
+    """A domain id held with an exclusive flock; :meth:`release` (or the process's death) frees it."""
+
+    def __init__(self, domain_id: int, fd: int):
+        self.domain_id, self._fd = domain_id, fd
+
+    def release(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)      # closing the descriptor drops the flock
+            self._fd = None
+
+
+def _try_lock(domain_id: int):
+    LOCK_DIR.mkdir(parents=True, exist_ok=True)
+    fd = os.open(LOCK_DIR / f"{domain_id}.lock", os.O_RDWR | os.O_CREAT, 0o666)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError as exc:
+        os.close(fd)
+        if exc.errno in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
+            return None
+        raise
+    os.ftruncate(fd, 0)
+    os.write(fd, f"{os.getpid()}\n".encode())
+    return DomainReservation(domain_id, fd)
+
+
+def domain_has_other_nodes(domain_id: int, wait_sec: float = GRAPH_CHECK_SEC) -> list:
+    """Names of ROS nodes that a LOCALHOST participant of this process sees in ``domain_id`` within
+    ``wait_sec`` s (its own excluded): somebody else's system running there."""
+    import rclpy
+    import rclpy.context
+    import rclpy.node
+
+    before = os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"]
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    ctx = rclpy.context.Context()
+    try:
+        rclpy.init(context=ctx, domain_id=domain_id)
+    finally:
+        os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = before
+    name = f"cartpend_test_domain_probe_{os.getpid()}"
+    node = rclpy.node.Node(name, context=ctx)
+    try:
+        end = time.monotonic() + wait_sec
+        while True:
+            others = [f"{ns.rstrip('/')}/{n}" for n, ns in node.get_node_names_and_namespaces() if n != name]
+            if others or time.monotonic() > end:
+                return others
+            time.sleep(0.05)
+    finally:
+        node.destroy_node()
+        ctx.try_shutdown()
+
+
+def reserve_domain_id(check_graph: bool = True) -> DomainReservation:
+    """Reserve a domain id for this process (see the module docstring): locked, not 0, not the caller's,
+    and (``check_graph``) with no ROS node of anybody else in it."""
+    n = len(DOMAIN_CANDIDATES)
+    # runs start apart in the first block (215..232), each walks on from its last id
+    first = (os.getpid() + next(_reserve_calls)) % _FIRST_BLOCK
+    busy = []
+    for i in range(n):
+        d = DOMAIN_CANDIDATES[(first + i) % n]
+        res = _try_lock(d)
+        if res is None:
+            continue
+        if check_graph:
+            others = domain_has_other_nodes(d)
+            if others:
+                busy.append(f"{d} ({', '.join(others[:3])})")
+                res.release()
+                continue
+        return res
+    raise RuntimeError(f"no free ROS domain id for the test among {n} candidates (locked under {LOCK_DIR} "
+                       f"by other test runs, or in use: {'; '.join(busy[:5])})")
+
+
+_reserve_calls = itertools.count()
+_test_reservations: list[DomainReservation] = []   # released at the end of the current test
+_session_domain = reserve_domain_id(check_graph=False)
+atexit.register(_session_domain.release)
+os.environ["ROS_DOMAIN_ID"] = str(_session_domain.domain_id)
+
+
+def next_domain_id(check_graph: bool = False) -> int:
+    """A ROS domain id of the current test's own (reserved until the test ends; see the module docstring).
+
+    Contexts of this process run with discovery OFF, for which the id only keeps the graph tidy;
+    ``check_graph=True`` also requires that nobody else's node is seen in it (for LOCALHOST use)."""
+    res = reserve_domain_id(check_graph=check_graph)
+    _test_reservations.append(res)
+    return res.domain_id
+
+
+@pytest.fixture(autouse=True)
+def _release_test_domains():
+    yield
+    while _test_reservations:
+        _test_reservations.pop().release()
 
 
 def spin_until(executor, predicate: Callable[[], bool], timeout_sec: float = 10.0,
@@ -117,11 +233,13 @@ class RosTestContext:
 
 
 @contextlib.contextmanager
-def open_ros_context(discovery: str | None = None):
-    """An initialised rclpy Context on a domain id of its own, as a ``RosTestContext``, shut down after.
+def open_ros_context(discovery: str | None = None, domain_id: int | None = None):
+    """An initialised rclpy Context on a domain id of its own (or ``domain_id``), as a ``RosTestContext``,
+    shut down after.
 
     ``discovery`` (``"OFF"`` or ``"LOCALHOST"``) sets ``ROS_AUTOMATIC_DISCOVERY_RANGE`` for the
-    context's initialisation only; ``None`` keeps the session's value (LOCALHOST or OFF).
+    context's initialisation only; ``None`` keeps the process's value (OFF, or LOCALHOST during a test
+    with ``multiproc_env``).
     """
     import rclpy
     import rclpy.context
@@ -129,7 +247,8 @@ def open_ros_context(discovery: str | None = None):
     if discovery not in (None, "OFF", "LOCALHOST"):
         raise ValueError(f"discovery must be None, 'OFF' or 'LOCALHOST', got {discovery!r}")
     before = os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"]
-    domain_id = next_domain_id()
+    if domain_id is None:
+        domain_id = next_domain_id()
     ctx = rclpy.context.Context()
     if discovery is not None:
         os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = discovery
@@ -146,25 +265,30 @@ def open_ros_context(discovery: str | None = None):
 
 @pytest.fixture
 def ros_context():
-    """A fresh rclpy Context on its own domain id, shut down cleanly after the test."""
-    with open_ros_context() as rtc:
+    """A fresh rclpy Context (discovery OFF) on its own domain id, shut down cleanly after the test."""
+    with open_ros_context(discovery="OFF") as rtc:
         yield rtc
 
 
 @pytest.fixture
-def multiproc_env() -> dict:
+def multiproc_env(monkeypatch) -> dict:
     """Environment (a ``dict``) for the ROS subprocesses of one test.
 
     A copy of ``os.environ`` with ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` (processes on this machine
-    find each other, nothing leaves loopback), a ``ROS_DOMAIN_ID`` of this test's own, and
-    ``FASTDDS_BUILTIN_TRANSPORTS=UDPv4`` (no shared-memory segments left in /dev/shm by killed processes)
-    and the session's ``CARTPEND_CACHE_DIR``.
-    All processes started with it share the domain; copy and change ``ROS_DOMAIN_ID`` to separate them.
+    find each other, nothing leaves loopback), a ``ROS_DOMAIN_ID`` reserved for this test (locked against
+    other test runs, empty of other nodes when reserved, never 0), ``FASTDDS_BUILTIN_TRANSPORTS=UDPv4``
+    (no shared-memory segments left in /dev/shm by killed processes) and the session's
+    ``CARTPEND_CACHE_DIR``.  For the test's duration this process too runs with LOCALHOST (a probe context
+    it initialises finds the subprocesses) and ``ROS_DOMAIN_ID`` set to the reserved id.
+    All processes started with it share the domain; use ``next_domain_id(check_graph=True)`` for another.
     """
+    domain = str(next_domain_id(check_graph=True))
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    monkeypatch.setenv("ROS_DOMAIN_ID", domain)
     env = dict(os.environ)
     env.pop("ROS_STATIC_PEERS", None)
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    env["ROS_DOMAIN_ID"] = str(next_domain_id())
+    env["ROS_DOMAIN_ID"] = domain
     env["FASTDDS_BUILTIN_TRANSPORTS"] = "UDPv4"
     env["PYTHONUNBUFFERED"] = "1"
     env["CARTPEND_CACHE_DIR"] = _CACHE_DIR

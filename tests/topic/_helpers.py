@@ -12,10 +12,9 @@ import pytest
 
 @pytest.fixture(name="ros_context")
 def ros_context_discovery_off():
-    """Like conftest's ``ros_context``, but with discovery OFF: the nodes of this process talk to each other
-    and to nobody else, so another test run that happens to use the same ROS domain id cannot join the loop.
-
-    Import it into a test module to replace conftest's ``ros_context`` there.
+    """conftest's ``ros_context`` with discovery OFF stated explicitly (also conftest's default now): the
+    nodes of this process talk to each other and to nobody else, so no other process, whatever its domain,
+    can join the loop.  Importing it into a test module replaces conftest's ``ros_context`` there.
     """
     from conftest import open_ros_context
 
@@ -25,11 +24,14 @@ def ros_context_discovery_off():
 
 @pytest.fixture
 def probe_context(multiproc_env):
-    """An rclpy context of this process in the ROS domain of ``multiproc_env`` (for a probe node that talks
-    to the processes the test starts)."""
+    """An rclpy context of this process in the ROS domain of ``multiproc_env``, with LOCALHOST discovery
+    (for a probe node that talks to the processes the test starts)."""
+    import os
+
     import rclpy
     import rclpy.context
 
+    assert os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"   # set by multiproc_env for the test
     ctx = rclpy.context.Context()
     rclpy.init(context=ctx, domain_id=int(multiproc_env["ROS_DOMAIN_ID"]))
     yield ctx

@@ -1,10 +1,16 @@
 """The executables as separate processes (as ``ros2 run`` starts them), and ``cartpend check-driver``.
 
 Every process runs with the ``multiproc_env`` fixture's environment: LOCALHOST discovery, a ROS domain of
-the test's own, UDP only.  The probe in this process joins that domain on a context of its own.
+the test's own (reserved against other test runs, empty of other nodes, never 0), UDP only.  The probe in
+this process joins that domain on a context of its own.
+
+On a busy machine a probe can lose messages (the publishers keep the last 10 for a reader that lags), and
+processes start slowly: the assertions allow for both (a command may answer a state the probe lost, if
+the probe's own record has a gap there), and the timeouts are generous (they only bound a failure).
 """
 from __future__ import annotations
 
+import bisect
 import math
 import os
 import signal
@@ -13,7 +19,7 @@ import threading
 
 import pytest
 
-from _helpers import executable, probe_context, spin_until  # noqa: F401 (probe_context)
+from _helpers import executable, lab_flat, probe_context, spin_until  # noqa: F401 (probe_context)
 
 pytestmark = [pytest.mark.ros, pytest.mark.multiproc]
 
@@ -45,9 +51,40 @@ def stop(proc, timeout=10.0):
         return proc.returncode, out, False
 
 
+def stamp_ns(msg) -> int:
+    return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+
+
+def unexplained_stamps(state_stamps, command_stamps, period_ns):
+    """Command stamps that answer no state the probe saw and do not fall in a gap of the probe's record.
+
+    The probe saw ``state_stamps`` (ns); the states come every ``period_ns``.  A command may answer a state
+    the probe lost (a gap of more than 1.5 periods between two states it saw) or one published after the
+    probe's last state; any other stamp was never published."""
+    seen = sorted(set(state_stamps))
+    have = set(seen)
+    bad = []
+    for a in command_stamps:
+        if a in have or a > seen[-1]:
+            continue
+        i = bisect.bisect(seen, a)
+        if not (0 < i < len(seen) and seen[i] - seen[i - 1] > 1.5 * period_ns):
+            bad.append(a)
+    return bad
+
+
+def test_unexplained_stamps_tells_a_lost_state_from_an_invented_one():
+    seen = [0, 2, 4, 10, 12]                      # the probe lost 6 and 8 (period 2)
+    assert unexplained_stamps(seen, [2, 6, 8, 12, 14], 2) == []
+    assert unexplained_stamps(seen, [3, 11, 7], 2) == [3, 11]     # between two consecutive states: invented
+    assert unexplained_stamps(seen, [-2], 2) == [-2]
+
+
+@pytest.mark.timeout(300)
 def test_simulator_and_controller_processes_talk(multiproc_env, probe_context):
     """`cartpend run sim` and `cartpend run control` (exec of the installed executables): the probe sees
-    joint_states and force_commands, every command answers a state it saw, both stop cleanly on SIGINT."""
+    joint_states and force_commands, every command answers a state that was published (one the probe saw,
+    or one it lost in a gap of its record), both stop cleanly on SIGINT."""
     import rclpy.node
     from cartpend_msgs.msg import ForceCommand
     from rclpy.executors import SingleThreadedExecutor
@@ -64,18 +101,19 @@ def test_simulator_and_controller_processes_talk(multiproc_env, probe_context):
     node.create_subscription(ForceCommand, "force_command", commands.append, 1000)
     executor = SingleThreadedExecutor(context=probe_context)
     executor.add_node(node)
+    period_ns = round(1e9 / float(lab_flat()["publish_rate"]))
     try:
-        assert spin_until(executor, lambda: states and commands, 60.0), \
+        assert spin_until(executor, lambda: states and commands, 150.0), \
             f"saw {len(states)} joint_states and {len(commands)} force_commands"
         del states[:], commands[:]        # from here on the probe is matched with both publishers
-        ok = spin_until(executor, lambda: len(states) >= 100 and len(commands) >= 50, 60.0)
+        ok = spin_until(executor, lambda: len(states) >= 100 and len(commands) >= 50, 90.0)
         assert ok, f"saw {len(states)} joint_states and {len(commands)} force_commands"
-        stamps = {(s.header.stamp.sec, s.header.stamp.nanosec) for s in states}
-        first = min(stamps)
-        answered = [(c.header.stamp.sec, c.header.stamp.nanosec) for c in commands]
-        answered = [a for a in answered if a >= first]
-        assert len(answered) >= 40 and all(a in stamps for a in answered[:-2]), \
-            "force commands carry stamps of states that were never published"
+        stamps = [stamp_ns(m) for m in states]
+        answered = [a for a in (stamp_ns(c) for c in commands) if a >= min(stamps)]
+        bad = unexplained_stamps(stamps, answered, period_ns)
+        assert len(answered) >= 40 and not bad, \
+            f"force commands carry stamps of states that were never published: {bad[:5]}"
+        assert len(set(answered) & set(stamps)) >= 20      # most answers are to states the probe saw
         assert all(math.isfinite(c.force) and abs(c.force) <= 40.0 for c in commands)
         assert list(states[-1].name) == ["cart_slider", "shoulder", "elbow"]
     finally:
@@ -89,22 +127,24 @@ def test_simulator_and_controller_processes_talk(multiproc_env, probe_context):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(600)
 def test_check_driver_passes_against_the_simulator_and_echo_reads_it(multiproc_env):
     cartpend = executable("cartpend_bringup", "cartpend")
     sim = start([executable("cartpend_sim", "simulator"), "--ros-args", "--params-file", lab_preset(),
                  "-r", f"__ns:={NS}"], multiproc_env)
     try:
-        check = subprocess.run([cartpend, "check-driver", "--timeout", "20", "--namespace", NS],
-                               env=multiproc_env, capture_output=True, text=True, timeout=120)
-        once = subprocess.run([cartpend, "echo", f"{NS}/joint_states", "--once", "--timeout", "20"],
-                              env=multiproc_env, capture_output=True, text=True, timeout=60)
-        rows = subprocess.run([cartpend, "echo", f"{NS}/joint_states", "--csv", "-n", "5", "--timeout", "20"],
-                              env=multiproc_env, capture_output=True, text=True, timeout=60)
-        status = subprocess.run([cartpend, "echo", f"{NS}/simulator/status", "--once", "--timeout", "20"],
-                                env=multiproc_env, capture_output=True, text=True, timeout=60)
+        check = subprocess.run([cartpend, "check-driver", "--timeout", "60", "--namespace", NS],
+                               env=multiproc_env, capture_output=True, text=True, timeout=240)
+        once = subprocess.run([cartpend, "echo", f"{NS}/joint_states", "--once", "--timeout", "60"],
+                              env=multiproc_env, capture_output=True, text=True, timeout=120)
+        rows = subprocess.run([cartpend, "echo", f"{NS}/joint_states", "--csv", "-n", "5", "--timeout", "60"],
+                              env=multiproc_env, capture_output=True, text=True, timeout=120)
+        status = subprocess.run([cartpend, "echo", f"{NS}/simulator/status", "--once", "--timeout", "60"],
+                                env=multiproc_env, capture_output=True, text=True, timeout=120)
     finally:
         code, out, _ = stop(sim)
-    assert once.returncode == 0, once.stderr
+    assert sim.returncode == 0 and "Traceback" not in out, f"the simulator failed:\n{out[-3000:]}"
+    assert once.returncode == 0, once.stderr + f"\nsimulator output:\n{out[-3000:]}"
     assert "name: [cart_slider, shoulder, elbow]" in once.stdout and once.stdout.rstrip().endswith("---")
     lines = rows.stdout.strip().splitlines()
     assert rows.returncode == 0 and lines[0] == "t,q1,q2,q3,q1d,q2d,q3d,effort" and len(lines) == 6
@@ -165,10 +205,11 @@ class _SloppyDriver:
         self.node.destroy_node()
 
 
+@pytest.mark.timeout(300)
 def test_check_driver_fails_a_driver_without_limit_and_watchdog(multiproc_env, probe_context):
     driver = _SloppyDriver(probe_context)
     try:
-        check = subprocess.run([executable("cartpend_bringup", "cartpend"), "check-driver", "--timeout", "10",
+        check = subprocess.run([executable("cartpend_bringup", "cartpend"), "check-driver", "--timeout", "60",
                                 "--force-limit", "40", "--command-timeout", "0.1", "--namespace", NS],
                                env=multiproc_env, capture_output=True, text=True, timeout=120)
     finally:

@@ -61,3 +61,58 @@ def test_select_controller_service_answers(ros_context):
     future = client.call_async(SelectController.Request(name="no_such"))
     assert ros_context.spin_until(executor, future.done)
     assert future.result().success is False
+
+
+_OUTSIDER = r"""
+import sys, time
+import rclpy, rclpy.node
+from std_msgs.msg import String
+rclpy.init()
+node = rclpy.node.Node("outsider")
+pub = node.create_publisher(String, "isolation_probe", 10)
+end = time.monotonic() + float(sys.argv[1])
+while time.monotonic() < end:
+    names = sorted(n for n, _ns in node.get_node_names_and_namespaces())
+    print("sees " + " ".join(names), flush=True)
+    pub.publish(String(data="outsider"))
+    rclpy.spin_once(node, timeout_sec=0.2)
+"""
+
+
+def test_in_process_contexts_are_unreachable_from_other_processes(ros_context, tmp_path):
+    """The fixture's context (discovery OFF, as every context this process makes outside a multiproc_env
+    test) and another process in the same domain with LOCALHOST do not see each other, while a LOCALHOST
+    context of this process in that domain (the control) sees the other process and is seen by it."""
+    import os
+    import subprocess
+    import sys
+
+    from conftest import open_ros_context
+
+    assert os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "OFF"
+    domain = ros_context.domain_id
+    assert domain != 0
+    inside = ros_context.make_node("insider_off")
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=str(domain),
+               FASTDDS_BUILTIN_TRANSPORTS="UDPv4", PYTHONUNBUFFERED="1")
+    outsider = subprocess.Popen([sys.executable, "-c", _OUTSIDER, "60"], env=env, stdout=subprocess.PIPE,
+                                stderr=subprocess.STDOUT, text=True)
+    names_off = set()
+    try:
+        with open_ros_context(discovery="LOCALHOST", domain_id=domain) as control:
+            seen_by_control = control.make_node("insider_localhost")
+            ex = control.make_executor(seen_by_control)
+            assert control.spin_until(ex, lambda: "outsider" in
+                                      [n for n, _ in seen_by_control.get_node_names_and_namespaces()],
+                                      timeout_sec=60.0), "the control context never saw the other process"
+            # from here on, longer than Fast DDS's periodic announcements (3 s) for a reachable node to show
+            ex_off = ros_context.make_executor(inside)
+            ros_context.spin_until(ex_off, lambda: names_off.update(
+                n for n, _ in inside.get_node_names_and_namespaces()) and False, timeout_sec=6.0)
+            ex.spin_once(timeout_sec=0.1)
+    finally:
+        outsider.kill()
+        seen, _ = outsider.communicate(timeout=10)
+    assert names_off == {"insider_off"}, sorted(names_off)  # OFF: not even the LOCALHOST context's node
+    assert "insider_localhost" in seen, seen[-2000:]        # the control: the other process sees it
+    assert "insider_off" not in seen, seen[-2000:]
