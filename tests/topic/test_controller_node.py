@@ -218,8 +218,8 @@ def test_evaluations_longer_than_the_period_are_counted_and_warned_in_realtime(b
     there: the plant waits), counted and a WARN naming the remedy in realtime (the forces come late)."""
     from diagnostic_msgs.msg import DiagnosticStatus
 
-    import cartpend_control.nodes.controller as node_module
-    monkeypatch.setattr(node_module, "time", _SlowClock())
+    import cartpend_control.controller_core as core_module
+    monkeypatch.setattr(core_module, "time", _SlowClock())
     b = bench(controller="lqr_upright", use_sim_time=True, control_rate=200.0, diagnostics_period=0.1)
     b.set_clock(3.0)
     x = [0.0, math.pi + 0.05, 0.0, 0.0, 0.0, 0.0]
@@ -265,7 +265,9 @@ def test_select_service_switches_and_rejects_unknown_names(bench):
     assert b.node.ctrl.name == "lqr_upright"
     r = call("lqr_hanging")
     assert r.success, r.message
-    assert b.node.ctrl.name == "lqr_hanging" and b.node.get_parameter("controller").value == "lqr_hanging"
+    # a quick design is answered with its result; a slow one would be "accepted" and switch later
+    assert b.rtc.spin_until(b.executor, lambda: b.node.ctrl.name == "lqr_hanging")
+    assert b.node.get_parameter("controller").value == "lqr_hanging"
     b.set_clock(1.0)
     b.send(1.0, [0.0] * 6)
     assert b.rtc.spin_until(b.executor, lambda: b.status and b.status[-1].controller == "lqr_hanging")
@@ -287,7 +289,7 @@ def test_state_jump_resets_the_controller(bench):
 
 @pytest.mark.multiproc
 @pytest.mark.parametrize("args, expected", [
-    (["-p", "control_rate:=-5.0"], "control_rate must be > 0 Hz"),
+    (["-p", "control_rate:=-5.0"], "control_rate must be in [1, 2000] Hz"),
     (["-p", "controller:=no_such"], "unknown controller 'no_such'"),
     (["-p", "plant.bob_mass:=-1.0"], "plant.bob_mass"),
 ])

@@ -225,14 +225,16 @@ def test_energy_swingup_over_topics_swings_up_and_balances(system):
     assert np.max(np.abs(x[:, 0])) < float(s.flat["rail_length"]) / 2
     assert np.max(np.abs(effort)) <= float(s.flat["force_limit"]) + 1e-12
     assert s.ctrl_status[-1].phase == "balance"
-    errors = np.array([st.energy_error for st in s.ctrl_status if np.isfinite(st.energy_error)])
+    errors = np.array([st.energy_error for st in s.ctrl_status if np.isfinite(st.energy_error) and st.phase != "idle"])
     assert errors[0] < -1.0 and abs(errors[-1]) < 0.01
     assert_every_state_answered_once(s, t_to=t[-2])
 
 
 def test_controller_switch_mid_run(system):
     """pid_cart holds the cart at rest; an unknown name is rejected with the valid names; switching to
-    trajopt_swingup at t = 0.5 s swings the pendulum up. No state goes unanswered across the switch."""
+    trajopt_swingup at t = 0.5 s builds it while pid_cart keeps answering (the plant never waits for the
+    build), then it takes over at a state and swings the pendulum up.  No state goes unanswered across
+    the switch.  (This is the demo's sequence; the demo itself is run in tests/topic/test_demo.py.)"""
     from cartpend_msgs.srv import SelectController
 
     from cartpend_control import registry
@@ -243,13 +245,20 @@ def test_controller_switch_mid_run(system):
     assert bad.success is False
     assert "no_such" in bad.message and list(bad.available) == list(registry.CONTROLLERS)
     assert s.ctrl.ctrl.name == "pid_cart"
-    t_switch = s.t_last()
+    t_request = s.t_last()
     ok = s.call(SelectController, "controller/select", SelectController.Request(name="trajopt_swingup"))
     assert ok.success is True, ok.message
     assert s.ctrl.get_parameter("controller").value == "trajopt_swingup"
+    assert s.rtc.spin_until(s.executor, lambda: s.ctrl.ctrl.name == "trajopt_swingup", timeout_sec=120.0,
+                            max_iterations=10**8, spin_timeout_sec=0.05)
+    s.run_until(s.t_last() + 0.05)
+    t_switch = s.ctrl.core._grid0          # the state at which the new controller was reset
+    assert t_switch >= t_request
     s.run_until(t_switch + 6.0)
     t, x, _ = s.arrays()
     assert upright_error(x[:1])[0] > 3.0                       # it started hanging
+    hanging = x[(t >= t_request) & (t <= t_switch)]
+    assert np.all(upright_error(hanging) > 3.0)                # pid_cart held it hanging during the build
     tu = time_to_upright(t, x)
     assert tu is not None and tu > t_switch
     assert {m.controller for m in s.ctrl_status if m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec

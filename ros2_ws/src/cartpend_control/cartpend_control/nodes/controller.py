@@ -1,123 +1,103 @@
 """The controller node: ``joint_states`` in, ``force_command`` out, one controller of the library inside.
 
-A thin adapter: it turns JointState messages into the state ``x = [q1, q2, q3, q1', q2', q3']`` (SI units),
-calls a :class:`cartpend_control.base.Controller` made by ``cartpend_control.registry.make_controller`` and
-turns the force (N) back into a ``cartpend_msgs/ForceCommand`` whose ``header.stamp`` is the stamp of the
-state it answers.  All mathematics lives in the library.
+A thin adapter around :class:`cartpend_control.controller_core.ControllerCore`, which makes every
+decision (the control grid, latency compensation, estimation, jumps, faults, statistics; see its module
+docstring): this module turns JointState messages into calls of the core and its commands into
+``cartpend_msgs/ForceCommand`` messages whose ``header.stamp`` is the stamp of the state they answer.
 
 Timing
 ------
-lockstep (``use_sim_time`` true, or parameter ``mode: lockstep``)
-    Exactly one ForceCommand per accepted JointState, published from the subscription callback.  The
-    controller itself is evaluated on the grid ``t0 + k / control_rate`` of state stamps (sample and hold):
-    a state between two grid points is answered with the held force.
-realtime (otherwise)
-    A timer at ``control_rate`` (node clock) evaluates the controller on the latest state and publishes.
-    A tick without a new state republishes the held force without calling the controller again.
+The controller is evaluated when a state's stamp reaches the next point of the control grid
+``t0 + k / control_rate`` and held in between, from the state callback, in both modes:
 
-Faults
-------
-A state older than ``state_timeout`` (s) gives zero force and phase ``fault`` until fresh state returns;
-the controller is then reset at the fresh state.  Age is ``now - stamp`` on the sim clock when
-``use_sim_time`` is true, else the time since the last accepted state arrived (node clock), which does not
-depend on the driver's clock being synchronised with ours.  Malformed states (missing joint names, wrong
-array lengths, non-finite values) are rejected: not answered, counted in diagnostics, logged throttled.
-The controller is also reset at the current state when state stamps go backwards or skip more than
-``state_timeout``, or when the state
-jumps: a position further than ``jump_threshold`` from the trapezoidal prediction
-``q_prev + dt (q'_prev + q') / 2`` (angles compared modulo 2 pi; states at most 20 ms apart), which
-is what a simulator reset (or a
-re-homed driver) looks like from here; ``reset_on_jump: false`` turns that off.
+lockstep (``use_sim_time`` true, or ``mode: lockstep``)
+    every state is answered (held force between grid points); the plant waits for the answer.
+realtime
+    only evaluations are published, as soon as the state that crossed the grid arrives; a timer at
+    ``control_rate`` gives zero force when the state is stale and, when states come slower than the
+    control rate, evaluates on the state predicted to now.
+
+The state subscription keeps only the newest state (keep-last-1; best effort in realtime, so that
+drivers publishing with sensor-data QoS match, reliable in lockstep, where a lost state would stall the
+plant): a controller that falls behind acts on the newest state, never on a backlog.  Status and
+diagnostics are published from their own timers, off the state path.
+
+Switching controllers (``controller/select`` or the ``controller`` parameter) builds the new controller
+in a worker thread while the active one keeps control; the switch happens at the first state after the
+build.  A build that takes longer than ``SYNC_BUILD_S`` is answered "accepted" at once and reported in
+``controller/status`` and ``/diagnostics`` when done (or when it failed: the active controller stays).
 
 Interfaces
 ----------
 subscribes  ``joint_states`` (sensor_msgs/JointState)
-publishes   ``force_command`` (cartpend_msgs/ForceCommand), ``controller/status``
-            (cartpend_msgs/ControllerStatus, at ``status_rate``), ``/diagnostics`` (every
-            ``diagnostics_period`` s of wall time, and at once when the fault state changes)
-service     ``controller/select`` (cartpend_msgs/SelectController): switch controllers at runtime;
-            setting the ``controller`` parameter does the same.
+publishes   ``force_command`` (cartpend_msgs/ForceCommand), optionally the same force as
+            std_msgs/Float64MultiArray on ``effort_topic`` (the ros2_control effort-controller
+            convention), ``controller/status`` (cartpend_msgs/ControllerStatus, at ``status_rate``),
+            ``/diagnostics`` (every ``diagnostics_period`` s of wall time, and at once when the fault
+            state changes)
+service     ``controller/select`` (cartpend_msgs/SelectController)
 """
 from __future__ import annotations
 
 import math
 import sys
+import threading
 import time
 from typing import Any
 
-import numpy as np
-
-JOINT_NAMES = ("cart_slider", "shoulder", "elbow")
+from cartpend_control.controller_core import (  # noqa: F401 (re-exported for older imports)
+    ESTIMATOR_CHOICES, JOINT_NAMES, MODES, CoreConfig, StateParseError, jump_error, parse_joint_state)
 
 #: node parameters: name -> (default, unit, description)
 NODE_PARAMS: dict[str, tuple[Any, str, str]] = {
     "controller": ("lqr_hanging", "", "name of the active controller (see controller/select)"),
-    "control_rate": (200.0, "Hz", "rate at which the controller is evaluated"),
+    "control_rate": (200.0, "Hz", "rate at which the controller is evaluated (1 to 2000)"),
     "force_limit": (40.0, "N", "actuator limit: the force command is within +-force_limit"),
-    "state_timeout": (0.1, "s", "a state older than this gives zero force and phase 'fault'"),
+    "state_timeout": (0.1, "s", "a state older than this gives zero force and phase 'fault' (0.001 to 10)"),
     "rail_length": (0.0, "m", "total rail travel centred on q1 = 0, for the controllers; 0 = no limit"),
     "mode": ("realtime", "", "realtime | lockstep (use_sim_time true also selects lockstep)"),
-    "status_rate": (50.0, "Hz", "rate of controller/status messages"),
+    "status_rate": (50.0, "Hz", "rate of controller/status messages (0.1 to 1000)"),
     "reset_on_jump": (True, "", "reset the controller when the state jumps (a plant reset), see jump_threshold"),
-    "jump_threshold": (0.05, "m or rad", "a position further than this from q_prev + dt (q'_prev + q')/2 is a jump"),
-    "diagnostics_period": (1.0, "s", "period of /diagnostics messages (wall time)"),
+    "jump_threshold": (0.05, "m or rad", "a position further than this from its prediction is a jump"),
+    "diagnostics_period": (1.0, "s", "period of /diagnostics messages, wall time (0.01 to 3600)"),
+    "latency_compensation": (True, "", "compute each command for the time it acts: predict the state over "
+                                       "its age plus latency_extra with the nominal model"),
+    "latency_extra": (0.0, "s", "known delay of the plant beyond the measured state age (actuator, driver; "
+                                "the simulator's command_delay), 0 to 0.1"),
+    "estimator": ("auto", "", "auto: Kalman filter when joint_states has no velocities; on: always; off: never"),
+    "state_qos": ("auto", "", "joint_states subscription: auto (best_effort in realtime, reliable in "
+                              "lockstep), best_effort or reliable; always keep-last-1"),
+    "effort_topic": ("", "", "if set, also publish the force as std_msgs/Float64MultiArray [force] on this "
+                             "topic (ros2_control effort controllers)"),
 }
-MODES = ("realtime", "lockstep")
-#: s: states further apart are not checked for jumps (the error of the trapezoidal prediction grows as
-#: dt^3 times the jerk; below 20 ms it stays under 1e-2 rad even in the lab rig's violent swing-ups)
-JUMP_MAX_GAP = 0.02
+STATE_QOS = ("auto", "best_effort", "reliable")
+#: s: a controller build shorter than this is answered with its result; longer ones are accepted at once
+SYNC_BUILD_S = 0.02
+#: (low, high) bounds of the numeric node parameters
+BOUNDS = {"control_rate": (1.0, 2000.0), "force_limit": (1e-6, 1e7), "state_timeout": (1e-3, 10.0),
+          "rail_length": (0.0, 1e4), "status_rate": (0.1, 1000.0), "jump_threshold": (1e-6, 100.0),
+          "diagnostics_period": (0.01, 3600.0), "latency_extra": (0.0, 0.1)}
 
 
 class ControllerConfigError(ValueError):
     """An invalid parameter of the controller node; the message says what is allowed."""
 
 
-def _number(name: str, value: Any, unit: str, *, positive: bool = True, allow_zero: bool = False) -> float:
+def _number(name: str, value: Any, unit: str) -> float:
+    low, high = BOUNDS[name]
+    u = f" {unit}" if unit else ""
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(float(value)):
-        raise ControllerConfigError(f"{name} must be a finite number{' > 0' if positive else ''} {unit}, "
-                                    f"got {value!r}".replace("  ", " "))
+        raise ControllerConfigError(f"{name} must be a finite number in [{low:g}, {high:g}]{u}, got {value!r}")
     v = float(value)
-    if positive and not (v > 0.0 or (allow_zero and v == 0.0)):
-        rule = ">= 0" if allow_zero else "> 0"
-        raise ControllerConfigError(f"{name} must be {rule} {unit}, got {value!r}".replace("  ", " "))
+    if not low <= v <= high:
+        raise ControllerConfigError(f"{name} must be in [{low:g}, {high:g}]{u}, got {value!r}")
     return v
 
 
-def state_from_joint_state(msg) -> np.ndarray:
-    """The state [q1, q2, q3, q1', q2', q3'] (m, rad, m/s, rad/s) of a sensor_msgs/JointState.
-
-    Joints are found by name (``cart_slider``, ``shoulder``, ``elbow``; other joints are ignored).
-
-    Raises
-    ------
-    ValueError
-        If a joint is missing, ``position``/``velocity`` do not have one entry per name, or a value
-        of the three joints is not finite.
-    """
-    names = list(msg.name)
-    n = len(names)
-    if len(msg.position) != n or len(msg.velocity) != n:
-        raise ValueError(f"joint_states must have one position and one velocity per name: {n} names, "
-                         f"{len(msg.position)} positions, {len(msg.velocity)} velocities")
-    idx = []
-    for joint in JOINT_NAMES:
-        if joint not in names:
-            raise ValueError(f"joint_states must name the joints {', '.join(JOINT_NAMES)}; got {names}")
-        idx.append(names.index(joint))
-    x = np.array([msg.position[i] for i in idx] + [msg.velocity[i] for i in idx], dtype=float)
-    if not np.all(np.isfinite(x)):
-        raise ValueError(f"joint_states values must be finite, got position/velocity {x.tolist()}")
-    return x
-
-
-def jump_error(x_prev: np.ndarray, x: np.ndarray, dt: float) -> float:
-    """Largest distance (m or rad) of the positions of ``x`` from ``q_prev + dt (q'_prev + q') / 2``.
-
-    Angles (q2, q3) are compared modulo 2 pi, so a driver that wraps them does not look like a jump.
-    """
-    err = x[:3] - (x_prev[:3] + 0.5 * dt * (x_prev[3:] + x[3:]))
-    err[1:] = (err[1:] + math.pi) % (2.0 * math.pi) - math.pi
-    return float(np.max(np.abs(err)))
+def _choice(name: str, value: Any, choices) -> str:
+    if value not in choices:
+        raise ControllerConfigError(f"{name} must be one of {', '.join(choices)}, got {value!r}")
+    return value
 
 
 def _stamp_seconds(stamp) -> float:
@@ -133,10 +113,13 @@ def _make_node_class():
     from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
     from rclpy.clock import Clock, ClockType
     from rclpy.node import Node
-    from rclpy.parameter import Parameter
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray, Header
 
     from cartpend_control import registry
+    from cartpend_control.controller_core import ControllerCore
+    from cartpend_control.estimator import StateEstimator
     from cartpend_sim.model.params import ParameterError, PlantParams
 
     class ControllerNode(Node):
@@ -170,7 +153,11 @@ def _make_node_class():
                     description=f"{doc} ({unit})" if unit else doc, **dyn))
             for name in PlantParams.names():
                 self.declare_parameter("plant." + name, float(getattr(PlantParams(), name)),
-                                       ParameterDescriptor(description="plant parameter, see README", **dyn))
+                                       ParameterDescriptor(description="plant parameter (docs/model.md)", **dyn))
+            for name, spec in StateEstimator.PARAMS.items():
+                self.declare_parameter(f"estimator.{name}", spec.resolve_default(PlantParams(), 0.005),
+                                       ParameterDescriptor(description=f"{spec.doc} ({spec.unit})"
+                                                           if spec.unit else spec.doc, **dyn))
             # controller-prefixed parameters (``lqr_upright.q``, ...) as given by the overrides
             overrides = getattr(self, "_parameter_overrides", {}) or {}
             prefixes = tuple(n + "." for n in registry.CONTROLLERS)
@@ -182,17 +169,19 @@ def _make_node_class():
             self.control_rate = _number("control_rate", get("control_rate"), "Hz")
             self.force_limit = _number("force_limit", get("force_limit"), "N")
             self.state_timeout = _number("state_timeout", get("state_timeout"), "s")
-            rail = _number("rail_length", get("rail_length"), "m", allow_zero=True)
+            rail = _number("rail_length", get("rail_length"), "m")
             self.rail_length = rail if rail > 0.0 else None
             self.status_period = 1.0 / _number("status_rate", get("status_rate"), "Hz")
             diag_period = _number("diagnostics_period", get("diagnostics_period"), "s")
-            self.reset_on_jump = get("reset_on_jump")
-            if not isinstance(self.reset_on_jump, bool):
-                raise ControllerConfigError(f"reset_on_jump must be true or false, got {self.reset_on_jump!r}")
-            self.jump_threshold = _number("jump_threshold", get("jump_threshold"), "m or rad")
-            mode = get("mode")
-            if mode not in MODES:
-                raise ControllerConfigError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+            for flag in ("reset_on_jump", "latency_compensation"):
+                if not isinstance(get(flag), bool):
+                    raise ControllerConfigError(f"{flag} must be true or false, got {get(flag)!r}")
+            mode = _choice("mode", get("mode"), MODES)
+            estimator = _choice("estimator", get("estimator"), ESTIMATOR_CHOICES)
+            state_qos = _choice("state_qos", get("state_qos"), STATE_QOS)
+            effort_topic = get("effort_topic")
+            if not isinstance(effort_topic, str):
+                raise ControllerConfigError(f"effort_topic must be a topic name or empty, got {effort_topic!r}")
             self.use_sim_time = bool(get("use_sim_time"))
             self.lockstep = self.use_sim_time or mode == "lockstep"
             self.dt = 1.0 / self.control_rate
@@ -201,43 +190,62 @@ def _make_node_class():
                     {"plant." + n: get("plant." + n) for n in PlantParams.names()})
             except (ParameterError, TypeError, ValueError) as exc:
                 raise ControllerConfigError(str(exc)) from None
-
-            # run-time state
-            self.ctrl = None
-            self._x = None                 # latest accepted state (6,)
-            self._stamp = None             # its builtin_interfaces/Time
-            self._t = None                 # its stamp in s
-            self._rx = None                # node-clock time (s) it arrived
-            self._answered_stamp = None    # stamp (s) of the state last used (realtime)
-            self._need_reset = True
-            self._grid0 = self._next_eval = -math.inf  # lockstep: control grid origin, next grid time (s)
-            self._force = 0.0              # held force, N
-            self._stale = False
-            self._fault_message = ""
+            est_params = {f"estimator.{n}": get(f"estimator.{n}") for n in StateEstimator.PARAMS}
+            try:
+                StateEstimator(self.plant, est_params)       # validates the estimator.* values
+            except (ParameterError, TypeError, ValueError) as exc:
+                raise ControllerConfigError(str(exc)) from None
+            cfg = CoreConfig(control_rate=self.control_rate, force_limit=self.force_limit,
+                             state_timeout=self.state_timeout, lockstep=self.lockstep,
+                             use_sim_time=self.use_sim_time, reset_on_jump=get("reset_on_jump"),
+                             jump_threshold=_number("jump_threshold", get("jump_threshold"), "m or rad"),
+                             latency_compensation=get("latency_compensation"),
+                             latency_extra=_number("latency_extra", get("latency_extra"), "s"),
+                             estimator=estimator)
+            self.reset_on_jump = cfg.reset_on_jump
+            self.core = ControllerCore(cfg, self._build(get("controller")), self.plant, est_params)
+            self._set_realtime(self.core.ctrl)
+            self._pending = None           # (controller or None, error message) from the build thread
+            self._building = None          # name being built
+            self._build_lock = threading.Lock()
             self._last_status = -math.inf
-            self.counts = dict(states=0, rejected=0, commands=0, saturated=0, stale_answers=0, errors=0,
-                               resets=0, jumps=0, over_period=0)
-            self._eval_max = 0.0          # s, longest controller evaluation since the last diagnostics
-            self._last_reject = ""
-
-            self.ctrl = self._build(get("controller"))
+            self._reported = dict(rejected=0, errors=0, over_period=0, missed=0)
+            self._build_error = ""
             self.add_on_set_parameters_callback(self._on_set_parameters)
 
             self.pub_force = self.create_publisher(ForceCommand, "force_command", 10)
+            self.pub_effort = (self.create_publisher(Float64MultiArray, effort_topic, 10)
+                               if effort_topic else None)
             self.pub_status = self.create_publisher(ControllerStatus, "controller/status", 10)
             self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-            self.create_subscription(JointState, "joint_states", self._on_state, 10)
+            best_effort = state_qos == "best_effort" or (state_qos == "auto" and not self.lockstep)
+            qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                             reliability=ReliabilityPolicy.BEST_EFFORT if best_effort else ReliabilityPolicy.RELIABLE)
+            self.state_qos = "best_effort" if best_effort else "reliable"
+            self.create_subscription(JointState, "joint_states", self._on_state, qos)
             self.create_service(SelectController, "controller/select", self._on_select)
-            steady = self._steady = Clock(clock_type=ClockType.STEADY_TIME)
-            self._last_status_wall = -math.inf
+            self._steady = Clock(clock_type=ClockType.STEADY_TIME)
             if not self.lockstep:
-                self.create_timer(self.dt, self._on_control_tick)
-            self.create_timer(min(0.05, diag_period), self._on_watch, clock=steady)
-            self.create_timer(diag_period, self._publish_diagnostics, clock=steady)
-            self._msg_types = (ForceCommand, ControllerStatus, DiagnosticArray, DiagnosticStatus, KeyValue, Time)
+                self.create_timer(self.dt, self._on_deadline)
+            self.create_timer(self.status_period, self._on_status_timer, clock=self._steady)
+            self.create_timer(min(0.05, diag_period), self._on_watch, clock=self._steady)
+            self.create_timer(diag_period, self._publish_diagnostics, clock=self._steady)
+            self._msg_types = (ForceCommand, ControllerStatus, DiagnosticArray, DiagnosticStatus, KeyValue, Time,
+                               Header, Float64MultiArray)
             self.get_logger().info(
                 f"controller '{self.ctrl.name}' at {self.control_rate:g} Hz, force limit {self.force_limit:g} N, "
-                f"{'lockstep' if self.lockstep else 'realtime'}, state timeout {self.state_timeout:g} s")
+                f"{'lockstep' if self.lockstep else 'realtime'}, state timeout {self.state_timeout:g} s, "
+                f"joint_states {self.state_qos} keep-last-1, latency compensation "
+                f"{'on' if cfg.latency_compensation else 'off'} (+{cfg.latency_extra * 1e3:g} ms), estimator {estimator}")
+
+        # the attributes tests and tools read
+        @property
+        def ctrl(self):
+            return self.core.ctrl
+
+        @property
+        def counts(self):
+            return self.core.counts
 
         def _controller_params(self) -> dict[str, Any]:
             flat = {n: self.get_parameter(n).value for n in self._controller_param_names}
@@ -256,16 +264,71 @@ def _make_node_class():
             except (ParameterError, ValueError, TypeError, RuntimeError, ImportError) as exc:
                 raise ControllerConfigError(f"cannot make controller {name!r}: {exc}") from None
 
+        def _set_realtime(self, ctrl) -> None:
+            hook = getattr(ctrl, "set_realtime", None)
+            if callable(hook):
+                hook(not self.lockstep)
+
         # ---- switching ------------------------------------------------------------------
+        def _request_switch(self, name: Any) -> tuple[bool, str]:
+            """Start building controller ``name``; (accepted, message)."""
+            if not isinstance(name, str) or name not in registry.CONTROLLERS:
+                return False, (f"unknown controller {name!r}: controller must be one of "
+                               f"{', '.join(registry.CONTROLLERS)}")
+            with self._build_lock:
+                if self._building is not None:
+                    return False, f"controller {self._building!r} is still being built; try again when it is"
+                self._building = name
+                self._pending = None
+            done = threading.Event()
+
+            def work():
+                try:
+                    result = (self._build(name), "")
+                except ControllerConfigError as exc:
+                    result = (None, str(exc))
+                except Exception as exc:  # noqa: BLE001 - reported, never raised into the executor
+                    result = (None, f"cannot make controller {name!r}: {type(exc).__name__}: {exc}")
+                with self._build_lock:
+                    self._pending = result
+                    self._building = None
+                done.set()
+
+            threading.Thread(target=work, name=f"build-{name}", daemon=True).start()
+            if done.wait(SYNC_BUILD_S):
+                ctrl, err = self._take_pending()
+                if ctrl is None:
+                    return False, err
+                self._install(ctrl)
+                return True, f"selected {name}"
+            return True, (f"accepted {name}: building it while {self.ctrl.name} keeps control; it takes over "
+                          "at the first state after the build (watch controller/status)")
+
+        def _take_pending(self):
+            with self._build_lock:
+                result, self._pending = self._pending, None
+            return result if result is not None else (None, "")
+
+        def _poll_build(self) -> None:
+            if self._pending is None:
+                return
+            ctrl, err = self._take_pending()
+            if ctrl is not None:
+                self._install(ctrl)
+            elif err:
+                self._build_error = err
+                self.get_logger().error(f"controller switch failed, {self.ctrl.name} stays active: {err}")
+                self._publish_status()
+
         def _on_set_parameters(self, params):
             for p in params:
                 if p.name == "controller":
-                    try:
-                        new = self._build(p.value)
-                    except ControllerConfigError as exc:
-                        return SetParametersResult(successful=False, reason=str(exc))
-                    self._install(new)
-                elif p.name in NODE_PARAMS or p.name.startswith("plant."):
+                    if p.value == self.ctrl.name and self._building is None:
+                        continue
+                    ok, msg = self._request_switch(p.value)
+                    if not ok:
+                        return SetParametersResult(successful=False, reason=msg)
+                elif p.name in NODE_PARAMS or p.name.startswith(("plant.", "estimator.")):
                     return SetParametersResult(
                         successful=False,
                         reason=f"{p.name} is read at start-up only; restart the node to change it "
@@ -273,223 +336,178 @@ def _make_node_class():
             return SetParametersResult(successful=True)
 
         def _install(self, new) -> None:
-            # reset at the first state after the switch (building it may have taken a while: the state
-            # we hold now can be old), so its time base starts with the state it first acts on
-            self.ctrl = new
-            self._need_reset = True
-            self._x = None                 # act on, and reset at, the next state that arrives
+            self._set_realtime(new)
+            self.core.install(new)
+            self._build_error = ""
             self.get_logger().info(f"switched to controller '{new.name}'")
 
         def _on_select(self, request, response):
+            from rclpy.parameter import Parameter
             response.available = list(registry.CONTROLLERS)
+            if request.name == self.ctrl.name and self._building is None:
+                response.success, response.message = True, f"{request.name} is already active"
+                return response
             result = self.set_parameters([Parameter("controller", value=request.name)])[0]
             response.success = bool(result.successful)
-            response.message = f"selected {request.name}" if result.successful else result.reason
+            if result.successful:
+                response.message = (f"selected {request.name}" if self.ctrl.name == request.name else
+                                    f"accepted {request.name}: building it while {self.ctrl.name} keeps "
+                                    "control (watch controller/status)")
+            else:
+                response.message = result.reason
             return response
 
         # ---- the control path -----------------------------------------------------------
         def _now(self) -> float:
             return self.get_clock().now().nanoseconds * 1e-9
 
-        def _reset_at_current(self) -> None:
-            self.counts["resets"] += 1
-            self.ctrl.reset(self._t, self._x.copy())
-            self._need_reset = False
-            self._grid0 = self._next_eval = self._t
-
         def _on_state(self, msg) -> None:
+            if self._pending is not None:
+                self._poll_build()
             try:
-                x = state_from_joint_state(msg)
-            except ValueError as exc:
-                self.counts["rejected"] += 1
-                self._last_reject = str(exc)
+                q, qd, applied = parse_joint_state(msg.name, msg.position, msg.velocity, msg.effort)
+            except StateParseError as exc:
+                self.core.reject(str(exc))
                 self.get_logger().warn(f"rejected joint_states: {exc}", throttle_duration_sec=1.0)
                 return
-            t = _stamp_seconds(msg.header.stamp)
-            if self._t is not None and (t < self._t or t - self._t > self.state_timeout):
-                # the time base broke: stamps went backwards (the plant's clock was reset) or skipped
-                # more than state_timeout (states were lost, or the plant fell behind and caught up)
-                self._need_reset = True
-            elif self._x is not None and self.reset_on_jump and 0.0 < t - self._t <= JUMP_MAX_GAP:
-                err = jump_error(self._x, x, t - self._t)
-                if err > self.jump_threshold:
-                    self.counts["jumps"] += 1
-                    self._need_reset = True
-                    self.get_logger().info(f"state jumped by {err:.3g} (m or rad) at t = {t:.6g} s: "
-                                           "controller reset at the new state", throttle_duration_sec=1.0)
-            self.counts["states"] += 1
-            self._x, self._stamp, self._t, self._rx = x, msg.header.stamp, t, self._now()
-            if self.lockstep:
-                age = self._now() - t if self.use_sim_time else 0.0
-                self._set_stale(age > self.state_timeout, age)
-                self._step(msg.header)
+            core = self.core
+            stale_before, jumps_before = core.stale, core.counts["jumps"]
+            stamp = msg.header.stamp
+            cmd = core.on_state(stamp.sec * 1_000_000_000 + stamp.nanosec, q, qd, applied, self._now())
+            if cmd is not None:
+                self._publish(msg.header, cmd.force)
+            if core.counts["jumps"] != jumps_before:
+                self.get_logger().info(core.jump_message + ": controller reset at the new state",
+                                       throttle_duration_sec=1.0)
+            if core.stale != stale_before:
+                self._on_fault_change()
 
-        def _on_control_tick(self) -> None:
-            if self._x is None:
-                return
-            age = self._now() - self._rx
-            self._set_stale(age > self.state_timeout, age)
-            if self._stale or self._t != self._answered_stamp:
-                self._step(self._header_of_latest())
+        def _on_deadline(self) -> None:
+            core = self.core
+            stale_before = core.stale
+            cmd = core.on_deadline(self._now())
+            if cmd is not None:
+                self._publish(self._msg_types[6](stamp=self._stamp_msg(cmd.stamp_ns)), cmd.force)
+            if core.stale != stale_before:
+                self._on_fault_change()
+
+        def _stamp_msg(self, ns: int):
+            return self._msg_types[5](sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+
+        def _publish(self, header, force: float) -> None:
+            self.pub_force.publish(self._msg_types[0](header=header, force=float(force)))
+            if self.pub_effort is not None:
+                self.pub_effort.publish(self._msg_types[7](data=[float(force)]))
+            self.core.published(self._now())
+
+        def _on_fault_change(self) -> None:
+            if self.core.stale:
+                self.get_logger().error(self.core.fault_message + "; commanding zero force")
             else:
-                self._publish_force(self._header_of_latest(), self._force)
-
-        def _header_of_latest(self):
-            from std_msgs.msg import Header
-            return Header(stamp=self._stamp)
-
-        def _set_stale(self, stale: bool, age: float) -> None:
-            if stale and not self._stale:
-                self._force = 0.0
-                self._fault_message = f"stale joint_states: {age:.3f} s old > state_timeout {self.state_timeout:g} s"
-                self.get_logger().error(self._fault_message + "; commanding zero force")
-            elif not stale and self._stale:
                 self.get_logger().info("fresh joint_states again; controller reset at the current state")
-                self._need_reset = True
-                self._fault_message = ""
-            changed = stale != self._stale
-            self._stale = stale
-            if changed:
-                self._publish_status(force=True)
-                self._publish_diagnostics()
-
-        def _step(self, header) -> None:
-            """Evaluate (or hold) the force for the latest state and publish it, answering ``header``."""
-            if self._stale:
-                self._force = 0.0
-                self.counts["stale_answers"] += 1
-            else:
-                if self._need_reset:
-                    self._reset_at_current()
-                if not self.lockstep:
-                    self._evaluate()
-                elif self._t >= self._next_eval - 1e-6 * self.dt:
-                    # sample and hold on the grid t0 + k dt of state stamps
-                    self._evaluate()
-                    k = math.floor((self._t - self._grid0) / self.dt + 1e-6) + 1
-                    self._next_eval = self._grid0 + k * self.dt
-            self._answered_stamp = self._t
-            self._publish_force(header, self._force)
-            self._maybe_publish_status()
-
-        def _maybe_publish_status(self) -> None:
-            t = self._t if self.lockstep else self._now()
-            if t - self._last_status >= self.status_period - 1e-9 or t < self._last_status:
-                self._publish_status()
-
-        def _evaluate(self) -> None:
-            started = time.perf_counter()
-            try:
-                f = float(self.ctrl(self._t, self._x))
-                if not math.isfinite(f):
-                    raise FloatingPointError(f"non-finite force {f!r}")
-            except Exception as exc:  # a controller must never take the node down
-                self.counts["errors"] += 1
-                self._fault_message = f"controller {self.ctrl.name} failed: {exc}"
-                self.get_logger().error(self._fault_message, throttle_duration_sec=1.0)
-                self._force = 0.0
-                return
-            finally:
-                # wall time of the evaluation: longer than the control period means that in realtime
-                # the force comes late (nmpc at 200 Hz, for instance); counted, and a warning
-                elapsed = time.perf_counter() - started
-                self._eval_max = max(self._eval_max, elapsed)
-                if elapsed > self.dt:
-                    self.counts["over_period"] += 1
-            self._force = min(max(f, -self.force_limit), self.force_limit)
-            self._fault_message = ""
-            if self.ctrl.status().saturated:
-                self.counts["saturated"] += 1
-
-        def _publish_force(self, header, force: float) -> None:
-            ForceCommand = self._msg_types[0]
-            self.pub_force.publish(ForceCommand(header=header, force=float(force)))
-            self.counts["commands"] += 1
+            self._publish_status()
+            self._publish_diagnostics()
 
         # ---- status and diagnostics -----------------------------------------------------
         def phase(self) -> str:
-            if self._stale or self._fault_message:
-                return "fault"
-            if self._x is None:
-                return "idle"
-            return self.ctrl.status().phase
+            return self.core.phase()
 
-        def _publish_status(self, force: bool = False) -> None:
-            ControllerStatus = self._msg_types[1]
-            st = self.ctrl.status()
+        def _on_status_timer(self) -> None:
+            if self._pending is not None:
+                self._poll_build()
+            self._publish_status()
+
+        def _publish_status(self) -> None:
+            core = self.core
+            st = core.ctrl.status()
             energy_error = st.energy_error if math.isfinite(st.energy_error) else 0.0
-            msg = ControllerStatus(controller=self.ctrl.name, phase=self.phase(), energy_error=float(energy_error),
-                                   force=float(self._force), saturated=bool(st.saturated and not self._stale),
-                                   state_stale=bool(self._stale),
-                                   message=self._fault_message or ("waiting for joint_states" if self._x is None
-                                                                   else st.message))
-            msg.header.stamp = self._stamp if (self.lockstep and self._stamp is not None) else \
-                self.get_clock().now().to_msg()
+            lat = core.latency_stats()
+            if core.fault_message:
+                message = core.fault_message
+            elif core.x is None:
+                message = "waiting for joint_states"
+            elif self._build_error:
+                message = self._build_error
+            elif self._building:
+                message = f"building {self._building}; {st.message}".rstrip("; ")
+            else:
+                message = st.message
+            msg = self._msg_types[1](controller=core.ctrl.name, phase=core.phase(), energy_error=float(energy_error),
+                                     force=float(core.force), saturated=bool(st.saturated and not core.stale),
+                                     state_stale=bool(core.stale), message=message)
+            for field_name, key in (("state_age_p50_ms", "age_p50_ms"), ("state_age_p99_ms", "age_p99_ms"),
+                                    ("latency_p50_ms", "latency_p50_ms"), ("latency_p99_ms", "latency_p99_ms")):
+                v = lat[key]
+                setattr(msg, field_name, float(v) if math.isfinite(v) else 0.0)
+            msg.states_missed = int(core.counts["missed"])
+            msg.header.stamp = (self._stamp_msg(core.stamp_ns) if (self.lockstep and core.stamp_ns is not None)
+                                else self.get_clock().now().to_msg())
             self.pub_status.publish(msg)
-            self._last_status = self._t if (self.lockstep and self._t is not None) else self._now()
-            self._last_status_wall = self._steady.now().nanoseconds * 1e-9
 
         def _on_watch(self) -> None:
             """Wall-clock check: in lockstep on sim time, a plant that stopped publishing is a fault."""
-            if self._x is None:
-                self._publish_idle_status()
+            core = self.core
+            if core.x is None or not self.lockstep:
                 return
-            if self.lockstep:
-                age = (self._now() - self._t) if self.use_sim_time else self._now() - self._rx
-                if age > self.state_timeout:
-                    self._set_stale(True, age)
-            # realtime staleness is checked by the control timer; while stale, no states arrive to
-            # answer in lockstep, so keep the status coming from here
-            if self._stale and self._steady.now().nanoseconds * 1e-9 - self._last_status_wall >= 0.5:
-                self._publish_status(force=True)
-
-        def _publish_idle_status(self) -> None:
-            if self._steady.now().nanoseconds * 1e-9 - self._last_status_wall >= 0.5:
-                self._publish_status(force=True)
+            age = (self._now() - core.t) if self.use_sim_time else self._now() - core.rx
+            if age > self.state_timeout and core.set_stale(True, age):
+                self._on_fault_change()
 
         def _publish_diagnostics(self) -> None:
             DiagnosticArray, DiagnosticStatus, KeyValue = self._msg_types[2:5]
+            core, c = self.core, self.core.counts
             st = DiagnosticStatus(name=f"{self.get_name()}: controller", hardware_id="cartpend_control")
             # levels describe the time since the last report; the counters below are totals
-            seen = getattr(self, "_reported", dict(rejected=0, errors=0, over_period=0))
-            new_rejected = self.counts["rejected"] - seen["rejected"]
-            new_errors = self.counts["errors"] - seen["errors"]
-            # late forces matter in realtime only: in lockstep the plant waits for them
-            new_late = 0 if self.lockstep else self.counts["over_period"] - seen["over_period"]
-            self._reported = dict(rejected=self.counts["rejected"], errors=self.counts["errors"],
-                                  over_period=self.counts["over_period"])
-            eval_max, self._eval_max = self._eval_max, 0.0
-            if self._stale or self._fault_message or new_errors:
+            seen = self._reported
+            new = {k: c[k] - seen[k] for k in seen}
+            if self.lockstep:
+                new["over_period"] = 0     # late forces matter in realtime only: in lockstep the plant waits
+            self._reported = {k: c[k] for k in seen}
+            eval_max = core.take_eval_max()
+            lat = core.latency_stats()
+            if core.stale or core.fault_message or new["errors"] or self._build_error:
                 st.level = DiagnosticStatus.ERROR
-            elif self._x is None or new_rejected or new_late:
+            elif core.x is None or new["rejected"] or new["over_period"] or new["missed"]:
                 st.level = DiagnosticStatus.WARN
             else:
                 st.level = DiagnosticStatus.OK
-            if self._fault_message:
-                st.message = self._fault_message
-            elif new_errors:
-                st.message = f"{new_errors} controller error(s) since the last report (zero force)"
-            elif self._x is None:
+            if core.fault_message:
+                st.message = core.fault_message
+            elif self._build_error:
+                st.message = f"controller switch failed: {self._build_error}"
+            elif new["errors"]:
+                st.message = f"{new['errors']} controller error(s) since the last report (zero force)"
+            elif core.x is None:
                 st.message = "waiting for joint_states"
-            elif new_rejected:
-                st.message = f"{new_rejected} malformed joint_states rejected since the last report: {self._last_reject}"
-            elif new_late:
-                st.message = (f"{new_late} evaluation(s) of {self.ctrl.name} took longer than the control period "
-                              f"since the last report (longest {eval_max * 1e3:.1f} ms > {self.dt * 1e3:g} ms): "
+            elif new["rejected"]:
+                st.message = f"{new['rejected']} malformed joint_states rejected since the last report: {core.last_reject}"
+            elif new["over_period"]:
+                st.message = (f"{new['over_period']} evaluation(s) of {core.ctrl.name} took longer than the control "
+                              f"period since the last report (longest {eval_max * 1e3:.1f} ms > {self.dt * 1e3:g} ms): "
                               "forces come late; lower control_rate")
+            elif new["missed"]:
+                st.message = (f"{new['missed']} joint_states missed since the last report (gaps in the stamps): "
+                              "the link or this node dropped them; the controller acts on the newest")
             else:
-                st.message = f"{self.ctrl.name}: {self.phase()}"
-            values = dict(controller=self.ctrl.name, phase=self.phase(),
+                st.message = f"{core.ctrl.name}: {core.phase()}"
+
+            def ms(v):
+                return f"{v:.3f}" if math.isfinite(v) else "nan"
+            values = dict(controller=core.ctrl.name, phase=core.phase(),
                           mode="lockstep" if self.lockstep else "realtime",
                           control_rate_hz=f"{self.control_rate:g}", force_limit_n=f"{self.force_limit:g}",
-                          state_timeout_s=f"{self.state_timeout:g}", last_force_n=f"{self._force:.6g}",
-                          state_stale=str(self._stale).lower(),
-                          states_received=self.counts["states"], states_rejected=self.counts["rejected"],
-                          commands_sent=self.counts["commands"], saturated_steps=self.counts["saturated"],
-                          stale_answers=self.counts["stale_answers"], controller_errors=self.counts["errors"],
-                          controller_resets=self.counts["resets"], state_jumps=self.counts["jumps"],
-                          evaluation_ms_max=f"{eval_max * 1e3:.3f}",
-                          evaluations_over_period=self.counts["over_period"])
+                          state_timeout_s=f"{self.state_timeout:g}", last_force_n=f"{core.force:.6g}",
+                          state_stale=str(core.stale).lower(), state_qos=self.state_qos,
+                          states_received=c["states"], states_rejected=c["rejected"], states_missed=c["missed"],
+                          states_estimated=c["estimated"],
+                          commands_sent=c["commands"], saturated_steps=c["saturated"],
+                          stale_answers=c["stale_answers"], controller_errors=c["errors"],
+                          controller_resets=c["resets"], state_jumps=c["jumps"],
+                          evaluation_ms_max=f"{eval_max * 1e3:.3f}", evaluations_over_period=c["over_period"],
+                          state_age_p50_ms=ms(lat["age_p50_ms"]), state_age_p99_ms=ms(lat["age_p99_ms"]),
+                          latency_p50_ms=ms(lat["latency_p50_ms"]), latency_p99_ms=ms(lat["latency_p99_ms"]),
+                          latency_max_ms=ms(lat["latency_max_ms"]), compensation_horizon_ms=ms(lat["horizon_ms"]),
+                          driver_clock="foreign" if lat["foreign_clock"] else "common")
             st.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
             arr = DiagnosticArray(status=[st])
             arr.header.stamp = self.get_clock().now().to_msg()
@@ -523,17 +541,21 @@ def main(args: list[str] | None = None) -> int:
     import rclpy
     from rclpy.executors import ExternalShutdownException
 
+    from cartpend_sim.nodes.simulator import make_executor, spin
+
     try:
         rclpy.init(args=args)
-    except Exception as exc:  # malformed --ros-args: one line, no traceback
+    except Exception as exc:  # malformed --ros-args or params file: one line, no traceback
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         print(f"controller: error: {first}", file=sys.stderr)
         return 2
-    node = None
+    node = executor = None
     code = 0
     try:
         node = node_class()()
-        rclpy.spin(node)
+        executor = make_executor()
+        executor.add_node(node)
+        spin(executor)
     except ControllerConfigError as exc:
         print(f"controller: error: {exc}", file=sys.stderr)
         code = 2
@@ -551,6 +573,11 @@ def main(args: list[str] | None = None) -> int:
         else:
             raise
     finally:
+        if executor is not None:
+            try:
+                executor.shutdown()
+            except Exception:
+                pass
         if node is not None:
             try:
                 node.destroy_node()
