@@ -1,0 +1,353 @@
+"""cartpend_control.estimator: the EKF against exact solutions of the lab plant.
+
+The truth is an accurate integration (scipy DOP853, rtol = atol = 1e-11, restarted at every force
+switch) of the lab preset under a known piecewise-constant force; the estimator sees only its
+positions (exact, or with 0.5 mm / 1 mrad of Gaussian noise from a fixed seed) at 200 Hz, regular or
+with jitter and a dropped sample.  Figures in the assertions are measured (docs/estimator.md).
+"""
+from __future__ import annotations
+
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from cartpend_bringup.presets import load_preset
+from cartpend_sim.model import fast
+from cartpend_sim.model.params import ParameterError
+
+from cartpend_control.estimator import StampError, StateEstimator
+from cartpend_control.predict import Predictor
+
+LAB = load_preset("lab")[0]
+DT = 0.005
+X0 = np.array([0.0, 0.6, -0.3, 0.1, 1.0, 0.5])       # swinging; the filter starts without its rates
+NOISE = np.array([5e-4, 1e-3, 1e-3])                 # m, rad, rad
+DOC = Path(__file__).resolve().parents[2] / "docs" / "estimator.md"
+
+
+def force_signal(t):
+    """The known force, N: two sines (the cart moves +-0.15 m, the arms swing +-1 rad)."""
+    return 8.0 * math.sin(2 * math.pi * 0.8 * t) + 4.0 * math.sin(2 * math.pi * 2.3 * t + 1.0)
+
+
+def truth(times, switches, forces, x0=X0, p=LAB):
+    """States at `times` under force forces[i] from switches[i] (switches[0] <= times[0])."""
+    fp = fast.FastPlant(p)
+    cuts = np.unique(np.concatenate([times, [s for s in switches if times[0] < s < times[-1]]]))
+    out = {float(times[0]): np.array(x0, dtype=float)}
+    y = np.array(x0, dtype=float)
+    for a, b in zip(cuts[:-1], cuts[1:]):
+        f = forces[np.searchsorted(switches, a, side="right") - 1]
+        sol = solve_ivp(lambda t, z: fp.rhs(z, f), (a, b), y, method="DOP853", rtol=1e-11, atol=1e-11)
+        assert sol.success
+        y = sol.y[:, -1]
+        out[float(b)] = y
+    return np.array([out[float(t)] for t in times])
+
+
+def run_filter(est, times, X, forces_over, noise=None, velocities=None):
+    """Feed the samples; forces_over[k] = force over (t_{k-1}, t_k] (None: use the schedule)."""
+    n = len(times)
+    q = X[:, :3] + (0.0 if noise is None else noise)
+    out = np.empty((n, 6))
+    covs = []
+    for k in range(n):
+        qd = None if velocities is None else velocities[k]
+        f = None if forces_over is None or k == 0 else forces_over[k]
+        out[k] = est.update(times[k], q[k], qd, force=f)
+        covs.append(est.covariance)
+    return out, np.array(covs)
+
+
+@pytest.fixture(scope="module")
+def regular():
+    """2.5 s at 200 Hz, the force held over each sample interval (a zero-order-hold controller)."""
+    times = np.round(np.arange(0.0, 2.5 + 1e-9, DT), 12)
+    forces = np.array([force_signal(t) for t in times])
+    X = truth(times, times, forces)
+    return times, forces, X
+
+
+@pytest.fixture(scope="module")
+def jittered():
+    """2.5 s, sample intervals uniform in [3, 7] ms, sample 200 dropped; force held per interval."""
+    rng = np.random.default_rng(7)
+    steps = rng.uniform(0.003, 0.007, 520)
+    times = np.concatenate([[0.0], np.cumsum(steps)])
+    times = times[times <= 2.5]
+    forces = np.array([force_signal(t) for t in times])
+    X = truth(times, times, forces)
+    keep = np.ones(len(times), bool)
+    keep[200] = False                       # dropped: the next interval is two long
+    return times, forces, X, keep
+
+
+def noise(n, seed=3):
+    return np.random.default_rng(seed).standard_normal((n, 3)) * NOISE
+
+
+# ---- convergence on exact data -------------------------------------------------------------
+
+def test_noise_free_position_only_converges_to_the_true_velocities(regular):
+    times, forces, X = regular
+    est = StateEstimator(LAB)
+    over = np.concatenate([[0.0], forces[:-1]])         # force over (t_{k-1}, t_k]
+    xh, _ = run_filter(est, times, X, over)
+    err = np.abs(xh - X)
+    assert np.max(err[0, 3:]) > 0.09                    # it starts with the rates unknown (0)
+    settled = times >= 0.1                              # settling time 0.1 s (20 samples)
+    # measured: 3.5e-7 m/s, 5.3e-6 rad/s after 0.1 s (1.2e-4 rad/s after 0.05 s); positions 2e-8
+    assert np.max(err[settled, 3]) < 1e-6, np.max(err[settled, 3])
+    assert np.max(err[settled, 4:6]) < 1e-4, np.max(err[settled, 4:6])
+    assert np.max(err[settled, :3]) < 1e-6
+
+
+def test_jitter_and_a_dropped_sample_still_converge(jittered):
+    times, forces, X, keep = jittered
+    est = StateEstimator(LAB)
+    # the filter gets the force schedule (each force from its switch time), as a controller that
+    # knows its own commands does: so the dropped sample's interval has a switch inside it
+    for k in np.flatnonzero(keep):
+        if k > 0:
+            prev = np.flatnonzero(keep[:k])[-1]
+            for j in range(prev, k):
+                est.set_force(times[j], forces[j])
+        else:
+            est.reset(times[0], X[0, :3], force=forces[0])
+            continue
+        xh = est.update(times[k], X[k, :3])
+        if times[k] >= 0.1:
+            e = np.abs(xh - X[k])
+            assert np.max(e[3]) < 1e-6 and np.max(e[4:]) < 1e-4, (k, times[k], e)
+    assert est.resets == 0
+
+
+def test_force_switch_inside_the_interval_latency(regular):
+    """Commands act 2 ms after the sample (transport, hold); set_force tells the filter when."""
+    times = regular[0][:300]
+    forces = regular[1][:300]
+    lat = 0.002
+    switches = np.concatenate([[-1.0], times + lat])
+    fvals = np.concatenate([[0.0], forces])
+    X = truth(times, switches, fvals)
+    errs = {}
+    for label, shift in (("told", lat), ("wrong timing", 0.0)):
+        est = StateEstimator(LAB)
+        est.reset(times[0], X[0, :3], force=0.0)
+        worst = 0.0
+        for k in range(len(times)):
+            if k:
+                xh = est.update(times[k], X[k, :3])
+                if times[k] >= 0.1:
+                    worst = max(worst, float(np.max(np.abs(xh - X[k])[3:])))
+            est.set_force(times[k] + shift, forces[k])
+        errs[label] = worst
+    assert errs["told"] < 1e-4, errs
+    assert errs["wrong timing"] > 30 * errs["told"], errs
+
+
+# ---- noise --------------------------------------------------------------------------------
+
+def finite_difference_rms(times, X, q_noisy, start):
+    """RMS error of the backward difference (q_k - q_{k-1}) / dt against the true rates at t_k."""
+    fd = np.diff(q_noisy, axis=0) / np.diff(times)[:, None]
+    e = fd - X[1:, 3:]
+    return np.sqrt(np.mean(e[start - 1:] ** 2, axis=0))
+
+
+def test_noisy_positions_velocity_rms_beats_finite_differences(regular):
+    times, forces, X = regular
+    nz = noise(len(times))
+    est = StateEstimator(LAB)
+    over = np.concatenate([[0.0], forces[:-1]])
+    xh, covs = run_filter(est, times, X, over, noise=nz)
+    start = int(round(0.5 / DT))
+    rms = np.sqrt(np.mean((xh[start:, 3:] - X[start:, 3:]) ** 2, axis=0))
+    fd = finite_difference_rms(times, X, X[:, :3] + nz, start)
+    # measured with the defaults (seed 3): see docs/estimator.md
+    assert rms[0] < 0.015 and np.all(rms[1:] < 0.06), rms
+    assert np.all(rms < 0.25 * fd), (rms, fd)
+    # the positions are filtered too: better than the raw measurement
+    prms = np.sqrt(np.mean((xh[start:, :3] - X[start:, :3]) ** 2, axis=0))
+    assert np.all(prms < NOISE), prms
+    # consistency: the error stays within 3 standard deviations nearly always (the process noise
+    # is set for model errors, so on the exact model the filter is cautious)
+    std = np.sqrt(np.einsum("kii->ki", covs))
+    inside = np.abs(xh - X)[start:] < 3 * std[start:]
+    assert inside.mean() > 0.97, inside.mean(axis=0)
+
+
+def test_noisy_jittered_with_a_dropped_sample(jittered):
+    times, forces, X, keep = jittered
+    nz = noise(len(times), seed=11)
+    est = StateEstimator(LAB)
+    xs = []
+    for k in np.flatnonzero(keep):
+        if k == 0:
+            est.reset(times[0], X[0, :3] + nz[0], force=forces[0])
+            xs.append(est.x)
+            continue
+        prev = np.flatnonzero(keep[:k])[-1]
+        for j in range(prev, k):
+            est.set_force(times[j], forces[j])
+        xs.append(est.update(times[k], X[k, :3] + nz[k]))
+    xh = np.array(xs)
+    Xk = X[keep]
+    late = times[keep] >= 0.5
+    rms = np.sqrt(np.mean((xh[late, 3:] - Xk[late, 3:]) ** 2, axis=0))
+    assert rms[0] < 0.015 and np.all(rms[1:] < 0.06), rms
+
+
+def test_covariance_stays_symmetric_positive_definite(regular):
+    times, forces, X = regular
+    est = StateEstimator(LAB)
+    over = np.concatenate([[0.0], forces[:-1]])
+    _, covs = run_filter(est, times, X, over, noise=noise(len(times), seed=5))
+    assert np.array_equal(covs, np.transpose(covs, (0, 2, 1)))
+    assert np.min(np.linalg.eigvalsh(covs)) > 0.0
+    # and it settles: the steady-state velocity std is far below the initial 1 m/s, 10 rad/s
+    assert np.all(np.sqrt(np.diagonal(covs[-1])[3:]) < [0.05, 0.2, 0.2])
+
+
+# ---- measured velocities ----------------------------------------------------------------------
+
+@pytest.mark.parametrize("source", ["fuse", "pass", "estimate"])
+def test_measured_velocities(regular, source):
+    times, forces, X = regular
+    times, forces, X = times[:200], forces[:200], X[:200]
+    rng = np.random.default_rng(2)
+    vstd = np.array([0.01, 0.02, 0.02])
+    vel = X[:, 3:] + rng.standard_normal((len(times), 3)) * vstd
+    nz = noise(len(times), seed=4)
+    est = StateEstimator(LAB, velocity_source=source)
+    over = np.concatenate([[0.0], forces[:-1]])
+    xh, _ = run_filter(est, times, X, over, noise=nz, velocities=vel)
+    late = slice(40, None)
+    rms = np.sqrt(np.mean((xh[late, 3:] - X[late, 3:]) ** 2, axis=0))
+    ref, _ = run_filter(StateEstimator(LAB), times, X, over, noise=nz)     # position-only
+    rms_ref = np.sqrt(np.mean((ref[late, 3:] - X[late, 3:]) ** 2, axis=0))
+    if source == "pass":
+        np.testing.assert_array_equal(xh[:, 3:], vel)
+        np.testing.assert_array_equal(xh[:, :3], X[:, :3] + nz)
+    elif source == "fuse":
+        # better than either source alone: the measured rates and the position-only estimate
+        # (measured: [0.0074, 0.019, 0.018] against vstd [0.01, 0.02, 0.02], position-only ~0.05)
+        assert np.all(rms < vstd) and np.all(rms < 0.8 * rms_ref), (rms, rms_ref)
+    else:
+        np.testing.assert_array_equal(xh, ref)                 # ignored: position-only
+
+
+# ---- predict, set_force, stamps ------------------------------------------------------------------
+
+def test_predict_does_not_change_the_filter(regular):
+    times, forces, X = regular
+    est = StateEstimator(LAB)
+    est.reset(0.0, X[0, :3], X[0, 3:])
+    for k in range(1, 30):
+        est.update(times[k], X[k, :3], force=forces[k - 1])
+    est.set_force(times[29] + 0.002, 7.0)
+    x, P, t = est.x, est.covariance, est.t
+    np.testing.assert_array_equal(est.predict(t), x)
+    y = est.predict(t + 0.008)
+    ref = Predictor(LAB).predict(x, t, t + 0.008, [(t, forces[28]), (t + 0.002, 7.0)])
+    np.testing.assert_allclose(y, ref, rtol=0, atol=1e-12)
+    assert np.array_equal(est.x, x) and np.array_equal(est.covariance, P) and est.t == t
+    with pytest.raises(ValueError, match="before"):
+        est.predict(t - 0.001)
+
+
+def test_stamps_repeat_backwards_gap_and_jump():
+    est = StateEstimator(LAB)
+    q = np.array([0.01, 0.2, -0.1])
+    x0 = est.update(10.0, q)                                   # first sample initialises
+    assert est.initialised and est.t == 10.0 and est.last_reset_reason == "first sample"
+    np.testing.assert_array_equal(x0[:3], q)
+    x1 = est.update(10.005, q)
+    # a repeated stamp (lockstep re-send) changes nothing
+    assert np.array_equal(est.update(10.005, q), x1) and est.repeats == 1
+    # backwards: StampError (a ValueError), nothing changed
+    P = est.covariance
+    with pytest.raises(StampError, match="backwards"):
+        est.update(10.001, q)
+    assert est.t == 10.005 and np.array_equal(est.covariance, P) and est.resets == 0
+    # a gap beyond max_gap (0.1 s) re-initialises at the sample
+    est.update(10.2, q)
+    assert est.resets == 1 and "gap" in est.last_reset_reason and est.t == 10.2
+    # a jump of the positions (simulator reset) re-initialises too
+    est.update(10.205, q)
+    x = est.update(10.21, q + [0.2, 0.0, 0.0])
+    assert est.resets == 2 and "jump_threshold" in est.last_reset_reason
+    np.testing.assert_array_equal(x[:3], q + [0.2, 0.0, 0.0])
+
+
+def test_wrapped_angles_follow_the_driver_without_a_velocity_spike():
+    """A driver that wraps q2 into [-pi, pi): the arm spins through pi; rates stay continuous."""
+    x0 = np.array([0.0, math.pi - 0.3, 0.0, 0.0, 6.0, 0.0])   # arm 1 swinging over the top
+    times = np.round(np.arange(0.0, 0.3 + 1e-9, DT), 12)
+    X = truth(times, [0.0], [0.0], x0=x0)
+    wrapped = X[:, :3].copy()
+    wrapped[:, 1:] = (wrapped[:, 1:] + math.pi) % (2 * math.pi) - math.pi
+    assert np.ptp(wrapped[:, 1]) > 6.0                         # it does wrap
+    est = StateEstimator(LAB)
+    est.reset(0.0, wrapped[0], X[0, 3:])
+    for k in range(1, len(times)):
+        xh = est.update(times[k], wrapped[k])
+        assert abs(xh[1] - wrapped[k, 1]) < 1e-3                # the driver's branch
+        assert abs(xh[4] - X[k, 4]) < 1e-3                      # no spike at the wrap
+
+
+# ---- input checking and parameters -----------------------------------------------------------------
+
+@pytest.mark.parametrize("call, match", [
+    (lambda e: e.update(0.01, [0.0, 0.0]), "q must have shape"),
+    (lambda e: e.update(0.01, [0.0, math.nan, 0.0]), "q must be finite"),
+    (lambda e: e.update(0.01, "abc"), "q must be 3 finite numbers"),
+    (lambda e: e.update(0.01, [0.0, 0.0, 0.0], [0.0, 0.0]), "qd must have shape"),
+    (lambda e: e.update(0.01, [0.0, 0.0, 0.0], [0.0, math.inf, 0.0]), "qd must be finite"),
+    (lambda e: e.update(math.nan, [0.0, 0.0, 0.0]), "t must be a finite"),
+    (lambda e: e.update(0.01, [0.0, 0.0, 0.0], force=math.nan), "force must be a finite"),
+    (lambda e: e.set_force(0.01, math.inf), "force must be a finite"),
+    (lambda e: e.set_force(None, 1.0), "t must be a finite"),
+    (lambda e: e.reset(0.0, [0.0, 0.0, 0.0, 0.0]), "q must have shape"),
+    (lambda e: e.predict(math.inf), "t must be a finite"),
+])
+def test_bad_input_raises_value_error_and_changes_nothing(call, match):
+    est = StateEstimator(LAB)
+    est.reset(0.0, [0.0, 0.1, 0.0])
+    x, P, t = est.x, est.covariance, est.t
+    with pytest.raises(ValueError, match=match):
+        call(est)
+    assert np.array_equal(est.x, x) and np.array_equal(est.covariance, P) and est.t == t
+
+
+def test_parameters_validated_with_name_and_rule():
+    with pytest.raises(ParameterError, match=r"estimator\.angle_std must be a finite number > 0"):
+        StateEstimator(LAB, angle_std=0.0)
+    with pytest.raises(ParameterError, match="unknown estimator parameter"):
+        StateEstimator(LAB, {"estimator.nosuch": 1.0})
+    with pytest.raises(ParameterError, match="velocity_source must be one of estimate, fuse, pass"):
+        StateEstimator(LAB, velocity_source="bypass")
+    est = StateEstimator(LAB, {"estimator.max_gap": 0.5, "lqr_upright.q": [1, 2], "plant.x": 1},
+                         angle_std=2e-3)
+    assert est.params["max_gap"] == 0.5 and est.params["angle_std"] == 2e-3
+    with pytest.raises(TypeError):
+        StateEstimator({"cart_mass": 1.0})
+    with pytest.raises(RuntimeError, match="before the first"):
+        est.predict(0.0)
+
+
+def test_parameter_table_is_documented():
+    """docs/estimator.md has a row per parameter with the unit and the default of the code."""
+    text = DOC.read_text()
+    defaults = StateEstimator.default_params(LAB)
+    for name, spec in StateEstimator.PARAMS.items():
+        row = re.search(rf"^\| `estimator\.{name}` \|([^|]*)\|([^|]*)\|([^|]*)\|", text, re.M)
+        assert row, f"docs/estimator.md lacks a row for estimator.{name}"
+        unit, default = row.group(1).strip(), row.group(2).strip().strip("`")
+        assert unit == (spec.unit or "-"), (name, unit, spec.unit)
+        value = defaults[f"estimator.{name}"]
+        assert default == (value if isinstance(value, str) else f"{value:g}"), (name, default, value)
