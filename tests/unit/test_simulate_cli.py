@@ -154,10 +154,59 @@ def test_force_spec_and_end_stops_from_the_lab_file(tmp_path, capsys):
     (["--bogus"], ["unrecognized arguments: --bogus"]),
     (["--controller", "no_such_controller"], ["no_such_controller"]),
     (["--force", "constant:value=1", "--controller", "lqr_hanging"], ["exclude each other"]),
+    # every numeric flag in range
+    (["--rtol", "1e300"], ["--rtol", "(0, 1)"]),
+    (["--atol", "1e300"], ["--atol", "(0, 1]"]),
+    (["--atol", "-1"], ["--atol", "> 0"]),
+    (["--dt", "1e300"], ["--dt 1e+300 s is longer than --t-final"]),
+    (["--dt", "0.05", "--t-final", "1"], ["--dt 0.05 s is too long for rk4", "60.01 1/s", "0.0167 s"]),
+    (["--x0", "1e300", "0", "0", "0", "0", "0"], ["--x0", "[-1000, 1000]"]),
+    (["--x0", "0", "0", "nan", "0", "0", "0"], ["--x0", "finite"]),
+    (["--dt-out", "5", "--t-final", "1"], ["--dt-out 5 s is longer than --t-final 1 s"]),
+    (["--max-rows", "0"], ["--max-rows", "whole number in [1, 2e+07]"]),
+    (["--max-rows", "2.5"], ["--max-rows", "whole number"]),
+    (["--max-steps", "inf"], ["--max-steps", "whole number"]),
+    # bounded work: refused before integrating, naming the limit and how to raise it
+    (["--t-final", "1e300", "--dt-out", "1e299"], ["2.37e+301 integration steps", "DOP853 with steps of at most 0.0422 s",
+                                                   "--max-steps 2000000", "raise --max-steps"]),
+    (["--t-final", "100", "--max-steps", "1000"], ["2.37e+03 integration steps", "--max-steps 1000"]),
+    (["--t-final", "1e9", "--dt-out", "1e8", "--method", "RK45"], ["RK45, stable for steps up to about 0.1 s",
+                                                                   "--max-steps"]),
+    (["--t-final", "100", "--dt", "1e-3", "--max-steps", "1000"], ["1e+05 integration steps", "rk4 steps of --dt"]),
+    (["--t-final", "100", "--controller", "lqr_hanging", "--method", "Radau", "--max-steps", "1000"],
+     ["2e+04 integration steps", "control period of 0.005 s"]),
+    (["--t-final", "10", "--dt-out", "1e-300"], ["1e+301 output rows", "--max-rows 2000000", "raise --max-rows"]),
+    (["--t-final", "10", "--dt-out", "1e-5", "--max-rows", "1000"], ["1e+06 output rows", "--max-rows 1000"]),
 ])
 def test_invalid_input_is_one_line_and_exit_2(argv, words, capsys):
     code, _, err = run(argv + ["--t-final", "0.1"] if "--t-final" not in argv else argv, capsys)
     assert_one_line_error(code, err, *words)
+
+
+@pytest.mark.parametrize("method", ["Radau", "LSODA", "BDF"])
+def test_an_adaptive_run_stops_at_its_evaluation_budget(method, capsys):
+    """Implicit methods take long steps, so no step bound applies before the run: the right-hand-side
+    evaluations are counted (16 per allowed step, plus one per output row) and the run stops there."""
+    code, _, err = run(["--method", method, "--t-final", "100", "--dt-out", "1", "--max-steps", "10"], capsys)
+    assert_one_line_error(code, err, "stopped after 261 right-hand-side evaluations", "raise --max-steps")
+
+
+def test_the_evaluation_count_does_not_change_the_result(tmp_path, capsys):
+    """The counted 0 N force gives bit for bit the states of simulate() without a force."""
+    from cartpend_sim.integrate.simulate import simulate
+
+    out_csv = tmp_path / "run.csv"
+    code, _, err = run(["--t-final", "2", "--dt-out", "0.05", "--csv", str(out_csv)], capsys)
+    assert code == 0, err
+    _, rows = read_csv(out_csv)
+    p = PlantParams.from_ros_params(_handout_flat())
+    traj = simulate(p, simulate_cli.HANDOUT_X0, 2.0, dt_out=0.05)
+    assert np.array_equal(rows[:, 1:], traj.x) and np.array_equal(rows[:, 0], traj.t)
+
+
+def _handout_flat():
+    from cartpend_bringup.presets import load_preset
+    return load_preset("handout")[1]
 
 
 @pytest.mark.parametrize("content, words", [
@@ -169,10 +218,12 @@ def test_invalid_input_is_one_line_and_exit_2(argv, words, capsys):
     ("/**:\n  ros__parameters:\n    initial_state: [0, 0, 0]\n", ["initial_state must be six finite numbers"]),
     ("/**:\n  ros__parameters:\n    rail_length: -1.0\n", ["rail_length must be a finite number > 0 m"]),
     ("/**:\n  ros__parameters:\n    force_limit: abc\n", ["force_limit must be a finite number > 0 N"]),
+    (b"\x89PNG\r\n\x1a\n\x00\x00\xff\xfe", ["is not a YAML parameter file", "not UTF-8 text"]),
+    ("{{{: [\n", ["not valid YAML"]),
 ])
 def test_bad_params_file_is_one_line_and_exit_2(tmp_path, content, words, capsys):
     path = tmp_path / "bad.yaml"
-    path.write_text(content)
+    path.write_bytes(content) if isinstance(content, bytes) else path.write_text(content)
     code, _, err = run(["--params-file", str(path), "--t-final", "0.1"], capsys)
     assert_one_line_error(code, err, *words)
 

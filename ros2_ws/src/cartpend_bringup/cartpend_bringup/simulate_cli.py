@@ -10,6 +10,12 @@ for the controller): ``plant.*``, ``initial_state`` (six numbers),
 ``rail_length`` (m, end stops at +-rail_length/2), ``force_limit`` (N) and,
 with ``--controller``, ``control_rate`` (Hz).  Invalid input prints one line
 ``cartpend simulate: error: ...`` on stderr and exits with status 2.
+
+The work is bounded: at most ``--max-rows`` output rows and ``--max-steps`` integration steps.  A run
+that needs more (estimated before it starts from the step bound of the method: rk4's --dt, the default's
+step cap, the control period, and for the explicit methods the fastest mode of the plant) is refused
+with a line naming the limit; an adaptive open-loop run is also stopped after
+``EVALUATIONS_PER_STEP * --max-steps`` right-hand-side evaluations.
 """
 from __future__ import annotations
 
@@ -24,6 +30,16 @@ import numpy as np
 PROG = "cartpend simulate"
 HANDOUT_X0 = (0.0, 0.0, math.pi / 4, 0.0, 0.0, 0.0)
 DEFAULT_CONTROL_RATE = 200.0  # Hz, when the parameters give no control_rate
+DEFAULT_MAX_ROWS = 2_000_000     # output rows (2e6 x 7 float64 = 112 MB; a CSV of about 0.4 GB)
+LIBRARY_MAX_ROWS = 20_000_000    # simulate()'s own bound on output samples
+DEFAULT_MAX_STEPS = 2_000_000    # integration steps (rk4 at 1 ms: 2000 s of simulated time)
+EVALUATIONS_PER_STEP = 16        # right-hand-side evaluations per adaptive step allowed (DOP853: 12-15)
+#: rk4 steps must satisfy dt * |lambda|max <= RK4_STEP_BOUND (|lambda|max: fastest mode of the plant at
+#: the hanging and upright equilibria); rk4 is stable up to about 2.8 but inaccurate long before
+RK4_STEP_BOUND = 1.0
+#: explicit adaptive methods cannot take steps longer than about this / |lambda|max (their stability limit)
+EXPLICIT_STABILITY = 6.0
+X0_BOUND = 1e3                   # |q1| m, |q2|, |q3| rad, |q1'| m/s, |q2'|, |q3'| rad/s
 
 
 class UsageError(Exception):
@@ -50,6 +66,39 @@ def _positive_float(text: str) -> float:
     if not v > 0:
         raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
     return v
+
+
+def _state_float(text: str) -> float:
+    v = _finite_float(text)
+    if not abs(v) <= X0_BOUND:
+        raise argparse.ArgumentTypeError(f"expected a number in [-{X0_BOUND:g}, {X0_BOUND:g}], got {text!r}")
+    return v
+
+
+def _unit_interval(text: str) -> float:
+    v = _positive_float(text)
+    if not v < 1.0:
+        raise argparse.ArgumentTypeError(f"expected a number in (0, 1), got {text!r}")
+    return v
+
+
+def _tolerance(text: str) -> float:
+    v = _positive_float(text)
+    if not v <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a number in (0, 1] (state units), got {text!r}")
+    return v
+
+
+def _count(limit: int):
+    def parse(text: str) -> int:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+        if not (math.isfinite(v) and v == int(v) and 1 <= v <= limit):
+            raise argparse.ArgumentTypeError(f"expected a whole number in [1, {limit:g}], got {text!r}")
+        return int(v)
+    return parse
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -79,14 +128,16 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--preset", metavar="NAME",
                         help="preset configuration (handout, handout_heavy, lab, ...; 'cartpend presets' lists "
                              "them); default: handout when no --params-file is given")
-    parser.add_argument("--x0", nargs=6, type=_finite_float, metavar=("Q1", "Q2", "Q3", "Q1D", "Q2D", "Q3D"),
+    parser.add_argument("--x0", nargs=6, type=_state_float, metavar=("Q1", "Q2", "Q3", "Q1D", "Q2D", "Q3D"),
                         help="initial state: cart position m, shoulder angle rad (from hanging down), elbow angle "
                              "rad (relative to arm 1), and their rates m/s, rad/s, rad/s; default: the parameters' "
-                             "initial_state, else the handout's 0 0 0.7853981633974483 0 0 0")
+                             "initial_state, else the handout's 0 0 0.7853981633974483 0 0 0; each within "
+                             f"+-{X0_BOUND:g}")
     parser.add_argument("--t-final", type=_positive_float, default=10.0, metavar="T",
                         help="end time, s (default 10)")
     parser.add_argument("--dt-out", type=_positive_float, default=0.01, metavar="DT",
-                        help="output sample spacing, s: one CSV row at every multiple of DT from 0 to T (default 0.01)")
+                        help="output sample spacing, s, at most T: one CSV row at every multiple of DT from 0 to T "
+                             "(default 0.01)")
     parser.add_argument("--force", metavar="SPEC",
                         help="open-loop force on the cart, N: " + FORCE_SPEC_HELP)
     parser.add_argument("--controller", metavar="NAME",
@@ -97,20 +148,106 @@ def build_parser() -> argparse.ArgumentParser:
                         help=f"integrator: {', '.join(METHODS)} (case-insensitive; scipy solve_ivp names take "
                              "--rtol/--atol, default scipy's 1e-3/1e-6; rk4 takes --dt); default: the accurate "
                              "DOP853 setting described above")
-    parser.add_argument("--rtol", type=_positive_float, metavar="R",
-                        help="relative tolerance of an adaptive method (without --method: replaces the default's "
-                             "1e-10; one of --rtol/--atol alone sets both)")
-    parser.add_argument("--atol", type=_positive_float, metavar="A",
-                        help="absolute tolerance of an adaptive method, in state units (m, rad, m/s, rad/s)")
+    parser.add_argument("--rtol", type=_unit_interval, metavar="R",
+                        help="relative tolerance of an adaptive method, in (0, 1) (without --method: replaces the "
+                             "default's 1e-10; one of --rtol/--atol alone sets both)")
+    parser.add_argument("--atol", type=_tolerance, metavar="A",
+                        help="absolute tolerance of an adaptive method, in state units (m, rad, m/s, rad/s), "
+                             "in (0, 1]")
     parser.add_argument("--dt", type=_positive_float, metavar="H",
-                        help=f"step of the fixed-step rk4 method, s (default {DEFAULT_RK4_STEP:g}); --dt without "
-                             "--method selects rk4")
+                        help=f"step of the fixed-step rk4 method, s (default {DEFAULT_RK4_STEP:g}), at most T and "
+                             f"{RK4_STEP_BOUND:g}/|lambda|max of the plant (its fastest mode: 0.017 s for the "
+                             "handout); --dt without --method selects rk4")
     parser.add_argument("--csv", metavar="OUT",
                         help="write the samples to OUT ('-' for stdout) with the header t,q1,q2,q3,q1d,q2d,q3d "
                              "(s, m, rad, rad, m/s, rad/s, rad/s), full precision")
     parser.add_argument("--plot", metavar="OUT.png",
                         help="write a figure of the six states versus time (and the force, if non-zero) to OUT.png")
+    parser.add_argument("--max-rows", type=_count(LIBRARY_MAX_ROWS), default=DEFAULT_MAX_ROWS, metavar="N",
+                        help=f"refuse runs with more than N output rows, floor(T/DT)+1 (default {DEFAULT_MAX_ROWS:g}, "
+                             f"at most {LIBRARY_MAX_ROWS:g})")
+    parser.add_argument("--max-steps", type=_count(1e12), default=DEFAULT_MAX_STEPS, metavar="N",
+                        help=f"refuse runs that need more than N integration steps (default {DEFAULT_MAX_STEPS:g}); "
+                             f"an adaptive open-loop run stops after {EVALUATIONS_PER_STEP} N right-hand-side "
+                             "evaluations")
     return parser
+
+
+class _EvaluationBudget:
+    """The open-loop force (or 0 N) as simulate() evaluates it once per right-hand-side evaluation,
+    counting the evaluations and stopping the run past ``limit`` (the exception is re-raised after
+    simulate() returns in case a solver swallowed it)."""
+
+    def __init__(self, inner, limit: int, t_final: float):
+        self.inner, self.limit, self.t_final = inner, int(limit), t_final
+        self.count = 0
+        self.error: Optional[UsageError] = None
+        self.discontinuities = tuple(getattr(inner, "discontinuities", ()))
+
+    def __call__(self, t):
+        self.count += 1
+        if self.count > self.limit:
+            if self.error is None:
+                self.error = UsageError(
+                    f"stopped after {self.limit} right-hand-side evaluations ({EVALUATIONS_PER_STEP} x --max-steps, "
+                    "and one per output row) "
+                    f"at t = {float(t):.6g} s of {self.t_final:g} s; shorten --t-final or raise --max-steps")
+            raise self.error
+        return 0.0 if self.inner is None else self.inner(t)
+
+
+def _fastest_mode(plant) -> float:
+    """|lambda|max (1/s) of the plant linearised at the hanging and the upright equilibria (no rail)."""
+    from cartpend_sim.model.linearize import linearize
+
+    rate = 0.0
+    for x in (np.zeros(6), np.array([0.0, math.pi, 0.0, 0.0, 0.0, 0.0])):
+        A = linearize(plant, x, 0.0)[0]
+        rate = max(rate, float(np.max(np.abs(np.linalg.eigvals(A)))))
+    return rate
+
+
+def _check_work(args, plant, control_period: Optional[float]) -> None:
+    """Refuse, before integrating, a run beyond --max-rows or (by a lower bound on its steps) --max-steps."""
+    from cartpend_sim.integrate.simulate import DEFAULT_METHOD, DEFAULT_RK4_STEP, _method, damping_step_cap
+
+    T, DT = args.t_final, args.dt_out
+    if DT > T:
+        raise UsageError(f"--dt-out {DT:g} s is longer than --t-final {T:g} s")
+    rows = math.floor(T / DT + 1e-9) + 1
+    if rows > args.max_rows:
+        raise UsageError(f"--t-final {T:g} s / --dt-out {DT:g} s gives {rows:.4g} output rows, more than "
+                         f"--max-rows {args.max_rows}; use a larger --dt-out or raise --max-rows")
+    name = _method(args.method)
+    if name is None and args.dt is not None and args.rtol is None and args.atol is None:
+        name = "rk4"
+    fastest = _fastest_mode(plant)
+    bounds = []                             # (largest step, s, what bounds it)
+    if name == "rk4":
+        dt = DEFAULT_RK4_STEP if args.dt is None else args.dt
+        if dt > T:
+            raise UsageError(f"--dt {dt:g} s is longer than --t-final {T:g} s")
+        if fastest > 0 and dt * fastest > RK4_STEP_BOUND:
+            raise UsageError(f"--dt {dt:g} s is too long for rk4 on this plant: its fastest mode is "
+                             f"{fastest:.4g} 1/s, so --dt must be at most {RK4_STEP_BOUND / fastest:.3g} s")
+        bounds.append((dt, f"rk4 steps of --dt {dt:g} s"))
+    else:
+        if name is None:
+            cap = damping_step_cap(plant)
+            if math.isfinite(cap):
+                bounds.append((cap, f"{DEFAULT_METHOD} with steps of at most {cap:.3g} s"))
+        if (name or DEFAULT_METHOD) in ("RK45", "RK23", "DOP853") and fastest > 0:
+            bounds.append((EXPLICIT_STABILITY / fastest, f"{name or DEFAULT_METHOD}, stable for steps up to about "
+                                                          f"{EXPLICIT_STABILITY / fastest:.3g} s on this plant"))
+    if control_period is not None:
+        bounds.append((control_period, f"one step at least per control period of {control_period:g} s"))
+    if bounds:
+        h, why = min(bounds)
+        steps = T / h
+        if steps > args.max_steps:
+            raise UsageError(f"--t-final {T:g} s needs at least {steps:.3g} integration steps ({why}), more "
+                             f"than --max-steps {args.max_steps}; shorten --t-final or raise --max-steps")
+
 
 
 # ---------------------------------------------------------------------------
@@ -137,11 +274,15 @@ def _load_params(args) -> tuple[dict[str, Any], dict[str, Any], str]:
         else:
             path = value
             names.append(str(path))
-        sim.update(load_ros_params(path, ["simulator"]))
-        if args.controller is not None:
-            # the controller node reads /** and its own section (a file with only a simulator
-            # section still gives the plant)
-            ctl.update(load_ros_params(path, ["simulator", "controller"]))
+        try:
+            sim.update(load_ros_params(path, ["simulator"]))
+            if args.controller is not None:
+                # the controller node reads /** and its own section (a file with only a simulator
+                # section still gives the plant)
+                ctl.update(load_ros_params(path, ["simulator", "controller"]))
+        except UnicodeDecodeError as exc:
+            raise UsageError(f"{path} is not a YAML parameter file: it is not UTF-8 text "
+                             f"(byte {exc.start} is 0x{exc.object[exc.start]:02x})") from None
     return sim, ctl, " + ".join(names)
 
 
@@ -189,7 +330,7 @@ def _make_controller(name: str, flat: dict, plant, *, dt: float, force_limit: fl
 
 def run(args) -> int:
     from cartpend_sim.integrate.signals import parse_force_spec
-    from cartpend_sim.integrate.simulate import simulate
+    from cartpend_sim.integrate.simulate import _method, simulate
     from cartpend_sim.integrate.stepper import EndStops
     from cartpend_sim.model import dynamics as dyn
     from cartpend_sim.model.params import PlantParams
@@ -218,10 +359,26 @@ def run(args) -> int:
         controller = _make_controller(args.controller, ctl, PlantParams.from_ros_params(ctl),
                                       dt=control_period, force_limit=force_limit, rail_length=rail)
 
+    _check_work(args, plant, control_period)
+    budget = None
+    if controller is None:
+        name = _method(args.method)
+        if name != "rk4" and not (name is None and args.dt is not None):
+            # adaptive open loop: count the right-hand-side evaluations (0 N is the same right-hand side)
+            # (simulate() also evaluates it once at every output row, for the force column)
+            rows = math.floor(args.t_final / args.dt_out + 1e-9) + 1
+            budget = force = _EvaluationBudget(force, EVALUATIONS_PER_STEP * args.max_steps + rows, args.t_final)
     wall = time.perf_counter()
-    traj = simulate(plant, x0, args.t_final, dt_out=args.dt_out, force=force, controller=controller,
-                    control_period=control_period, force_limit=force_limit, method=args.method,
-                    rtol=args.rtol, atol=args.atol, dt=args.dt, end_stops=end_stops)
+    try:
+        traj = simulate(plant, x0, args.t_final, dt_out=args.dt_out, force=force, controller=controller,
+                        control_period=control_period, force_limit=force_limit, method=args.method,
+                        rtol=args.rtol, atol=args.atol, dt=args.dt, end_stops=end_stops)
+    except Exception:
+        if budget is not None and budget.error is not None:
+            raise budget.error from None
+        raise
+    if budget is not None and budget.error is not None:
+        raise budget.error
     wall = time.perf_counter() - wall
 
     if args.csv is not None:
@@ -235,7 +392,7 @@ def run(args) -> int:
         e0, e1 = dyn.total_energy(plant, traj.x[0]), dyn.total_energy(plant, traj.x[-1])
         xf = traj.x[-1]
         loop = ("closed loop, " + args.controller + f" at {1.0 / control_period:g} Hz") if controller else \
-            ("open loop, force " + args.force if force is not None else "no force")
+            ("open loop, force " + args.force if args.force is not None else "no force")
         print(f"{PROG}: {source}; t = 0 .. {traj.t[-1]:g} s, {traj.t.size} samples; {loop}")
         print(f"final state at t = {traj.t[-1]:g} s: q1 = {xf[0]:.9g} m, q2 = {xf[1]:.9g} rad, q3 = {xf[2]:.9g} rad, "
               f"q1' = {xf[3]:.9g} m/s, q2' = {xf[4]:.9g} rad/s, q3' = {xf[5]:.9g} rad/s")
