@@ -351,3 +351,73 @@ def test_parameter_table_is_documented():
         assert unit == (spec.unit or "-"), (name, unit, spec.unit)
         value = defaults[f"estimator.{name}"]
         assert default == (value if isinstance(value, str) else f"{value:g}"), (name, default, value)
+
+
+def test_set_force_in_the_past_counts_from_the_estimate(regular):
+    times, forces, X = regular
+    a, b = StateEstimator(LAB), StateEstimator(LAB)
+    for e in (a, b):
+        e.reset(times[0], X[0, :3], X[0, 3:], force=forces[0])
+        e.update(times[1], X[1, :3])
+    a.set_force(times[1] - 0.003, 5.0)           # before the estimate's time: from est.t on
+    b.set_force(times[1], 5.0)
+    np.testing.assert_array_equal(a.update(times[2], X[2, :3]), b.update(times[2], X[2, :3]))
+    # a newer command replaces the ones planned at or after its start
+    a.set_force(times[2] + 0.004, 9.0)
+    a.set_force(times[2] + 0.002, -3.0)
+    b.set_force(times[2] + 0.002, -3.0)
+    np.testing.assert_array_equal(a.predict(times[3]), b.predict(times[3]))
+
+
+class _NoisyPositionsLoop:
+    """lqr_upright fed from noisy positions at 200 Hz: through the estimator, or finite differences."""
+
+    def __init__(self, ctrl, use_estimator, seed):
+        self.ctrl, self.use_estimator = ctrl, use_estimator
+        self.rng = np.random.default_rng(seed)
+        self.est = StateEstimator(LAB)
+
+    def _q(self, x):
+        return np.asarray(x[:3]) + self.rng.standard_normal(3) * NOISE
+
+    def reset(self, t0, x0):
+        q = self._q(x0)
+        self.u, self.q_prev = 0.0, q
+        xh = self.est.reset(t0, q, force=0.0) if self.use_estimator else np.r_[q, 0.0, 0.0, 0.0]
+        self.ctrl.reset(t0, xh)
+
+    def __call__(self, t, x):
+        q = self._q(x)
+        if self.use_estimator:
+            xh = self.est.update(t, q, force=self.u)
+        else:
+            xh = np.r_[q, (q - self.q_prev) / DT]
+            self.q_prev = q
+        self.u = self.ctrl(t, xh)
+        return self.u
+
+
+def test_closed_loop_balance_from_noisy_positions_only():
+    """The upright LQR balances from 0.1 rad on the estimate of noisy positions (no velocities).
+
+    Measured (seeds 0-2): within 4-7 mrad of upright after 3 s, rates in balance up to 0.37-0.45
+    rad/s; with finite differences 11-15 mrad and 1.0-1.3 rad/s.  (The swing-up with the estimator
+    in the loop is measured in bench/bench_estimator.py: it needs the trajectory optimisation.)
+    """
+    from cartpend_control.registry import make_controller
+    from cartpend_sim.integrate.simulate import simulate
+    from cartpend_sim.integrate.stepper import EndStops
+
+    x0 = np.array([0.0, math.pi + 0.1, -0.1, 0.0, 0.0, 0.0])
+    res = {}
+    for use in (True, False):
+        ctrl = make_controller("lqr_upright", {}, LAB, dt=DT, force_limit=40.0, rail_length=1.0)
+        tr = simulate(LAB, x0, 4.0, dt_out=DT, controller=_NoisyPositionsLoop(ctrl, use, seed=0),
+                      control_period=DT, force_limit=40.0, method="rk4", dt=1e-3,
+                      end_stops=EndStops.for_plant(LAB, 1.0))
+        late = tr.t >= 3.0
+        res[use] = (max(np.max(np.abs(tr.x[late, 1] - math.pi)), np.max(np.abs(tr.x[late, 2]))),
+                    np.max(np.abs(tr.x[late, 3:])), np.max(np.abs(tr.x[:, 0])))
+    angle, rate, cart = res[True]
+    assert angle < 0.01 and cart < 0.1, res
+    assert angle < 0.6 * res[False][0] and rate < 0.5 * res[False][1], res
