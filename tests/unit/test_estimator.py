@@ -421,3 +421,19 @@ def test_closed_loop_balance_from_noisy_positions_only():
     angle, rate, cart = res[True]
     assert angle < 0.01 and cart < 0.1, res
     assert angle < 0.6 * res[False][0] and rate < 0.5 * res[False][1], res
+
+
+def test_samples_at_100_hz_with_control_at_200_hz_predict_fills_the_gaps(regular):
+    """Positions every 10 ms, commands every 5 ms (set_force): the predictions at the control ticks
+    between samples converge to the true states too (measured: 4.8e-6 m/s, 2.7e-5 rad/s, positions
+    1.3e-7 after 0.1 s)."""
+    times, forces, X = regular
+    est = StateEstimator(LAB)
+    est.reset(times[0], X[0, :3], force=forces[0])
+    worst = np.zeros(6)
+    for k in range(1, len(times)):
+        xh = est.update(times[k], X[k, :3]) if k % 2 == 0 else est.predict(times[k])
+        if times[k] >= 0.1:
+            worst = np.maximum(worst, np.abs(xh - X[k]))
+        est.set_force(times[k], forces[k])
+    assert np.all(worst[:3] < 1e-6) and worst[3] < 2e-5 and np.all(worst[4:] < 1e-4), worst
