@@ -437,3 +437,14 @@ def test_samples_at_100_hz_with_control_at_200_hz_predict_fills_the_gaps(regular
             worst = np.maximum(worst, np.abs(xh - X[k]))
         est.set_force(times[k], forces[k])
     assert np.all(worst[:3] < 1e-6) and worst[3] < 2e-5 and np.all(worst[4:] < 1e-4), worst
+
+
+def test_set_force_before_the_first_sample_is_kept(regular):
+    times, forces, X = regular
+    a, b, c = StateEstimator(LAB), StateEstimator(LAB), StateEstimator(LAB)
+    a.set_force(-1.0, 6.0)
+    a.update(times[0], X[0, :3])
+    b.update(times[0], X[0, :3], force=6.0)
+    c.update(times[0], X[0, :3])                                  # no force known: 0 N
+    np.testing.assert_array_equal(a.predict(times[1]), b.predict(times[1]))
+    assert np.max(np.abs(a.predict(times[1]) - c.predict(times[1]))) > 1e-3

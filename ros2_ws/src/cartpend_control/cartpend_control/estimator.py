@@ -345,6 +345,7 @@ class StateEstimator:
         self._t_ref = 0.0
         self._t = 0.0                          # relative time of the estimate
         self._initialised = False
+        self._pending_force = 0.0              # set_force before the first sample
         self.resets = 0
         self.last_reset_reason = ""
         self.repeats = 0
@@ -365,14 +366,17 @@ class StateEstimator:
         """Start the filter at stamp t (s) from positions q (3,) and, if known, rates qd (3,).
 
         Without qd the rates start at 0 with ``initial_*_velocity_std``.  ``force`` (N): the force
-        acting from t (default: the one acting before the reset, 0 at the first).
+        acting from t (default: the one acting before the reset; at the first, the last one given to
+        set_force, else 0).
         Returns the estimate (6,).
         """
         t = _finite("t", t, "s")
         q = _vec3("q", q, "m, rad, rad")
         qd = None if qd is None else _vec3("qd", qd, "m/s, rad/s, rad/s")
-        f = self._force_at(self._t) if (force is None and self._initialised) else \
-            (0.0 if force is None else _finite("force", force, "N"))
+        if force is not None:
+            f = _finite("force", force, "N")
+        else:
+            f = self._force_at(self._t) if self._initialised else self._pending_force
         self._reset(t, q, qd, f)
         return self._output(q, qd)
 
@@ -381,13 +385,12 @@ class StateEstimator:
 
         Entries starting at or after t are replaced (a newer command supersedes them); a t before
         the current estimate's time counts from that time (the past is already integrated).
+        Before the first sample, the force is kept as the one acting at the first reset/update.
         """
         t = _finite("t", t, "s")
         force = _finite("force", force, "N")
         if not self._initialised:
-            self._t_ref = t
-            self._t = 0.0
-            self._ts[0], self._fs[0], self._n = 0.0, force, 1
+            self._pending_force = force            # the force at the first reset() / update()
             return
         tr = max(t - self._t_ref, self._t)
         self._prune(self._t)
@@ -426,7 +429,7 @@ class StateEstimator:
         if self._source == "estimate":
             qd = None                                   # measured rates are ignored
         if not self._initialised:
-            self._reset(t, q, qd, 0.0 if force is None else force)
+            self._reset(t, q, qd, self._pending_force if force is None else force)
             self.last_reset_reason = "first sample"
             return self._output(q, qd)
         tr = t - self._t_ref
