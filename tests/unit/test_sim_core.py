@@ -18,7 +18,7 @@ from cartpend_bringup.presets import load_preset
 from cartpend_sim.integrate.stepper import EndStops
 from cartpend_sim.model.params import ParameterError, PlantParams
 from cartpend_sim.sim_core import (WATCHDOG_OK, WATCHDOG_TRIPPED, WATCHDOG_WAITING, CommandResult, ConfigError,
-                                   RealtimeSchedule, SimConfig, SimCore, sleep_until_ns)
+                                   LockstepPacer, RealtimeSchedule, SimConfig, SimCore, sleep_until_ns)
 from cartpend_sim.urdf import robot_description
 
 import reference_model as ref
@@ -513,3 +513,94 @@ def test_the_packaged_urdf_is_the_lab_preset_generated():
     assert shipped == expected, ("urdf/cartpend_lab.urdf is out of date: regenerate it with python -m "
                                  "cartpend_sim.urdf --params-file .../lab.yaml -o .../cartpend_lab.urdf")
     assert PlantParams.from_ros_params(flat) == LAB
+
+
+# ------------------------------------------------------------------------------------------------ lost commands
+def test_realtime_missed_answers_are_counted_from_gaps_in_the_answered_stamps():
+    core = make(mode="realtime", physics_rate=1000.0, publish_rate=500.0, command_timeout=1.0)
+    period = 2 * MS
+    dropped, answered = 0, 0
+    for k in range(1, 400):           # a controller at 200 Hz answers the latest state: gaps of 2, 3, 2, 3 ...
+        core.step(2)
+        if k % 5 not in (0, 2):
+            continue
+        answered += 1
+        if answered % 10 == 0 and answered > 20:
+            dropped += 1              # this answer is lost on the way
+            continue
+        assert core.apply_command(1.0, k * period) == CommandResult.ACCEPTED
+    assert dropped > 10 and core.counters.missed == dropped
+    assert core.counters.out_of_order == core.counters.off_grid == 0
+    core.apply_command(1.0, (k - 7) * period)           # an older state than one answered: out of order
+    core.apply_command(1.0, k * period + 1)             # no state has this stamp
+    core.apply_command(1.0, (k + 5) * period)           # a state not published yet
+    assert core.counters.out_of_order == 1 and core.counters.off_grid == 2
+    assert core.counters.accepted == answered - dropped + 3   # realtime still accepts whatever the stamp
+
+
+def test_lockstep_states_advanced_without_their_answer_are_missed():
+    core = make(mode="lockstep", command_timeout=1.0)
+    core.apply_command(1.0, core.time_ns)
+    core.advance_period()
+    assert core.counters.missed == 0
+    core.trip_watchdog()                     # the node's wall watchdog: free-run three periods unanswered
+    for _ in range(3):
+        core.advance_period()
+    assert core.counters.missed == 3
+    core.advance_period(expect_answer=False)  # simulator/step while paused: nobody was expected to answer
+    assert core.counters.missed == 3
+
+
+# ------------------------------------------------------------------------------------------------ lockstep pacing
+def _paced_run(pacer, answer_ns, periods, latency_ns=50_000):
+    """A lockstep loop: the controller needs ``answer_ns(k)`` of wall time to answer state k, the pacer holds
+    the next period back; waking up costs ``latency_ns``.  Returns the wall instants of the periods."""
+    now, taken = 0, []
+    for k in range(periods):
+        now += answer_ns(k)
+        wait = pacer.wait_ns(now)
+        if wait:
+            now += wait + latency_ns
+        pacer.took(now)
+        taken.append(now)
+    return np.array(taken)
+
+
+def _max_sim_advance_over(taken, window_ns, period_ns):
+    """Largest simulated time (ns) advanced within any wall window of ``window_ns``."""
+    ends = np.searchsorted(taken, taken + window_ns, side="right")
+    return int((ends - np.arange(len(taken))).max()) * period_ns
+
+
+@pytest.mark.parametrize("rtf", [1.0, 0.5, 3.0])
+def test_lockstep_pacer_never_runs_faster_than_max_realtime_factor(rtf):
+    period = 2 * MS
+    pacer = LockstepPacer(rtf, period, slack_ns=20 * MS)
+    taken = _paced_run(pacer, lambda k: 100_000, 5000)        # a fast controller: 0.1 ms per answer
+    wall = taken[-1] - taken[0]
+    assert (len(taken) - 1) * period / wall == pytest.approx(rtf, rel=0.01)   # the bound, without drift
+    for window in (10 * MS, 100 * MS, 1000 * MS):
+        assert _max_sim_advance_over(taken, window, period) <= rtf * (window + 20 * MS) + period
+
+
+def test_lockstep_pacer_on_a_slow_machine_drops_below_one_then_does_not_race_to_catch_up():
+    period = 2 * MS
+    pacer = LockstepPacer(1.0, period, slack_ns=20 * MS)
+    slow = lambda k: 5 * MS if k < 1000 else 100_000          # 5 ms per answer, then fast again  # noqa: E731
+    taken = _paced_run(pacer, slow, 3000)
+    first = taken[999] - taken[0]
+    assert 999 * period / first == pytest.approx(0.4, rel=0.01)   # slower than real time: rtf = 2 / 5
+    after = taken[1000:]
+    # back to fast answers: at most the slack (20 ms) is made up, then real time again
+    assert _max_sim_advance_over(after, 100 * MS, period) <= 100 * MS + 20 * MS + period
+    assert (len(after) - 1) * period / (after[-1] - after[0]) == pytest.approx(1.0, rel=0.02)
+
+
+def test_lockstep_pacer_rejects_meaningless_settings():
+    for bad in (0.0, -1.0, float("inf"), float("nan")):
+        with pytest.raises(ValueError, match="max_realtime_factor must be finite and > 0"):
+            LockstepPacer(bad, 2 * MS)
+    p = LockstepPacer(1.0, 2 * MS)
+    assert p.wait_ns(123) == 0            # nothing taken yet: the first period may go at once
+    p.took(1000)
+    assert p.wait_ns(1000) == 2 * MS and p.wait_ns(1000 + 2 * MS) == 0

@@ -14,3 +14,7 @@ string mode               # realtime | lockstep
 uint64 steps              # physics steps taken since the last reset
 uint32 rejected_commands  # commands rejected (non-finite, stale, ...)
 string message
+uint32 missed_commands        # states that never got their command (lockstep: advanced by the watchdog; realtime: estimated from gaps in the answered stamps)
+uint32 out_of_order_commands  # realtime: commands answering an older state than one answered before
+uint32 suppressed_nonfinite   # values not published because they were not finite (should stay 0)
+float64 max_realtime_factor   # lockstep pacing bound, sim s per wall s (0: unpaced)

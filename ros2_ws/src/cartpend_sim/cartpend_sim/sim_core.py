@@ -48,6 +48,7 @@ __all__ = [
     "SimCore",
     "CommandResult",
     "RealtimeSchedule",
+    "LockstepPacer",
     "sleep_until_ns",
     "WATCHDOG_WAITING",
     "WATCHDOG_OK",
@@ -384,6 +385,11 @@ def _make_stepper(p: PlantParams, end_stops: EndStops | None):
 
 # --------------------------------------------------------------------------------------------------
 
+ANSWER_GAP_HISTORY = 32     # realtime: gaps (control periods) between answered states averaged
+ANSWER_GAP_MIN_HISTORY = 8  # ... before missed answers are estimated
+ANSWER_GAP_FACTOR = 1.6     # a gap longer than this times the mean recent gap means answers were missed
+
+
 class CommandResult:
     """What :meth:`SimCore.apply_command` did with a command."""
 
@@ -407,6 +413,10 @@ class Counters:
     contact_steps: int = 0
     halts: int = 0
     resets: int = 0
+    missed: int = 0          # states that never got their command (lockstep: advanced unanswered by the
+                             # watchdog; realtime: estimated from gaps in the answered stamps)
+    out_of_order: int = 0    # realtime: a command answering an older state than one answered before
+    off_grid: int = 0        # realtime: a command stamped with no published state's stamp (or a future one)
 
     @property
     def rejected(self) -> int:
@@ -452,6 +462,8 @@ class SimCore:
         self.paused = False
         self._answered = False           # lockstep: the latest state has its command
         self._last_answered_ns = None    # lockstep: stamp of the previous answered state
+        self._last_answer_period = None  # realtime: control period index of the newest answered state
+        self._answer_gaps: deque[int] = deque(maxlen=ANSWER_GAP_HISTORY)   # realtime: recent regular gaps
 
     # ------------------------------------------------------------------ configuration
     def _install(self, plant: PlantParams, config: SimConfig) -> None:
@@ -622,12 +634,43 @@ class SimCore:
                 self.counters.duplicate += 1
                 return CommandResult.DUPLICATE
             self._answered = True
+        else:
+            self._note_answer(stamp_ns)
         self.counters.accepted += 1
         self.commanded_force = force
         self._pending.append((self._k + self.config.delay_steps, force))
         if self.config.delay_steps == 0:
             self._take_effect()
         return CommandResult.ACCEPTED
+
+    def _note_answer(self, stamp_ns: int | None) -> None:
+        """Realtime: count commands lost on the way (or states lost on the way to the controller) from the
+        sequence of answered states.  A controller answers the latest state it has, at its own rate, so the
+        answered stamps advance by a roughly constant number of control periods; a gap longer than
+        ``ANSWER_GAP_FACTOR`` times the mean of the recent regular gaps counts ``round(gap / mean) - 1``
+        missed answers.  Out-of-order and off-grid stamps are counted apart.  Commands are still accepted
+        whatever their stamp (the realtime contract)."""
+        if stamp_ns is None:
+            return
+        k = round(stamp_ns * 1e-9 * self.config.publish_rate) if abs(stamp_ns) < 1 << 62 else -1
+        if not 0 <= k * self.config.substeps <= self._k or self.step_time_ns(k * self.config.substeps) != stamp_ns:
+            self.counters.off_grid += 1
+            return
+        last = self._last_answer_period
+        if last is not None and k < last:
+            self.counters.out_of_order += 1
+            return
+        self._last_answer_period = k
+        if last is None or k == last:
+            return
+        gap = k - last
+        gaps = self._answer_gaps
+        if len(gaps) >= ANSWER_GAP_MIN_HISTORY:
+            mean = sum(gaps) / len(gaps)
+            if gap > ANSWER_GAP_FACTOR * mean:
+                self.counters.missed += max(1, round(gap / mean) - 1)
+                return
+        gaps.append(gap)
 
     def _take_effect(self) -> None:
         while self._pending and self._pending[0][0] <= self._k:
@@ -717,12 +760,16 @@ class SimCore:
                             f"integration halted at the last finite state; reset to recover")
         self.applied_force = 0.0
 
-    def advance_period(self) -> int:
+    def advance_period(self, expect_answer: bool = True) -> int:
         """One control period (``substeps`` physics steps) with the held command; lockstep bookkeeping.
 
         Clears the *answered* mark: the new latest state waits for its own command.  Returns the
-        physics steps taken (fewer than ``substeps`` only if the state became non-finite).
+        physics steps taken (fewer than ``substeps`` only if the state became non-finite).  A state
+        advanced without its answer counts as missed (``counters.missed``) unless ``expect_answer`` is
+        false (``simulator/step`` while paused).
         """
+        if not self._answered and expect_answer:
+            self.counters.missed += 1
         if self._answered:
             self._last_answered_ns = self.time_ns
         self._answered = False
@@ -753,6 +800,8 @@ class SimCore:
         self._clear_command()
         self._last_answered_ns = self.time_ns   # a late answer to the replaced state is a harmless duplicate
         self._answered = False
+        self._last_answer_period = None
+        self._answer_gaps.clear()
         self._k += int(skip_steps)
         self._steps = 0
         self.counters.resets += 1
@@ -829,6 +878,60 @@ class RealtimeSchedule:
         while self.due(t - 1) >= target:
             t -= 1
         return t
+
+
+class LockstepPacer:
+    """Lockstep with ``max_realtime_factor``: the earliest wall-clock instant of the next control period.
+
+    Simulated time advances by one control period per answered state, never faster than
+    ``max_realtime_factor`` simulated seconds per wall second: period n may be taken from
+    ``anchor + n * period / max_realtime_factor`` on (absolute deadlines, so that the rate does not drift).
+    When the loop runs late (the controller or the machine is slow), up to ``slack_ns`` of lateness is
+    made up by taking the next periods at once; lateness beyond that is forgiven (the anchor moves), so
+    that after a stall the simulation does not race to catch up.  Hence over any wall interval T the
+    simulated time advances by at most ``max_realtime_factor * (T + slack) + one period``, and on a slow
+    machine the real-time factor simply drops below the bound; the physics never changes.
+
+    Parameters
+    ----------
+    max_realtime_factor : float
+        > 0, simulated seconds per wall second.
+    period_ns : int
+        The control period, ns of simulated time.
+    slack_ns : int
+        Lateness that is made up, wall ns.
+    """
+
+    def __init__(self, max_realtime_factor: float, period_ns: int, slack_ns: int = 20_000_000):
+        if not (math.isfinite(max_realtime_factor) and max_realtime_factor > 0):
+            raise ValueError(f"max_realtime_factor must be finite and > 0, got {max_realtime_factor!r}")
+        if int(period_ns) <= 0 or int(slack_ns) < 0:
+            raise ValueError(f"period_ns must be > 0 and slack_ns >= 0, got {period_ns!r}, {slack_ns!r}")
+        self.max_realtime_factor = float(max_realtime_factor)
+        self.spacing_ns = int(period_ns) / self.max_realtime_factor   # wall ns per control period
+        self.slack_ns = int(slack_ns)
+        self._next: float | None = None    # earliest wall instant of the next period (None: at once)
+        self.taken = 0
+
+    def restart(self) -> None:
+        """Forget the schedule: the next period may be taken at once."""
+        self._next = None
+
+    def due_ns(self) -> int | None:
+        """Earliest monotonic ns of the next period, or None (at once)."""
+        return None if self._next is None else math.ceil(self._next)
+
+    def wait_ns(self, now_ns: int) -> int:
+        """How long the next period must still wait at ``now_ns``, ns (0: it may be taken now)."""
+        due = self.due_ns()
+        return 0 if due is None else max(0, due - int(now_ns))
+
+    def took(self, now_ns: int) -> None:
+        """A period was taken at ``now_ns`` (which must not be before :meth:`due_ns`)."""
+        now = int(now_ns)
+        base = now if self._next is None else max(self._next, now - self.slack_ns)
+        self._next = base + self.spacing_ns
+        self.taken += 1
 
 
 def sleep_until_ns(deadline_ns: int, spin_ns: int = 200_000, clock=time.monotonic_ns, sleep=time.sleep) -> int:

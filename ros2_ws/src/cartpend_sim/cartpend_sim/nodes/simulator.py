@@ -38,8 +38,8 @@ from std_msgs.msg import String
 from std_srvs.srv import SetBool
 
 from ..model.params import PLANT_PREFIX, ParameterError, PlantParams
-from ..sim_core import (WATCHDOG_TRIPPED, WATCHDOG_WAITING, CommandResult, ConfigError, RealtimeSchedule,
-                        SimConfig, SimCore, sleep_until_ns)
+from ..sim_core import (WATCHDOG_TRIPPED, WATCHDOG_WAITING, CommandResult, ConfigError, LockstepPacer,
+                        RealtimeSchedule, SimConfig, SimCore, sleep_until_ns)
 from ..urdf import JOINT_NAMES, robot_description
 
 __all__ = ["Simulator", "main", "make_executor", "spin"]
@@ -56,6 +56,7 @@ PUBLISH_LOG_SIZE = 1 << 16          # publish instants kept for the timing stati
 PACING_SPIN_NS = 200_000            # realtime, thread scheduler: yield-loop this long before a deadline
 PACING_IDLE_S = 0.01                # realtime, thread scheduler: poll interval while paused or halted
 REPEAT_WAITING_STATE_S = 1.0        # lockstep, before any answer: repeat the waiting state this often
+PACER_SLACK_NS = 20_000_000         # lockstep with max_realtime_factor: lateness made up at once (wall ns)
 # Parameters of the controller node that a shared `/**:` preset section gives the simulator too.
 _CONTROLLER_PARAMS = {"controller", "control_rate", "state_timeout"}
 _RESERVED_PARAMS = {"use_sim_time", "start_type_description_service"}
@@ -185,6 +186,8 @@ class Simulator(Node):
         self._suppressed_reported = 0
 
         self._stamp_offset_ns = 0       # realtime: ROS time of sim time 0 (stamps = offset + sim time)
+        self._pacer = None              # lockstep with max_realtime_factor > 0: LockstepPacer
+        self._reported_missed = 0
         if self._lockstep:
             self._armed = False         # a controller has answered once: the wall watchdog is live
             self._free_running = False
@@ -192,8 +195,16 @@ class Simulator(Node):
             self._subscribers_seen = 0
             period = min(c.command_timeout / 4.0, 0.05)
             self._watchdog_timer = self.create_timer(period, self._on_lockstep_watchdog, clock=self._steady)
-            self._free_run_timer = self.create_timer(1.0 / c.publish_rate, self._on_free_run,
+            # free-running (watchdog) at real-time pace, or slower if max_realtime_factor says so
+            free_rtf = min(1.0, c.max_realtime_factor) if c.max_realtime_factor > 0 else 1.0
+            self._free_run_timer = self.create_timer(1.0 / (c.publish_rate * free_rtf), self._on_free_run,
                                                      clock=self._steady, autostart=False)
+            if c.max_realtime_factor > 0:
+                self._pacer = LockstepPacer(c.max_realtime_factor, self.core.step_time_ns(c.substeps),
+                                            PACER_SLACK_NS)
+                self._pacer_wake = threading.Event()
+                self._pacing_thread = threading.Thread(target=self._lockstep_pacing_loop,
+                                                       name="simulator lockstep pacing", daemon=True)
         else:
             catchup = max(1, int(CATCHUP_SECONDS * c.publish_rate)) * c.substeps
             self._schedule = RealtimeSchedule(c.physics_rate, catchup, quantum=c.substeps)
@@ -399,11 +410,15 @@ class Simulator(Node):
         msg.mode = c.mode
         msg.steps = core.steps
         msg.rejected_commands = core.counters.rejected
+        msg.missed_commands = core.counters.missed
+        msg.out_of_order_commands = core.counters.out_of_order
+        msg.suppressed_nonfinite = self.suppressed_nonfinite
+        msg.max_realtime_factor = float(c.max_realtime_factor)
         msg.message = self._summary()
         self._pub_status.publish(msg)
 
     def _summary(self) -> str:
-        core = self.core
+        core, c = self.core, self.core.config
         if core.halted:
             return "HALTED: " + core.halt_reason
         if core.paused:
@@ -413,6 +428,9 @@ class Simulator(Node):
                 return "free-running with zero force: no command answering the latest state (watchdog)"
             if not core.answered:
                 return f"waiting for the force_command stamped t = {core.time:.6g} s"
+            if self._pacer is not None:
+                return (f"stepping, paced to at most {c.max_realtime_factor:g} x wall time "
+                        f"(real-time factor {self.real_time_factor:.3g})")
             return "stepping"
         if core.watchdog == WATCHDOG_WAITING:
             return "running; no force_command yet (force 0)"
@@ -458,13 +476,20 @@ class Simulator(Node):
             entry("rail", OK, "cart within the rail" if c.end_stops else "end stops off", vals)
         rejected = n.rejected
         vals = [("rejected_nonfinite", n.rejected_nonfinite), ("stale", n.stale), ("duplicate", n.duplicate),
-                ("accepted", n.accepted)]
-        if rejected > self._reported_rejections:
+                ("accepted", n.accepted), ("missed", n.missed), ("out_of_order", n.out_of_order),
+                ("off_grid", n.off_grid)]
+        if n.missed > self._reported_missed:
+            how = ("advanced by the watchdog without their answer" if self._lockstep else
+                   "estimated from gaps in the stamps of the answered states")
+            entry("input", WARN, f"{n.missed - self._reported_missed} state(s) never got their force_command since "
+                  f"the last report ({how}): commands or states lost on the way", vals)
+        elif rejected > self._reported_rejections:
             entry("input", WARN, f"{rejected - self._reported_rejections} force command(s) rejected since the last "
                   f"report (non-finite force, or a stamp that is not the latest state's in lockstep)", vals)
         else:
             entry("input", OK, "no rejected commands since the last report", vals)
         self._reported_rejections = rejected
+        self._reported_missed = n.missed
         entry("timing", *self._timing_report())
         vals = [("mode", c.mode), ("stepper", core.stepper_name), ("physics_rate_Hz", c.physics_rate),
                 ("sim_time_s", core.time), ("steps_since_reset", core.steps), ("paused", core.paused),
@@ -497,6 +522,9 @@ class Simulator(Node):
                      ("jitter_ms_p99", float(np.percentile(jitter, 99))), ("jitter_ms_max", float(jitter.max()))]
         if self._lockstep:
             message = "lockstep: sim time advances with the controller's answers"
+            if self._pacer is not None:
+                vals.append(("max_realtime_factor", c.max_realtime_factor))
+                message += f", at most {c.max_realtime_factor:g} x wall time"
         else:
             vals.append(("slipped_steps", self._schedule.slipped))
             if self._schedule.slipped > self._slipped_seen:
@@ -590,6 +618,41 @@ class Simulator(Node):
             return
         self._publish_state()
 
+    def _advance_when_due(self) -> None:
+        """Lockstep, the latest state answered: advance now, or (max_realtime_factor) as soon as the pacer
+        allows; then the pacing thread does it."""
+        pacer = self._pacer
+        if pacer is None:
+            self._advance_lockstep()
+            return
+        now = time.monotonic_ns()
+        if pacer.wait_ns(now) == 0:
+            pacer.took(now)
+            self._advance_lockstep()
+        else:
+            self._pacer_wake.set()
+
+    def _lockstep_pacing_loop(self) -> None:
+        """Lockstep with max_realtime_factor: wait for an answered state whose period is not due yet, sleep
+        to its instant (absolute, monotonic), then advance under the lock."""
+        core, pacer, wake, stop = self.core, self._pacer, self._pacer_wake, self._stop_pacing
+        while not stop.is_set() and self.context.ok():
+            if not wake.wait(PACING_IDLE_S * 10):
+                continue
+            wake.clear()
+            with self._lock:
+                due = pacer.due_ns() if core.ready_to_advance else None
+            if due is None:
+                continue
+            sleep_until_ns(due, PACING_SPIN_NS)
+            if not stop.is_set():
+                self._on_pacer_due()
+
+    @_callback
+    def _on_pacer_due(self) -> None:
+        if self.core.ready_to_advance:   # still answered (not reset, paused or halted meanwhile)
+            self._advance_when_due()
+
     @_callback
     def _on_lockstep_watchdog(self) -> None:
         core = self.core
@@ -648,7 +711,7 @@ class Simulator(Node):
         self._armed = True
         self._stop_free_run()
         if core.ready_to_advance:
-            self._advance_lockstep()
+            self._advance_when_due()
 
     def _on_halt(self) -> None:
         self.get_logger().error(self.core.halt_reason)
@@ -695,7 +758,7 @@ class Simulator(Node):
             if was and self._lockstep:
                 self._last_pub_wall = time.monotonic_ns()
                 if core.ready_to_advance:
-                    self._advance_lockstep()
+                    self._advance_when_due()
             elif was:
                 self._anchor_realtime()
         return response
@@ -736,7 +799,7 @@ class Simulator(Node):
                                     f"clock); wait longer, or run with mode lockstep to step freely")
                 return response
         for i in range(n):
-            if core.advance_period() < self._substeps:
+            if core.advance_period(expect_answer=False) < self._substeps:
                 self._on_halt()
                 response.success = False
                 response.message = f"halted after {i} of {n} control periods: {core.halt_reason}"
