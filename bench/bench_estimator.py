@@ -16,7 +16,8 @@ Tables
 2. ``swingup``: ``trajopt_swingup`` on the lab preset, closed loop at 200 Hz (ZOH, RK4 at 1 ms,
    rail end stops) where the controller sees the true state (``full state``), or the estimate from
    noisy positions only (0.5 mm, 1 mrad; the estimator with its defaults, given the force it
-   commanded), or backward finite differences of the same noisy positions; on the nominal plant
+   commanded), the same with samples at 100 Hz only (the control ticks between samples get
+   ``predict``), or backward finite differences of the same noisy positions; on the nominal plant
    and on plants with parameter errors (the controller and the estimator keep the nominal model).
    Columns: time to upright (|q2 - pi|, |q3| < 0.05 rad for 2 s), the RMS and largest velocity
    error of what the controller saw during the swing-up (0.1 s to 2.5 s) and in balance (2.5 s to
@@ -54,6 +55,7 @@ NOISE = np.array([5e-4, 1e-3, 1e-3])
 FORCE_LIMIT = 40.0
 T_SWING = 6.0                    # s of closed loop
 REPEATS = 7
+MODES = ("full state", "estimator", "estimator, 100 Hz samples", "finite differences")
 
 
 def _per_call_us(fn, n):
@@ -135,6 +137,7 @@ class _EstimatedLoop:
 
     def __init__(self, ctrl, mode: str, seed: int):
         self.ctrl, self.mode = ctrl, mode
+        self.k = 0
         self.est = StateEstimator(PLANT)
         self.rng = np.random.default_rng(seed)
         self.log: list[np.ndarray] = []
@@ -152,6 +155,13 @@ class _EstimatedLoop:
         q = x[:3] + self.rng.standard_normal(3) * NOISE
         if self.mode == "estimator":
             return self.est.reset(t, q, force=0.0) if first else self.est.update(t, q, force=self.u)
+        if self.mode == "estimator, 100 Hz samples":
+            # samples at every other control tick; in between the controller gets the prediction
+            # under its own commands (set_force after each evaluation)
+            self.k = 0 if first else self.k + 1
+            if first:
+                return self.est.reset(t, q, force=0.0)
+            return self.est.update(t, q) if self.k % 2 == 0 else self.est.predict(t)
         qd = np.zeros(3) if self.q_prev is None else (q - self.q_prev) / DT
         self.q_prev = q
         return np.concatenate([q, qd])
@@ -160,6 +170,8 @@ class _EstimatedLoop:
         seen = self._seen(t, np.asarray(x, dtype=float))
         self.log.append(np.concatenate([[t], x, seen]))
         self.u = float(np.clip(self.ctrl(t, seen), -FORCE_LIMIT, FORCE_LIMIT))
+        if self.mode == "estimator, 100 Hz samples":
+            self.est.set_force(t, self.u)
         return self.u
 
 
@@ -203,7 +215,7 @@ def _swingup() -> list[dict]:
 
     rows = []
     for pname, pt in _plants().items():
-        for mode in ("full state", "estimator", "finite differences"):
+        for mode in MODES:
             tr, L, wall = _closed_loop(pt, mode, seed=1)
             t, err = L[:, 0], L[:, 10:13] - L[:, 4:7]
             sw, bal = (t >= 0.1) & (t < 2.5), t >= 2.5
@@ -212,7 +224,8 @@ def _swingup() -> list[dict]:
             rows.append({
                 "plant": pname, "controller sees": mode,
                 "upright_s": round(tsu, 3) if math.isfinite(tsu) else "never",
-                "swing rms v err [m/s, rad/s, rad/s]": np.sqrt(np.mean(err[sw] ** 2, axis=0)).round(4).tolist(),
+                "swing rms v err [m/s, rad/s, rad/s]":
+                    np.sqrt(np.mean(err[sw] ** 2, axis=0)).round(4).tolist(),
                 "swing max v err": np.abs(err[sw]).max(axis=0).round(3).tolist(),
                 "balance rms v err": np.sqrt(np.mean(err[bal] ** 2, axis=0)).round(4).tolist(),
                 "final |q2-pi|, |q3| rad": [round(float(abs(_wrap(xf[1] - math.pi))), 4),
@@ -231,7 +244,7 @@ def _seeds() -> list[dict]:
 
     rows = []
     for pname, pt in _plants().items():
-        for mode in ("estimator", "finite differences"):
+        for mode in MODES[1:]:
             times = []
             for seed in range(SEEDS):
                 tr, _, _ = _closed_loop(pt, mode, seed=100 + seed)
