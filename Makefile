@@ -6,7 +6,7 @@ SHELL := /bin/bash
 ifneq ($(ROS_AUTOMATIC_DISCOVERY_RANGE),OFF)
 export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
 endif
-export ROS_DOMAIN_ID ?= $(shell echo $$(( 1 + $$PPID % 100 )))
+export ROS_DOMAIN_ID ?= $(shell echo $$(( 101 + $$PPID % 100 )))
 PYTEST_ARGS ?=
 
 .PHONY: help setup demo test bench clean

@@ -210,12 +210,28 @@ class Monitor:
         m = self._msg("/controller/status")
         return "" if m is None else m.phase
 
+    @property
+    def controller(self) -> str:
+        """The active controller named by the latest controller/status."""
+        m = self._msg("/controller/status")
+        return "" if m is None else m.controller
+
     def control_time(self) -> float:
         """Sim time since the swing-up controller was selected, s."""
         last = self.last_state
         if self.switched_at is None or last is None:
             return 0.0
         return last - self.switched_at
+
+
+def demo_domain_id(flag: int | None, env_value: str | None) -> int:
+    """The run's ROS domain: ``--domain-id``, else an exported ``ROS_DOMAIN_ID`` (so that a user who set
+    one can watch the run from another terminal), else 101 + pid % 100 (apart from the tests' 1..100)."""
+    if flag is not None:
+        return flag
+    if env_value is not None and env_value.strip().isdigit() and 0 <= int(env_value) <= 232:
+        return int(env_value)
+    return 101 + os.getpid() % 100
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -235,7 +251,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="simulator mode (default realtime; lockstep runs on sim time)")
     p.add_argument("-o", "--out", default="out/demo", metavar="DIR", help="output directory (default out/demo)")
     p.add_argument("--domain-id", type=int, metavar="N",
-                   help="ROS domain id of the run (default: 101 + pid %% 100, apart from the tests' 1..100)")
+                   help="ROS domain id of the run (default: ROS_DOMAIN_ID if exported, else 101 + pid %% 100, "
+                        "apart from the tests' 1..100)")
     p.add_argument("--startup-timeout", type=float, default=60.0, metavar="S",
                    help="how long to wait for each node to come up (default 60 s)")
     p.add_argument("--no-gif", action="store_true", help="skip the animation")
@@ -271,7 +288,7 @@ def main(argv: list[str]) -> int:
 
     preset_name = args.params_file or args.preset
     controller = choose_controller(args.controller, params_file, args.duration)
-    domain_id = args.domain_id if args.domain_id is not None else 101 + os.getpid() % 100
+    domain_id = demo_domain_id(args.domain_id, os.environ.get("ROS_DOMAIN_ID"))
     env = child_env(domain_id)
     os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE",
                                            "FASTDDS_BUILTIN_TRANSPORTS")})
@@ -321,7 +338,8 @@ def main(argv: list[str]) -> int:
         spin_until(lambda: mon.first_state is not None, args.startup_timeout, "waiting for joint_states")
         log(f"demo: simulator up ({time.monotonic() - wall0:.1f} s)")
         procs["controller"] = start(node_command("cartpend_control", "controller") + common +
-                                    ["-p", f"controller:={HOLD}"] + lockstep, env, out / "controller.log")
+                                    ["-p", f"controller:={HOLD}", "-p", f"preload:=[{controller}]"] + lockstep,
+                                    env, out / "controller.log")
         spin_until(lambda: mon.first_command is not None and all(rec.matched(t) for t in RECORDED),
                    args.startup_timeout, "waiting for the controller and the recorder's subscriptions")
         log(f"demo: controller up ({time.monotonic() - wall0:.1f} s), holding the cart with {HOLD}; "
@@ -333,8 +351,13 @@ def main(argv: list[str]) -> int:
         spin_until(future.done, args.startup_timeout, f"switching to {controller}")
         if not future.result().success:
             raise RuntimeError(f"controller/select {controller} failed: {future.result().message}")
+        log(f"demo: {future.result().message}")
+        # the controller builds the new one while the hold keeps control, then switches at a state
+        spin_until(lambda: mon.controller == controller, args.startup_timeout,
+                   f"waiting for the switch to {controller}")
         mon.switched_at = mon.last_state
-        log(f"demo: {future.result().message}; running {args.duration:g} s of sim time")
+        log(f"demo: {controller} in control ({time.monotonic() - wall0:.1f} s); running {args.duration:g} s "
+            "of sim time")
         next_report = 0.0
         run_wall = time.monotonic()
 

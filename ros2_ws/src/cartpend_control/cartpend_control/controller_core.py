@@ -207,6 +207,8 @@ class ControllerCore:
         self.ctrl = controller
         self._clock = clock or (lambda: time.perf_counter())
         self._predictor = Predictor(plant)
+        # load the compiled kernel now (numba's cache, 0.1-1 s), not in the first state callback
+        self._predictor.predict(np.zeros(6), 0.0, 1e-3, 0.0)
         self._estimator_params = dict(estimator_params or {})
         self._estimator = None
         self.counts = dict(states=0, rejected=0, commands=0, saturated=0, stale_answers=0, errors=0,
@@ -232,6 +234,8 @@ class ControllerCore:
         self._applied = None            # the applied force the driver reported with the latest state
         self.last_horizon = 0.0         # s, latency compensation horizon of the last evaluation
         self.jump_message = ""
+        self._eval_typical = 0.0        # s, exponential average of the evaluation time
+        self._stats_cache = (-math.inf, None)
 
     # ---- switching ------------------------------------------------------------------------------
     def install(self, controller) -> None:
@@ -360,8 +364,8 @@ class ControllerCore:
             self.force = 0.0
             self.counts["stale_answers"] += 1
             return self._command(False)
-        if now - self._last_eval_rx < 0.9 * self.dt or self.need_reset:
-            return None
+        if now - self.rx < self.dt or now - self._last_eval_rx < 0.9 * self.dt or self.need_reset:
+            return None          # a state arrived within the period, or this period was evaluated
         # no state crossed the grid for a period (states come slower than the control rate): act on the
         # latest state predicted over its age
         self._evaluate(self.t, self.x, now)
@@ -383,8 +387,7 @@ class ControllerCore:
             # age of the state, our evaluation time, and the transport back to the plant (taken equal
             # to the fastest plant-to-us transport seen, on a common clock; unknown with a foreign one)
             h += self._age(t_state, now)
-            if self.eval_time.n:
-                h += float(np.median(self.eval_time.data[:min(self.eval_time.n, 64)]))
+            h += self._eval_typical
             if abs(self._offset) <= FOREIGN_CLOCK_OFFSET:
                 h += min(max(self._offset, 0.0), 0.005)
         # bounded: a state so old that this bound matters is stale (state_timeout) soon anyway
@@ -412,6 +415,8 @@ class ControllerCore:
         finally:
             elapsed = self._clock() - started
             self.eval_time.add(elapsed)
+            # typical evaluation time for the horizon: an exponential average, robust to one slow call
+            self._eval_typical += 0.05 * (min(elapsed, 2.0 * self.dt) - self._eval_typical)
             self.eval_max = max(self.eval_max, elapsed)
             if elapsed > self.dt:
                 self.counts["over_period"] += 1
@@ -469,10 +474,18 @@ class ControllerCore:
         v, self.eval_max = self.eval_max, 0.0
         return v
 
-    def latency_stats(self) -> dict[str, Any]:
-        """Percentiles (ms) of state ages at evaluation and of state-to-command latencies."""
+    def latency_stats(self, now: float | None = None, max_age: float = 0.5) -> dict[str, Any]:
+        """Percentiles (ms) of state ages at evaluation and of state-to-command latencies.
+
+        With ``now`` (s, any monotonic clock), a result computed less than ``max_age`` s before is
+        reused: the percentiles of 2048 samples cost more than a control period's work."""
+        if now is not None and now - self._stats_cache[0] < max_age:
+            return self._stats_cache[1]
         a, lat = self.age.stats_ms(), self.latency.stats_ms()
-        return {"age_p50_ms": a["p50"], "age_p99_ms": a["p99"], "latency_p50_ms": lat["p50"],
+        out = {"age_p50_ms": a["p50"], "age_p99_ms": a["p99"], "latency_p50_ms": lat["p50"],
                 "latency_p99_ms": lat["p99"], "latency_max_ms": lat["max"],
                 "horizon_ms": self.last_horizon * 1e3,
                 "foreign_clock": bool(math.isfinite(self._offset) and abs(self._offset) > FOREIGN_CLOCK_OFFSET)}
+        if now is not None:
+            self._stats_cache = (now, out)
+        return out

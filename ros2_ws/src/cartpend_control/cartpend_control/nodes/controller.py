@@ -69,6 +69,8 @@ NODE_PARAMS: dict[str, tuple[Any, str, str]] = {
                               "lockstep), best_effort or reliable; always keep-last-1"),
     "effort_topic": ("", "", "if set, also publish the force as std_msgs/Float64MultiArray [force] on this "
                              "topic (ros2_control effort controllers)"),
+    "preload": ([""], "", "controllers built at start-up besides the active one, so that selecting them "
+                          "switches at the next state (building a swing-up takes seconds)"),
 }
 STATE_QOS = ("auto", "best_effort", "reliable")
 #: s: a controller build shorter than this is answered with its result; longer ones are accepted at once
@@ -205,6 +207,13 @@ def _make_node_class():
             self.reset_on_jump = cfg.reset_on_jump
             self.core = ControllerCore(cfg, self._build(get("controller")), self.plant, est_params)
             self._set_realtime(self.core.ctrl)
+            preload = get("preload")
+            if isinstance(preload, str):
+                preload = [preload]
+            if not isinstance(preload, (list, tuple)) or not all(isinstance(n, str) for n in preload):
+                raise ControllerConfigError(f"preload must be a list of controller names, got {preload!r}")
+            # built now, once: a selection then switches at the next state instead of building
+            self._ready = {n: self._build(n) for n in dict.fromkeys(preload) if n and n != self.core.ctrl.name}
             self._pending = None           # (controller or None, error message) from the build thread
             self._building = None          # name being built
             self._build_lock = threading.Lock()
@@ -275,6 +284,9 @@ def _make_node_class():
             if not isinstance(name, str) or name not in registry.CONTROLLERS:
                 return False, (f"unknown controller {name!r}: controller must be one of "
                                f"{', '.join(registry.CONTROLLERS)}")
+            if name in self._ready:        # preloaded: switch at the next state
+                self._install(self._ready.pop(name))
+                return True, f"selected {name}"
             with self._build_lock:
                 if self._building is not None:
                     return False, f"controller {self._building!r} is still being built; try again when it is"
@@ -336,6 +348,9 @@ def _make_node_class():
             return SetParametersResult(successful=True)
 
         def _install(self, new) -> None:
+            old = self.core.ctrl
+            if old is not new and old.name not in self._ready:
+                self._ready[old.name] = old      # switching back is immediate too (reset at its next state)
             self._set_realtime(new)
             self.core.install(new)
             self._build_error = ""
@@ -421,7 +436,7 @@ def _make_node_class():
             core = self.core
             st = core.ctrl.status()
             energy_error = st.energy_error if math.isfinite(st.energy_error) else 0.0
-            lat = core.latency_stats()
+            lat = core.latency_stats(now=time.monotonic())
             if core.fault_message:
                 message = core.fault_message
             elif core.x is None:
@@ -551,6 +566,9 @@ def main(args: list[str] | None = None) -> int:
         return 2
     node = executor = None
     code = 0
+    # a controller built in a worker thread (or a planner) holds the GIL in long numpy/CasADi stretches:
+    # hand it to the executor thread sooner than Python's default 5 ms
+    sys.setswitchinterval(0.001)
     try:
         node = node_class()()
         executor = make_executor()
