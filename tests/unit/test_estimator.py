@@ -448,3 +448,18 @@ def test_set_force_before_the_first_sample_is_kept(regular):
     c.update(times[0], X[0, :3])                                  # no force known: 0 N
     np.testing.assert_array_equal(a.predict(times[1]), b.predict(times[1]))
     assert np.max(np.abs(a.predict(times[1]) - c.predict(times[1]))) > 1e-3
+
+
+def test_re_homed_driver_reinitialises_and_converges_again(regular):
+    """At sample 100 the driver's cart coordinate jumps by 0.2 m (re-homed; the motion is the same,
+    and the model does not depend on q1): one reset, then the rates converge again within 0.1 s."""
+    times, forces, X = regular
+    est = StateEstimator(LAB)
+    shift = np.where(np.arange(len(times))[:, None] >= 100, [0.2, 0.0, 0.0, 0.0, 0.0, 0.0], 0.0)
+    Xs = X + shift
+    over = np.concatenate([[0.0], forces[:-1]])
+    xh, _ = run_filter(est, times, Xs, over)
+    assert est.resets == 1 and "jump_threshold" in est.last_reset_reason
+    assert np.max(np.abs(xh[100, 3:] - Xs[100, 3:])) > 0.05          # rates unknown at the reset
+    after = times >= times[100] + 0.1
+    assert np.max(np.abs(xh[after] - Xs[after])[:, 3:]) < 1e-4
