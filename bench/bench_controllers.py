@@ -35,11 +35,15 @@ monte_carlo
     criterion) with the cart never past the rail end (no end-stop contact).  energy_swingup runs
     twice: with its defaults and with ``catch_delay = 1`` (its predicted catch test then models
     the one period of delay of these runs).
+    The runs go through ``cartpend evaluate``'s library (cartpend_bringup.evaluate, stream
+    ``batched``: the draws of the former ``run_many`` of this file) on two local Dask workers.
 """
 from __future__ import annotations
 
 import math
+import pathlib
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -51,17 +55,14 @@ for _pkg in ("cartpend_sim", "cartpend_control", "cartpend_bringup"):
     if _src not in sys.path:
         sys.path.append(_src)
 
+from cartpend_bringup import evaluate  # noqa: E402
 from cartpend_bringup.presets import load_preset  # noqa: E402
-from cartpend_sim.integrate.stepper import EndStops, rk4_step  # noqa: E402
+from cartpend_bringup.evaluate_run import FastPlant, closed_loop  # noqa: E402
 from cartpend_sim.model.params import PlantParams  # noqa: E402
 
 from cartpend_control.base import wrap_angle  # noqa: E402
 from cartpend_control.registry import make_controller  # noqa: E402
 
-try:  # the numba fast path (another package's optional module)
-    from cartpend_sim.model.fast import FastPlant  # noqa: E402
-except ImportError:  # pragma: no cover
-    FastPlant = None
 
 #: the lab preset (config/lab.yaml): plant, rail length (m) and force limit (N)
 _LAB_PLANT, _LAB_FLAT = load_preset("lab")
@@ -80,61 +81,13 @@ def lab_plant() -> PlantParams:
     return _LAB_PLANT
 
 
-def perturbed(p: PlantParams, rng: np.random.Generator, rel: float = 0.1) -> PlantParams:
-    """Every nonzero parameter times U(1 - rel, 1 + rel) (a centre of mass stays on its arm)."""
-    kw = {n: getattr(p, n) * (1.0 + rng.uniform(-rel, rel)) for n in PlantParams.names()
-          if getattr(p, n) != 0.0}
-    for i in (1, 2):
-        com, length = f"link{i}_com", f"link{i}_length"
-        if com in kw:
-            kw[com] = min(kw[com], kw.get(length, getattr(p, length)))
-    return p.replace(**kw)
-
-
 # ---- closed loop ----------------------------------------------------------------------------------
 
-class _Plant:
-    """One plant stepping at h with end stops: numba FastPlant if available, else numpy RK4."""
-
-    def __init__(self, p: PlantParams, rail: float | None):
-        self.stops = EndStops.for_plant(p, rail) if rail is not None else None
-        self.p = p
-        self.fast = FastPlant(p, self.stops) if FastPlant is not None else None
-
-    def step(self, x, u, h):
-        if self.fast is not None:
-            return self.fast.step(x, u, h)
-        return rk4_step(self.p, x, u, h, self.stops)
-
-
-def run_many(plants, controllers, x0s, t_final, *, force_limit, rail, noise=None, delay=0, seed=0):
-    """Closed loops side by side; returns states (R, K+1, 6) and applied forces (R, K) at t_k = k DT."""
-    R = len(plants)
-    K = int(round(t_final / DT))
-    rng = np.random.default_rng(seed)
-    sims = [_Plant(p, rail) for p in plants]
-    X = np.array(x0s, dtype=float).reshape(R, 6)
-    xs = np.empty((R, K + 1, 6))
-    fs = np.empty((R, K))
-    xs[:, 0] = X
-    pending = np.zeros(R)
-    for c, x0 in zip(controllers, X):
-        c.reset(0.0, x0.copy())
-    h = DT / SUBSTEPS
-    for k in range(K):
-        t = k * DT
-        meas = X if noise is None else X + rng.standard_normal((R, 6)) * noise
-        for i in range(R):
-            u = float(np.clip(controllers[i](t, meas[i]), -force_limit, force_limit))
-            if delay:
-                u, pending[i] = pending[i], u
-            fs[i, k] = u
-            x = X[i]
-            for _ in range(SUBSTEPS):
-                x = sims[i].step(x, u, h)
-            X[i] = x
-        xs[:, k + 1] = X
-    return xs, fs
+def run_one(p, controller, x0, t_final, *, force_limit, rail):
+    """One noiseless closed loop (cartpend_bringup.evaluate_run.closed_loop: RK4 substeps, ZOH, end
+    stops); states (K+1, 6) and applied forces (K,) at t_k = k DT."""
+    return closed_loop(p, controller, t_final, dt=DT, substeps=SUBSTEPS, force_limit=force_limit,
+                       rail=rail, x0=x0)
 
 
 def metrics(x, f, *, kind, setpoint=0.0, rail=None):
@@ -199,68 +152,71 @@ def nominal_lab(p, seconds=10.0):
     kw = dict(dt=DT, force_limit=LAB_FORCE_LIMIT, rail_length=LAB_RAIL)
     for name in ("pid_cart", "lqr_hanging"):
         c = make_controller(name, {f"{name}.setpoint": 0.3}, p, **kw)
-        xs, fs = run_many([p], [c], [np.zeros(6)], 8.0, force_limit=LAB_FORCE_LIMIT, rail=LAB_RAIL)
+        xs, fs = run_one(p, c, np.zeros(6), 8.0, force_limit=LAB_FORCE_LIMIT, rail=LAB_RAIL)
         rows.append({"controller": name, "case": "move 0 -> 0.3 m",
-                     **metrics(xs[0], fs[0], kind="move", setpoint=0.3, rail=LAB_RAIL)})
+                     **metrics(xs, fs, kind="move", setpoint=0.3, rail=LAB_RAIL)})
     worst = None
     for s2 in (1, -1):
         for s3 in (1, -1):
             c = make_controller("lqr_upright", {}, p, **kw)
             x0 = [0.0, math.pi + 0.1 * s2, 0.1 * s3, 0, 0, 0]
-            xs, fs = run_many([p], [c], [x0], 5.0, force_limit=LAB_FORCE_LIMIT, rail=LAB_RAIL)
-            m = metrics(xs[0], fs[0], kind="balance", rail=LAB_RAIL)
+            xs, fs = run_one(p, c, x0, 5.0, force_limit=LAB_FORCE_LIMIT, rail=LAB_RAIL)
+            m = metrics(xs, fs, kind="balance", rail=LAB_RAIL)
             starts.append({"dq2_rad": 0.1 * s2, "dq3_rad": 0.1 * s3, **m})
             if worst is None or m["settling_time_s"] > worst[1]["settling_time_s"]:
                 worst = (f"dq2 = {0.1 * s2:+.1f}, dq3 = {0.1 * s3:+.1f} rad", m)
     rows.append({"controller": "lqr_upright", "case": worst[0], **worst[1]})
     c = make_controller("energy_swingup", {}, p, **kw)
-    xs, fs = run_many([p], [c], [np.zeros(6)], seconds, force_limit=LAB_FORCE_LIMIT, rail=LAB_RAIL)
+    xs, fs = run_one(p, c, np.zeros(6), seconds, force_limit=LAB_FORCE_LIMIT, rail=LAB_RAIL)
     rows.append({"controller": "energy_swingup", "case": "from hanging at rest",
-                 **metrics(xs[0], fs[0], kind="balance", rail=LAB_RAIL)})
+                 **metrics(xs, fs, kind="balance", rail=LAB_RAIL)})
     return rows, starts
 
 
-def monte_carlo(p, name, runs, t_final, seed, params=None):
-    """One Monte Carlo row (see the module doc); ``params`` are controller parameters (default {})."""
-    rng = np.random.default_rng(seed)
-    plants = [perturbed(p, rng) for _ in range(runs)]
-    kw = dict(dt=DT, force_limit=LAB_FORCE_LIMIT, rail_length=LAB_RAIL)
-    params = dict(params or {})
-    ctrls = [make_controller(name, params, p, **kw) for _ in range(runs)]
+def monte_carlo_campaign(name, runs, t_final, seed, params=None, label=None):
+    """The campaign (cartpend_bringup.evaluate) of one Monte Carlo row: the ``batched`` stream is
+    this file's former ``run_many`` layout (plants from default_rng(seed), noise from
+    default_rng(seed + 1), one (runs, 6) draw per period), so the rows are those measured before."""
     if name == "lqr_upright":
         signs = [(1, 1), (1, -1), (-1, 1), (-1, -1)]
-        x0s = [[0.0, math.pi + 0.1 * signs[i % 4][0], 0.1 * signs[i % 4][1], 0, 0, 0] for i in range(runs)]
+        initial = {"cycle": [[0.0, math.pi + 0.1 * a, 0.1 * b, 0, 0, 0] for a, b in signs]}
     else:
-        x0s = [np.zeros(6)] * runs
-    xs, fs = run_many(plants, ctrls, x0s, t_final, force_limit=LAB_FORCE_LIMIT, rail=LAB_RAIL,
-                      noise=NOISE_SIGMA, delay=1, seed=seed + 1)
-    tail = int(round(SWINGUP_HOLD / DT))
-    ok, times, peak, travel, attempts = [], [], [], [], []
-    for i in range(runs):
-        x = xs[i]
-        up = (np.abs(wrap_angle(x[-tail:, 1] - np.pi)) < SWINGUP_ANGLE) & \
-             (np.abs(wrap_angle(x[-tail:, 2])) < SWINGUP_ANGLE)
-        on_rail = np.abs(x[:, 0]).max() <= LAB_RAIL / 2
-        ok.append(bool(up.all() and on_rail))
-        m = metrics(x, fs[i], kind="balance", rail=LAB_RAIL)
-        attempts.append(getattr(ctrls[i], "catch_attempts", 0))
-        times.append(m["swingup_time_s"])
-        peak.append(m["peak_force_N"])
-        travel.append(m["max_abs_q1_m"])
-    times = np.array(times)
+        initial = "hanging"
+    ctl = {"name": name, "label": label or name, "params": dict(params or {})}
+    return evaluate.load_campaign(None, preset="lab", controllers=[ctl], runs=runs, seed=seed,
+                                  stream="batched", t_final=t_final, plant=0.1, noise=1.0, delay=1,
+                                  initial=initial, criterion="final", within=None)
+
+
+def monte_carlo(p, name, runs, t_final, seed, params=None, workers=2):
+    """One Monte Carlo row (see the module doc); ``params`` are controller parameters (default {}).
+    Runs through ``cartpend evaluate``'s library on ``workers`` local Dask workers (0: this process)."""
+    params = dict(params or {})
+    c = monte_carlo_campaign(name, runs, t_final, seed, params)
+    with tempfile.TemporaryDirectory(prefix="cartpend_bench_mc_") as out:
+        started = time.perf_counter()
+        summary = evaluate.run_campaign(c, out, workers=workers, progress=False, figures=False,
+                                        log=lambda m: None)
+        _, rows = evaluate.read_runs(pathlib.Path(out) / "runs.csv")
+    ok = np.array([r["success"] == "1" for r in rows])
+    times = np.array([float(r["swingup_time_s"]) for r in rows])
     fin = times[np.isfinite(times)]
+    e = summary["controllers"][name]
     return {
         "controller": name,
         "params": ", ".join(f"{k} = {v}" for k, v in params.items()) or "defaults",
         "runs": runs,
         "horizon_s": t_final,
         "success_rate": float(np.mean(ok)),
+        "success_wilson95": "%.3f-%.3f" % tuple(e["success_rate_wilson95"]),
         "swingup_within_2.5s": float(np.mean(times <= 2.5)) if name == "energy_swingup" else math.nan,
         "median_upright_time_s": float(np.median(fin)) if fin.size else math.inf,
         "p95_upright_time_s": float(np.percentile(fin, 95)) if fin.size else math.inf,
-        "max_peak_force_N": float(max(peak)),
-        "max_abs_q1_m": float(max(travel)),
-        "mean_catch_attempts": float(np.mean(attempts)) if name == "energy_swingup" else math.nan,
+        "max_peak_force_N": float(max(float(r["peak_force_N"]) for r in rows)),
+        "max_abs_q1_m": float(max(float(r["max_abs_q1_m"]) for r in rows)),
+        "mean_catch_attempts": float(np.mean([float(r["catch_attempts"]) for r in rows]))
+        if name == "energy_swingup" else math.nan,
+        "wall_time_s": time.perf_counter() - started,
     }
 
 
@@ -270,8 +226,8 @@ def handout_swingup(limits=(2000.0, 5000.0, 10000.0, 20000.0), seconds=30.0):
     for F in limits:
         params = {"energy_swingup.accel_max": 0.8 * F / p.mass.M}
         c = make_controller("energy_swingup", params, p, dt=DT, force_limit=F, rail_length=None)
-        xs, fs = run_many([p], [c], [np.zeros(6)], seconds, force_limit=F, rail=None)
-        m = metrics(xs[0], fs[0], kind="balance")
+        xs, fs = run_one(p, c, np.zeros(6), seconds, force_limit=F, rail=None)
+        m = metrics(xs, fs, kind="balance")
         rows.append({"force_limit_N": F, "accel_max_m_s2": params["energy_swingup.accel_max"],
                      "swingup_time_s": m["swingup_time_s"], "peak_force_N": m["peak_force_N"],
                      "cart_travel_m": m["cart_travel_m"], "energy_used_J": m["energy_used_J"],

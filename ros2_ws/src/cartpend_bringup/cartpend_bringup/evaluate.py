@@ -287,7 +287,7 @@ def run_one(c: dict, ctl: dict, spec: RunSpec, t_min: float | None = None) -> di
                                        rail_length=c["rail_length"], hold=s["hold"], tol=s["tol"],
                                        within=s["within"], criterion=s["criterion"]))
         row["solver_failures"] = getattr(ctrl, "solver_failures", 0) - before
-        row["catch_attempts"] = getattr(ctrl, "catch_attempts", math.nan)
+        row["catch_attempts"] = getattr(ctrl, "catch_attempts", math.nan)   # since the reset
         row["error"] = ""
     except Exception as exc:  # noqa: BLE001 - a failing run is a failed run, reported in its row
         from cartpend_control.metrics import METRICS
@@ -310,25 +310,45 @@ def run_batch(c: dict, ctl: dict, specs: list, t_min: float | None = None) -> li
 
 # ---- minimum time (helper C's planner, when it is there) ------------------------------------------
 
-def minimum_time(c: dict) -> float | None:
-    """The rig's minimum swing-up time (s) from cartpend_control's minimum-time planner, if one is
-    importable; None otherwise (then the t_min_ratio column stays empty)."""
+def minimum_time(c: dict, log=None) -> float | None:
+    """The rig's minimum swing-up time T_min (s) from hanging at rest: cartpend_control.mintime's
+    planner (``solve_min_time``) on the nominal plant, force limit and rail; cached in the trajopt
+    cache directory (``CARTPEND_CACHE_DIR``). None (the t_min_ratio column stays empty) when the
+    campaign does not start from hanging at rest (a ratio would mean nothing), when the planner is
+    not importable or when it finds no plan."""
+    import hashlib
     import importlib
 
-    for module, attr in (("cartpend_control.min_time", "minimum_time"),
-                         ("cartpend_control.mintime", "minimum_time"),
-                         ("cartpend_control.trajopt", "minimum_time")):
-        try:
-            fn = getattr(importlib.import_module(module), attr)
-        except (ImportError, AttributeError):
-            continue
-        try:
-            value = fn(_nominal(c), force_limit=c["force_limit"], rail_length=c["rail_length"])
-            value = float(getattr(value, "duration", value))
-            return value if math.isfinite(value) and value > 0 else None
-        except Exception:  # noqa: BLE001 - no ratio rather than no campaign
-            return None
-    return None
+    init = c["initial"]
+    if "cycle" in init or any(init["centre"]) or any(init.get("half_width", [0.0] * 6)):
+        return None
+    try:
+        solve = importlib.import_module("cartpend_control.mintime").solve_min_time
+        from cartpend_control.trajopt import cache_dir
+    except (ImportError, AttributeError):
+        return None
+    nominal = _nominal(c)
+    key = hashlib.sha256(json.dumps([repr(nominal), c["force_limit"], c["rail_length"]]).encode()
+                         ).hexdigest()[:20]
+    path = pathlib.Path(cache_dir()) / f"evaluate_tmin_{key}.json"
+    try:
+        return float(json.loads(path.read_text())["t_min_s"])
+    except (OSError, ValueError, KeyError):
+        pass
+    if log is not None:
+        log("cartpend evaluate: minimum swing-up time of the rig (mintime planner, once; cached)")
+    try:
+        value = float(solve(nominal, force_limit=c["force_limit"], rail_length=c["rail_length"]).duration)
+    except Exception:  # noqa: BLE001 - no ratio rather than no campaign
+        return None
+    if not (math.isfinite(value) and value > 0):
+        return None
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps({"t_min_s": value}))
+    except OSError:
+        pass
+    return value
 
 
 # ---- runs.csv -------------------------------------------------------------------------------------
@@ -512,9 +532,15 @@ def _connect(scheduler: str | None, scheduler_file: str | None, workers: int, ti
             raise CampaignError(f"cannot reach the Dask scheduler at {where} within {timeout:g} s "
                                 f"({type(exc).__name__}: {exc})") from None
         return client, None
-    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                           host="127.0.0.1", dashboard_address=None, scheduler_port=0,
-                           silence_logs=logging.ERROR)
+    import warnings
+
+    with warnings.catch_warnings():
+        # no dashboard; the scheduler's small HTTP server (health, metrics) takes a free port on
+        # 127.0.0.1 when 8787 is taken, and says so: not worth a warning here
+        warnings.filterwarnings("ignore", message="Port .* is already in use")
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                               host="127.0.0.1", dashboard_address=None, scheduler_port=0,
+                               silence_logs=logging.ERROR)
     return Client(cluster), cluster
 
 
@@ -565,7 +591,7 @@ def run_campaign(c: dict, out, *, workers: int | None = None, scheduler: str | N
     tmp.write_text(text)
     os.replace(tmp, camp_path)
     runs_file = RunsFile(out / "runs.csv", columns(c), resume)
-    t_min = minimum_time(c)
+    t_min = minimum_time(c, say)
     try:
         todo = [(ctl, i) for ctl in c["controllers"] for i in range(c["runs"])
                 if (ctl["label"], i) not in runs_file.done]

@@ -244,11 +244,11 @@ def closed_loop(plant: PlantParams, ctrl, t_final: float, *, dt: float, substeps
             timing.append(clock() - started)
         else:
             u = ctrl(k * dt, meas)
-        u = float(np.clip(u, -force_limit, force_limit))
+        u = min(max(float(u), -force_limit), force_limit)     # = np.clip, NaN kept
         queue.append(u)
         u = queue.pop(0)
         if force_scale != 1.0:
-            u = float(np.clip(u, -plant_limit, plant_limit))
+            u = min(max(u, -plant_limit), plant_limit)
         for _ in range(substeps):
             x = fast.step(x, u, h) if fast is not None else rk4_step(plant, x, u, h, stops)
         xs[k + 1], fs[k] = x, u
