@@ -234,6 +234,20 @@ def demo_domain_id(flag: int | None, env_value: str | None) -> int:
     return 101 + os.getpid() % 100
 
 
+def realtime_priority(choice: str) -> int:
+    """The SCHED_FIFO priority for the nodes: ``auto`` is 30 where this process may use it, else 0."""
+    if choice != "auto":
+        value = int(choice)
+        if not 0 <= value <= 99:
+            raise ValueError(f"--realtime-priority must be auto or 0..99, got {choice!r}")
+        return value
+    import resource
+    soft, _hard = resource.getrlimit(resource.RLIMIT_RTPRIO)
+    if os.geteuid() == 0 or soft == resource.RLIM_INFINITY or soft >= 30:
+        return 30
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="cartpend demo",
@@ -255,6 +269,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "apart from the tests' 1..100)")
     p.add_argument("--startup-timeout", type=float, default=60.0, metavar="S",
                    help="how long to wait for each node to come up (default 60 s)")
+    p.add_argument("--realtime-priority", default="auto", metavar="N",
+                   help="SCHED_FIFO priority of the nodes' realtime threads in realtime mode: auto (30 where the OS "
+                        "grants it: root, CAP_SYS_NICE or an RLIMIT_RTPRIO, else 0), 0 (normal scheduling) or "
+                        "1..99 (default auto)")
     p.add_argument("--no-gif", action="store_true", help="skip the animation")
     return p
 
@@ -264,6 +282,10 @@ def main(argv: list[str]) -> int:
     args = parser.parse_args(argv)
     if not (math.isfinite(args.duration) and args.duration > 2.0):
         parser.error(f"--duration must be > 2 s (time to upright needs 2 s of balance), got {args.duration}")
+    try:
+        prio = realtime_priority(args.realtime_priority)
+    except ValueError as exc:
+        parser.error(str(exc))
     if args.domain_id is not None and not 0 <= args.domain_id <= 232:
         parser.error(f"--domain-id must be in 0..232, got {args.domain_id}")
     try:
@@ -294,6 +316,9 @@ def main(argv: list[str]) -> int:
                                            "FASTDDS_BUILTIN_TRANSPORTS")})
     log(f"demo: {controller} on {preset_name}, {args.mode} mode, ROS_DOMAIN_ID={domain_id}, "
         f"LOCALHOST discovery; output in {out}/")
+    if args.mode == "realtime":
+        log(f"demo: realtime threads {'on SCHED_FIFO ' + str(prio) if prio else 'on normal scheduling'}"
+            f"{'' if prio or args.realtime_priority != 'auto' else ' (the OS grants no realtime priority here)'}")
 
     import rclpy
     from rclpy.signals import SignalHandlerOptions
@@ -314,6 +339,7 @@ def main(argv: list[str]) -> int:
     rec = mon = None
     failure = None
     lockstep = ["-p", "use_sim_time:=true"] if args.mode == "lockstep" else []
+    rt = ["-p", f"realtime_priority:={prio}"] if args.mode == "realtime" and prio else []
     try:
         mon = Monitor()
         rec = BagRecorder(node, bag, None, presubscribe=True, log=lambda s: log("demo: " + s), on_message=mon)
@@ -333,12 +359,12 @@ def main(argv: list[str]) -> int:
 
         common = ["--ros-args", "--params-file", str(params_file)]
         procs["simulator"] = start(node_command("cartpend_sim", "simulator") + common +
-                                   ["-p", f"mode:={args.mode}", "-p", f"initial_state:={HANGING_AT_REST}"],
+                                   ["-p", f"mode:={args.mode}", "-p", f"initial_state:={HANGING_AT_REST}"] + rt,
                                    env, out / "simulator.log")
         spin_until(lambda: mon.first_state is not None, args.startup_timeout, "waiting for joint_states")
         log(f"demo: simulator up ({time.monotonic() - wall0:.1f} s)")
         procs["controller"] = start(node_command("cartpend_control", "controller") + common +
-                                    ["-p", f"controller:={HOLD}", "-p", f"preload:=[{controller}]"] + lockstep,
+                                    ["-p", f"controller:={HOLD}", "-p", f"preload:=[{controller}]"] + lockstep + rt,
                                     env, out / "controller.log")
         spin_until(lambda: mon.first_command is not None and all(rec.matched(t) for t in RECORDED),
                    args.startup_timeout, "waiting for the controller and the recorder's subscriptions")

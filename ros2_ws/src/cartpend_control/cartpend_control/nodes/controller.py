@@ -69,6 +69,8 @@ NODE_PARAMS: dict[str, tuple[Any, str, str]] = {
                               "lockstep), best_effort or reliable; always keep-last-1"),
     "effort_topic": ("", "", "if set, also publish the force as std_msgs/Float64MultiArray [force] on this "
                              "topic (ros2_control effort controllers)"),
+    "realtime_priority": (0, "", "0: normal scheduling; 1..99: SCHED_FIFO priority of the thread that runs the "
+                                 "state path (where the OS grants it; threads it starts do not inherit it)"),
     "preload": ([""], "", "controllers built at start-up besides the active one, so that selecting them "
                           "switches at the next state (building a swing-up takes seconds)"),
 }
@@ -192,6 +194,11 @@ def _make_node_class():
                     {"plant." + n: get("plant." + n) for n in PlantParams.names()})
             except (ParameterError, TypeError, ValueError) as exc:
                 raise ControllerConfigError(str(exc)) from None
+            prio = get("realtime_priority")
+            if isinstance(prio, bool) or not isinstance(prio, int) or not 0 <= prio <= 99:
+                raise ControllerConfigError(f"realtime_priority must be an integer in 0..99 (0: normal "
+                                            f"scheduling), got {prio!r}")
+            self.realtime_priority = prio
             est_params = {f"estimator.{n}": get(f"estimator.{n}") for n in StateEstimator.PARAMS}
             try:
                 StateEstimator(self.plant, est_params)       # validates the estimator.* values
@@ -246,6 +253,23 @@ def _make_node_class():
                 f"{'lockstep' if self.lockstep else 'realtime'}, state timeout {self.state_timeout:g} s, "
                 f"joint_states {self.state_qos} keep-last-1, latency compensation "
                 f"{'on' if cfg.latency_compensation else 'off'} (+{cfg.latency_extra * 1e3:g} ms), estimator {estimator}")
+
+        def apply_realtime_priority(self) -> bool:
+            """SCHED_FIFO at ``realtime_priority`` for the calling thread (the one that spins), with
+            SCHED_RESET_ON_FORK so that build and planner threads run at normal priority; False (and a
+            warning) where the OS refuses it."""
+            if not self.realtime_priority:
+                return False
+            import os
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK,
+                                      os.sched_param(self.realtime_priority))
+            except (OSError, AttributeError) as exc:
+                self.get_logger().warn(f"realtime_priority {self.realtime_priority}: SCHED_FIFO not granted "
+                                       f"({exc}); running with normal scheduling")
+                return False
+            self.get_logger().info(f"state path on SCHED_FIFO priority {self.realtime_priority}")
+            return True
 
         # the attributes tests and tools read
         @property
@@ -556,7 +580,21 @@ def main(args: list[str] | None = None) -> int:
     import rclpy
     from rclpy.executors import ExternalShutdownException
 
-    from cartpend_sim.nodes.simulator import make_executor, spin
+    from cartpend_sim.nodes.simulator import make_executor
+
+    def spin(executor) -> None:
+        # spin_once, not spin(): the EventsExecutor's spin() does not return on SIGINT in this build; and
+        # a signal that shuts the context down while it dispatches a message surfaces as a RuntimeError
+        # a moment before rclpy.ok() turns false: that is the shutdown we asked for, not an error
+        while rclpy.ok():
+            try:
+                executor.spin_once(timeout_sec=0.25)
+            except RuntimeError:
+                for _ in range(20):
+                    if not rclpy.ok():
+                        return
+                    time.sleep(0.01)
+                raise
 
     try:
         rclpy.init(args=args)
@@ -571,6 +609,7 @@ def main(args: list[str] | None = None) -> int:
     sys.setswitchinterval(0.001)
     try:
         node = node_class()()
+        node.apply_realtime_priority()
         executor = make_executor()
         executor.add_node(node)
         spin(executor)
