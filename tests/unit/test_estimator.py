@@ -463,3 +463,52 @@ def test_re_homed_driver_reinitialises_and_converges_again(regular):
     assert np.max(np.abs(xh[100, 3:] - Xs[100, 3:])) > 0.05          # rates unknown at the reset
     after = times >= times[100] + 0.1
     assert np.max(np.abs(xh[after] - Xs[after])[:, 3:]) < 1e-4
+
+
+class _DelayedLoop:
+    """Commands act `steps` control periods after the sample they answer (a latency), noisy positions
+    only; the controller gets the estimate at the sample, or (compensated) the estimator's prediction
+    at the time its command will act, under the commands still in flight (set_force)."""
+
+    def __init__(self, ctrl, steps, compensated, seed):
+        self.ctrl, self.steps, self.compensated = ctrl, steps, compensated
+        self.rng = np.random.default_rng(seed)
+        self.est = StateEstimator(LAB)
+
+    def reset(self, t0, x0):
+        q = np.asarray(x0[:3]) + self.rng.standard_normal(3) * NOISE
+        self.queue = [0.0] * self.steps
+        self.ctrl.reset(t0, self.est.reset(t0, q, force=0.0))
+
+    def __call__(self, t, x):
+        q = np.asarray(x[:3]) + self.rng.standard_normal(3) * NOISE
+        xh = self.est.update(t, q)
+        delay = self.steps * DT
+        if self.compensated:
+            u = self.ctrl(t + delay, self.est.predict(t + delay))
+        else:
+            u = self.ctrl(t, xh)
+        self.est.set_force(t + delay, u)
+        self.queue.append(u)
+        return self.queue.pop(0)
+
+
+def test_latency_compensation_in_the_loop_keeps_balance_that_is_lost_without_it():
+    """30 ms of command delay (6 periods) from 0.1 rad: the upright LQR on the estimate falls
+    (measured: 24 rad), on the prediction to when its command acts it balances (measured: 6 mrad
+    after 3 s; 20 ms: 0.1 rad oscillation against 5 mrad)."""
+    from cartpend_control.registry import make_controller
+    from cartpend_sim.integrate.simulate import simulate
+    from cartpend_sim.integrate.stepper import EndStops
+
+    x0 = np.array([0.0, math.pi + 0.1, -0.1, 0.0, 0.0, 0.0])
+    worst = {}
+    for compensated in (False, True):
+        ctrl = make_controller("lqr_upright", {}, LAB, dt=DT, force_limit=40.0, rail_length=1.0)
+        tr = simulate(LAB, x0, 4.0, dt_out=DT, controller=_DelayedLoop(ctrl, 6, compensated, seed=0),
+                      control_period=DT, force_limit=40.0, method="rk4", dt=1e-3,
+                      end_stops=EndStops.for_plant(LAB, 1.0))
+        late = tr.t >= 3.0
+        worst[compensated] = max(np.max(np.abs(tr.x[late, 1] - math.pi)),
+                                 np.max(np.abs(tr.x[late, 2])))
+    assert worst[True] < 0.01 and worst[False] > 0.5, worst
