@@ -39,7 +39,8 @@ def upright_error(x):
 class System:
     """Simulator + controller + probe on one executor; the probe keeps everything it sees."""
 
-    def __init__(self, rtc, controller: str, x0, *, command_timeout: float = 5.0):
+    def __init__(self, rtc, controller: str, x0, *, command_timeout: float = 5.0, sim_extra=None,
+                 ctrl_extra=None, ctrl_remap=None):
         from cartpend_msgs.msg import ControllerStatus, ForceCommand, SimulatorStatus
         from diagnostic_msgs.msg import DiagnosticArray
         from sensor_msgs.msg import JointState
@@ -52,8 +53,12 @@ class System:
         sim_params = dict(self.flat, mode="lockstep", publish_rate=RATE, physics_rate=PHYSICS_RATE,
                           initial_state=[float(v) for v in x0], command_timeout=command_timeout)
         ctrl_params = dict(self.flat, controller=controller, control_rate=RATE, use_sim_time=True)
+        sim_params.update(sim_extra or {})
+        ctrl_params.update(ctrl_extra or {})
         self.sim = Simulator(context=rtc.context, parameter_overrides=parameter_overrides(sim_params))
-        self.ctrl = node_class()(context=rtc.context, parameter_overrides=parameter_overrides(ctrl_params))
+        remap = ["--ros-args"] + [a for k, v in (ctrl_remap or {}).items() for a in ("-r", f"{k}:={v}")]
+        self.ctrl = node_class()(context=rtc.context, parameter_overrides=parameter_overrides(ctrl_params),
+                                 cli_args=remap if ctrl_remap else None)
         self.probe = rtc.make_node("probe")
         self.states, self.commands, self.ctrl_status, self.sim_status, self.diags = [], [], [], [], []
         p = self.probe
