@@ -280,6 +280,17 @@ class Controller(abc.ABC):
             raise ValueError(f"state must be finite, got {x}")
         return self.limit(self._control(float(t), x))
 
+    def set_realtime(self, flag: bool) -> None:
+        """Tell the controller how it is run; the default does nothing.
+
+        ``False`` (the default state of every controller): offline simulation, tests,
+        lockstep over topics -- the output must be a deterministic function of the calls'
+        (t, x), so a controller with background work (a planner thread) may block a call
+        until that work is done.  ``True``: the controller node in real time -- a call must
+        never wait for background work (it uses what is ready and holds otherwise).  The node
+        calls it after construction and before the first ``reset``.
+        """
+
     def status(self) -> ControllerStatus:
         """Phase, energy error, saturation and a message after the last call."""
         return ControllerStatus(self.name, self._phase, float(self._energy_error),

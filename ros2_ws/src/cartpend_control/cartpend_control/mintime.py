@@ -152,9 +152,20 @@ class MinTimePlanner:
         g = ca.vertcat(ca.vec(defects), ca.vec(Xm[0, :]))
         opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
                 "ipopt.max_iter": int(max_iter), "ipopt.tol": float(tol)}
-        self._solver = ca.nlpsol("mintime_swingup", "ipopt", {"x": w, "f": J, "g": g}, opts)
+        self._nlp = {"x": w, "f": J, "g": g}
+        self._opts = opts
+        self._solver = ca.nlpsol("mintime_swingup", "ipopt", self._nlp, opts)
+        self._solvers = {int(max_iter): self._solver}
         self._nx = 6 * (N + 1)
         self._nw = int(w.shape[0])
+
+    def _solver_with(self, max_iter: int):
+        """The same NLP with another IPOPT iteration limit (built once per limit)."""
+        import casadi as ca
+        if max_iter not in self._solvers:
+            self._solvers[max_iter] = ca.nlpsol("mintime_swingup", "ipopt", self._nlp,
+                                                {**self._opts, "ipopt.max_iter": max_iter})
+        return self._solvers[max_iter]
 
     # ------------------------------------------------------------------------------------------
     def guesses(self, x0, xf, T: float, which: Sequence[str]) -> list[tuple[str, np.ndarray]]:
@@ -240,6 +251,7 @@ class MinTimePlanner:
               time_guess: float = 1.0, min_time: float = 0.05, max_time: float = 5.0,
               initial_guess: SwingupSolution | None = None,
               rollouts: int = 0, rollout_samples: int = 256, seed: int = 0,
+              cart_final_bound: float | None = None, extra_starts: Sequence = (), max_iter: int | None = None,
               stop_after_first: bool = False) -> SwingupSolution:
         """The minimum-time swing-up from x0 (module doc); see :func:`solve_min_time`."""
         N, nx = self.N, self._nx
@@ -263,6 +275,7 @@ class MinTimePlanner:
             raise ValueError(f"cart_final {cart_final:g} m is outside the usable rail +-{rail_half:g} m")
         ends = list(ends) if ends is not None else upright_ends(x0)
         vmax = float(force_fraction)
+        solver = self._solver if max_iter is None else self._solver_with(int(max_iter))
         rolled = self.rollout_guesses(x0, ends, vmax=vmax, rail_half=rail_half,
                                       samples=rollout_samples, per_end=rollouts, seed=seed,
                                       time_range=(0.5 * time_guess, 2.0 * time_guess)) \
@@ -286,6 +299,8 @@ class MinTimePlanner:
             Xl[1:, -1] = Xu[1:, -1] = xf[1:]
             if cart_final is not None:
                 Xl[0, -1] = Xu[0, -1] = cart_final
+            elif cart_final_bound is not None:
+                Xl[0, -1], Xu[0, -1] = -cart_final_bound, cart_final_bound
             lbx[:nx], ubx[:nx] = Xl.ravel(order="F"), Xu.ravel(order="F")
             starts = []
             if initial_guess is not None:
@@ -299,10 +314,12 @@ class MinTimePlanner:
             starts += [(name, Xg, np.zeros(2 * N + 1), time_guess)
                        for name, Xg in self.guesses(x0, xf, time_guess, guesses)]
             starts += rolled.get((q2f, q3f), [])
+            starts += [st[1:] for st in extra_starts if tuple(st[0]) == (q2f, q3f)]
             for name, Xg, Vg, Tg in starts:
                 w0 = np.r_[Xg.ravel(order="F"), Vg, Tg]
-                sol = self._solver(x0=w0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
-                stats = self._solver.stats()
+                w0[nx:nx + 2 * N + 1] = np.clip(w0[nx:nx + 2 * N + 1], -vmax, vmax)
+                sol = solver(x0=w0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
+                stats = solver.stats()
                 status = str(stats.get("return_status", "unknown"))
                 it = int(stats.get("iter_count", -1))
                 wo = np.asarray(sol["x"], dtype=float).ravel()

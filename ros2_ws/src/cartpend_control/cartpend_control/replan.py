@@ -1,0 +1,535 @@
+r"""``replan_swingup``: a swing-up that plans from the state the plant is in, and re-plans.
+
+What it does (docs/planner.md has the figures)
+-----------------------------------------------
+* From hanging at rest it follows the minimum-time swing-up of :mod:`cartpend_control.mintime`
+  under the headroom ``force_fraction`` x force_limit and ``rail_margin`` (solved at
+  construction over every upright end and several guesses, cached on disk), tracked by the
+  time-varying LQR of :mod:`cartpend_control.tvlqr`, then balances with the upright discrete
+  LQR (the TVLQR's terminal cost).
+* From any other state (a reset mid-swing, a restarted controller, a push, a state gap) it
+  plans a minimum-time swing-up from where the plant will be: the plan is requested at t_r
+  from the state x(t_r) predicted ``planning_latency`` ahead with the nominal model under
+  the hold law, solved off the control path by a worker thread, and adopted at
+  t_a = t_r + planning_latency (rounded up to the control grid), time-indexed from t_a.
+  Meanwhile the *hold* acts: a cart-centring PD within ``hold_force`` x force_limit (the arms
+  swing freely, the cart is kept off the rail ends).
+* If the state is in the upright LQR's catch region (predicted: the saturated discrete
+  closed loop on the nominal model, ``catch_horizon`` s, ends upright within the rail) it
+  catches and balances at once, without a plan.
+* A tracking error larger than ``replan_deviation`` (an arm further from the plan), or an
+  arm further than ``balance_exit`` from upright while balancing, starts a re-plan from the
+  current state (or a catch); a plan that fails is retried from the state at that time.
+  Nothing latches except the unsafe: the cart at a rail end stop (|q1| >= rail_length / 2):
+  phase ``fault``, 0 N until ``reset``, and the message says so.  Non-finite states are
+  refused by :meth:`Controller.__call__` (ValueError) as for every controller.
+
+Determinism.  Offline simulation, tests and lockstep runs must not depend on the wall clock,
+so the adoption time is a function of controller time only.  By default (``set_realtime(False)``)
+a call at t >= t_a waits for the worker if the plan is not ready: the closed loop is exactly
+reproducible.  With ``set_realtime(True)`` (the controller node in real time) the call never
+waits: until the plan is ready the hold continues, and a late plan is adopted when it arrives,
+indexed from t_a (the steps already past are skipped).
+
+Phases: ``swingup`` (holding for a plan, or tracking one), ``catch`` (balancing, not yet within
+0.1 rad of upright), ``balance``, ``fault`` (the rail only).  No rclpy.
+"""
+from __future__ import annotations
+
+import concurrent.futures
+import math
+import time
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import numpy as np
+
+from cartpend_sim.model import dynamics as dyn
+from cartpend_sim.model.params import PlantParams
+
+from .base import Controller, Param, ParameterError
+from .mintime import MinTimePlanner, upright_ends
+from .trajopt import (SwingupSolution, TrajectoryOptimizationError, _load, _save_atomic,
+                      cache_dir, cache_key)
+from .tvlqr import TVLQRPlan, design_tvlqr, state_error, upright_dlqr
+
+__all__ = ["ReplanSwingup", "PlanRecord", "CODE_VERSION"]
+
+#: part of the cache key of the rest plan
+CODE_VERSION = "replan_swingup/1"
+
+#: rad, rad/s: a predicted catch must end with both arm errors / rates below these
+_CATCH_ANGLE, _CATCH_RATE = 0.05, 0.3
+#: rad: "balance" rather than "catch" once both arms are this close to upright
+_BALANCED = 0.1
+
+
+@dataclass(frozen=True)
+class PlanRecord:
+    """One planning request and its outcome (``ReplanSwingup.plans``)."""
+
+    requested: float        # controller time of the request, s
+    adopt_at: float         # t_a, s
+    x_start: np.ndarray     # the predicted state at t_a the plan starts from
+    duration: float         # plan T, s (nan: failed)
+    solve_time: float       # wall time of the solve and the TVLQR design, s
+    adopted: float          # controller time of the adoption, s (nan: dropped or failed)
+    status: str             # "ok", or the reason it failed
+
+
+def _default_q(plant, dt):
+    return [500.0, 3000.0, 3000.0, 10.0, 1.0, 1.0]
+
+
+def _default_r(plant, dt):
+    return 1.0 / (3.9 * plant.mass.M) ** 2
+
+
+def _hold_kp(plant, dt):
+    # cart centring PD on the whole mass M: natural frequency 2 rad/s, damping ratio 1
+    return 4.0 * plant.mass.M
+
+
+def _hold_kd(plant, dt):
+    return max(4.0 * plant.mass.M - plant.cart_friction, 0.0)
+
+
+class ReplanSwingup(Controller):
+    """Minimum-time swing-up from any state, re-planned on a tracking error (module doc).
+
+    Attributes
+    ----------
+    rest_solution : SwingupSolution   the cached plan from hanging at rest
+    rest_plan : TVLQRPlan             its TVLQR at dt
+    plan : TVLQRPlan or None          the plan being tracked
+    solution : SwingupSolution|None   its collocation solution
+    plans : list[PlanRecord]          every planning request since construction
+    loaded_from_cache : bool          the rest plan came from the cache
+    """
+
+    name = "replan_swingup"
+    PARAMS = {
+        "force_fraction": Param(0.8, "", "plans use at most this fraction of force_limit",
+                                low=0.0, low_open=True, high=1.0),
+        "rail_margin": Param(0.1, "m", "rail kept free at each end by the plans", low=0.0),
+        "cart_end": Param("centre", "", "where plans end the cart: centre (q1 = 0) or free "
+                          "(anywhere on the usable rail)", kind="str", choices=("centre", "free")),
+        "end_margin": Param(0.2, "m", "with cart_end free: the plan's end keeps the cart this "
+                            "far from the rail ends (room to balance)", low=0.0),
+        "elbow_turns": Param(True, "", "plans may end with the elbow a whole turn round",
+                             kind="bool"),
+        "intervals": Param(40, "", "collocation intervals of a plan", kind="int", low=8, high=400),
+        "replan_intervals": Param(30, "", "collocation intervals of a re-plan", kind="int",
+                                  low=8, high=400),
+        "replan_max_iter": Param(100, "", "IPOPT iterations per re-plan try", kind="int", low=1),
+        "rail_guard": Param(0.05, "m", "tracking or balancing with the cart closer than this to "
+                            "a rail end: re-plan (the hold brakes)", low=0.0),
+        "effort_weight": Param(0.01, "s", "weight of int (u / force_limit)^2 dt in the "
+                               "minimum-time objective", low=0.0),
+        "max_time": Param(4.0, "s", "longest plan", low=0.1, low_open=True),
+        "planning_latency": Param(0.3, "s", "controller time from a plan request to its "
+                                  "adoption; the plan starts from the state predicted there",
+                                  low=0.0),
+        "replan_deviation": Param(0.6, "rad", "re-plan when an arm is further than this from "
+                                  "the plan", low=0.0, low_open=True),
+        "balance_exit": Param(0.6, "rad", "re-plan when balancing and an arm is further than "
+                              "this from upright", low=0.0, low_open=True),
+        "catch_horizon": Param(1.5, "s", "simulated time of the predicted catch test (0: off)",
+                               low=0.0),
+        "hold_force": Param(0.5, "", "the hold uses at most this fraction of force_limit",
+                            low=0.0, high=1.0),
+        "hold_kp": Param(_hold_kp, "N/m", "cart-centring gain of the hold", low=0.0),
+        "hold_kd": Param(_hold_kd, "N s/m", "cart damping of the hold", low=0.0),
+        "q": Param(_default_q, "", "TVLQR / upright LQR state weights diag(Q), SI units",
+                   kind="vector", length=6, low=0.0),
+        "r": Param(_default_r, "1/N^2", "TVLQR / upright LQR force weight R",
+                   low=0.0, low_open=True),
+        "rest_rollouts": Param(4, "", "bang-bang rollout guesses for the rest plan's elbow-turn "
+                               "search (0: only q3 -> 0)", kind="int", low=0, high=20),
+        "plan_tries": Param(1, "", "a re-plan keeps the shortest of the first this many "
+                            "converged (end, guess) tries", kind="int", low=1, high=12),
+        "cache": Param(True, "", "load/store the rest plan in the cache directory", kind="bool"),
+    }
+
+    def __init__(self, plant: PlantParams, params: Mapping[str, Any], *, dt: float,
+                 force_limit: float, rail_length: float | None = None):
+        super().__init__(plant, params, dt=dt, force_limit=force_limit, rail_length=rail_length)
+        p = self.params
+        self.rail_half = math.inf if self.rail_length is None else 0.5 * self.rail_length
+        if self.rail_length is not None and not p["rail_margin"] < self.rail_half:
+            raise ParameterError(f"{self.name}.rail_margin ({p['rail_margin']:g} m) must be < "
+                                 f"rail_length / 2 = {self.rail_half:g} m")
+        self._Q = np.diag(p["q"])
+        self._R = np.array([[p["r"]]])
+        self._cart_end = 0.0 if p["cart_end"] == "centre" else None
+        #: the rest plan's planner (offline, cached) and the re-planner (the worker's)
+        self.planner = MinTimePlanner(plant, force_limit=self.force_limit,
+                                      intervals=p["intervals"], effort_weight=p["effort_weight"],
+                                      max_iter=300)
+        self.replanner = MinTimePlanner(plant, force_limit=self.force_limit,
+                                        intervals=p["replan_intervals"],
+                                        effort_weight=p["effort_weight"],
+                                        max_iter=p["replan_max_iter"])
+        self.K_up, _, _ = upright_dlqr(plant, self.dt, self._Q, self._R)
+        self._n_latency = int(math.ceil(p["planning_latency"] / self.dt - 1e-9))
+        self._target_energy = float(dyn.total_energy(plant, np.array([0, np.pi, 0, 0, 0, 0.0])))
+        try:
+            from cartpend_sim.model.fast import FastPlant
+            self._fast = FastPlant(plant)
+        except ImportError:  # pragma: no cover - numba is a project dependency
+            self._fast = None
+        self.loaded_from_cache = False
+        self.rest_solution = self._rest_solution()
+        self.rest_plan = self._design(self.rest_solution)
+        self._executor: concurrent.futures.ThreadPoolExecutor | None = None
+        self._realtime = False
+        self._solve_wall = None
+        self.plans: list[PlanRecord] = []
+        self._t0 = None
+        self._reset_state()
+
+    # -- the hook for the node -------------------------------------------------------------
+    def set_realtime(self, flag: bool) -> None:
+        """True: never wait for the planner (adopt a plan when it is ready); False (default):
+        a call at the adoption time waits for the plan (deterministic closed loop)."""
+        self._realtime = bool(flag)
+
+    # -- planning ----------------------------------------------------------------------------
+    def _plan_kwargs(self):
+        p = self.params
+        bound = None
+        if self._cart_end is None and self.rail_length is not None:
+            bound = max(self.rail_half - p["end_margin"], 0.0)
+        return dict(rail_length=self.rail_length, force_fraction=p["force_fraction"],
+                    rail_margin=p["rail_margin"], cart_final=self._cart_end,
+                    cart_final_bound=bound, max_time=p["max_time"])
+
+    def _rest_solution(self) -> SwingupSolution:
+        p = self.params
+        keyed = {n: p[n] for n in ("force_fraction", "rail_margin", "cart_end", "end_margin",
+                                   "elbow_turns",
+                                   "intervals", "effort_weight", "max_time", "rest_rollouts")}
+        keyed["code"] = CODE_VERSION
+        key = cache_key(self.plant, self.force_limit, self.rail_length, self.dt, keyed)
+        path = cache_dir() / f"replan_swingup-{key[:32]}.npz" if p["cache"] else None
+        if path is not None and path.exists():
+            sol = _load(path, key)
+            if sol is not None:
+                self.loaded_from_cache = True
+                return sol
+        sol = self.solve_from_rest()
+        if path is not None:
+            _save_atomic(path, {**sol.to_arrays(), "key": np.array(key)})
+        return sol
+
+    def solve_from_rest(self) -> SwingupSolution:
+        """The minimum-time plan from hanging at rest (the cached nominal).
+
+        Hanging at rest is mirror-symmetric, so only q2 -> +pi is searched.  (1) q3 -> 0
+        from the straight line and both counter-swings, under the margins; (2) the elbow
+        turning against the shoulder (q3 -> -2 pi) by continuation: the plan without margins
+        (force_limit, the whole rail, the cart free) from ``rest_rollouts`` bang-bang
+        rollouts, then the margins grown in four equal steps (and the cart's end fixed),
+        each from the previous plan (a continuation stays on the same local optimum).
+        The least T is kept.
+        """
+        p = self.params
+        kw = self._plan_kwargs()
+        x0 = np.zeros(6)
+        best, errors = None, []
+
+        def keep(sol):
+            nonlocal best
+            if best is None or sol.duration < best.duration:
+                best = sol
+
+        try:
+            keep(self.planner.solve(x0, ends=[(math.pi, 0.0)],
+                                    guesses=("straight", "swing-", "swing+"), **kw))
+        except TrajectoryOptimizationError as exc:
+            errors.append(str(exc))
+        if p["elbow_turns"] and p["rest_rollouts"] > 0:
+            end = [(math.pi, -2.0 * math.pi)]
+            # margins from none to the parameters in 4 equal steps, then the cart's end
+            steps = [dict(kw, force_fraction=1.0 - a * (1.0 - p["force_fraction"]),
+                          rail_margin=a * p["rail_margin"], cart_final=None,
+                          cart_final_bound=None if a < 1.0 else kw["cart_final_bound"])
+                     for a in (0.0, 0.25, 0.5, 0.75, 1.0)]
+            if self._cart_end is not None:
+                steps.append(kw)
+            guess = None
+            for i, kwi in enumerate(steps):
+                try:
+                    if i == 0:
+                        guess = self.planner.solve(x0, ends=end, guesses=(),
+                                                   rollouts=p["rest_rollouts"],
+                                                   rollout_samples=512, **kwi)
+                    else:
+                        guess = self.planner.solve(x0, ends=end, guesses=(),
+                                                   initial_guess=guess, **kwi)
+                except TrajectoryOptimizationError as exc:
+                    errors.append(str(exc))
+                    break
+            else:
+                keep(guess)
+        if best is None:
+            raise TrajectoryOptimizationError("replan_swingup: no swing-up from hanging at rest: "
+                                              + " | ".join(errors), "no_convergence")
+        return best
+
+    def solve_from(self, x0) -> SwingupSolution:
+        """A minimum-time plan from an arbitrary state x0 (what the worker runs).
+
+        Tries, in order, until ``plan_tries`` have converged: the straight-line guess to each
+        upright end (:func:`upright_ends`, the nearest first), then a bang-bang rollout guess
+        to each end (``replan_max_iter`` IPOPT iterations each); the least T of the converged plans
+        is kept.  A start outside the usable rail (a cart already in the margin) widens the
+        plan's rail to the start's |q1| + 1 cm.  Deterministic (seeded rollouts).
+
+        Raises
+        ------
+        TrajectoryOptimizationError   nothing converged (the controller holds and re-plans)
+        """
+        p = self.params
+        kw = self._plan_kwargs()
+        x0 = np.asarray(x0, dtype=float)
+        if self.rail_length is not None:
+            usable = self.rail_half - p["rail_margin"]
+            if abs(x0[0]) > usable - 0.01:
+                kw["rail_margin"] = max(self.rail_half - abs(x0[0]) - 0.01, 0.0)
+                if not abs(x0[0]) < self.rail_half - kw["rail_margin"]:
+                    raise TrajectoryOptimizationError(
+                        f"replan_swingup: the start q1 = {x0[0]:+.3f} m is at the rail end",
+                        "start_at_rail")
+        ends = upright_ends(x0, elbow_turns=p["elbow_turns"])
+        rail_half = self.rail_half - kw["rail_margin"]
+        found, tried = [], []
+        tries = [(end, "straight") for end in ends] + [(end, "rollout") for end in ends]
+        rolled = None
+        for end, kind in tries:
+            if len(found) >= p["plan_tries"]:
+                break
+            if kind == "rollout" and rolled is None:
+                rolled = self.replanner.rollout_guesses(x0, ends, vmax=p["force_fraction"],
+                                                      rail_half=rail_half, samples=256,
+                                                      per_end=1, time_range=(0.4, 2.0), seed=0)
+            extra = [(end, *g) for g in rolled.get(end, [])] if kind == "rollout" else []
+            try:
+                found.append(self.replanner.solve(
+                    x0, ends=[end], guesses=("straight",) if kind == "straight" else (),
+                    extra_starts=extra, **kw))
+            except TrajectoryOptimizationError as exc:
+                tried.append(f"({end[0]:+.2f}, {end[1]:+.2f}) {kind}: {exc.status}")
+        if not found:
+            raise TrajectoryOptimizationError(
+                "replan_swingup: no plan converged from x0 = "
+                f"{np.round(x0, 3).tolist()} ({'; '.join(tried)})", "no_convergence")
+        return min(found, key=lambda sol: sol.duration)
+
+    def _design(self, sol: SwingupSolution) -> TVLQRPlan:
+        return design_tvlqr(self.plant, sol.state, sol.force, sol.duration, self.dt, self._Q,
+                            self._R, x_final=sol.x[-1])
+
+    def _work(self, x_start):
+        started = time.perf_counter()
+        try:
+            sol = self.solve_from(x_start)
+        except ValueError as exc:     # a start the planner refuses (e.g. non-finite prediction)
+            raise TrajectoryOptimizationError(f"replan_swingup: {exc}", "bad_start") from None
+        plan = self._design(sol)
+        return sol, plan, time.perf_counter() - started
+
+    def _request(self, k: int, x: np.ndarray, why: str) -> None:
+        """Request a plan at step k from state x; hold until step k + n_latency."""
+        n_lat = self._n_latency
+        if self._realtime and self._solve_wall is not None:
+            # in real time, plan for the latency the worker has shown (1.5 x its last solve)
+            n_lat = max(n_lat, int(math.ceil(1.5 * self._solve_wall / self.dt)))
+        x_start = self._predict_hold(x, n_lat)
+        if self._executor is None:
+            self._executor = concurrent.futures.ThreadPoolExecutor(
+                max_workers=1, thread_name_prefix="replan_swingup")
+        self._future = self._executor.submit(self._work, x_start.copy())
+        self._k_request, self._k_adopt, self._x_start = k, k + n_lat, x_start
+        self._mode = "hold"
+        self._why = why
+
+    def _predict_hold(self, x: np.ndarray, n: int) -> np.ndarray:
+        """x after n control periods of the hold law on the nominal model (RK4, 2 steps/period)."""
+        x = np.array(x, dtype=float)
+        h = 0.5 * self.dt
+        for _ in range(n):
+            u = self._hold_force(x)
+            for _ in range(2):
+                x = self._step(x, u, h)
+        return x
+
+    def _step(self, x, u, h):
+        if self._fast is not None:
+            return self._fast.step(x, u, h)
+        from cartpend_sim.integrate.stepper import rk4_step
+        return rk4_step(self.plant, x, u, h)
+
+    def _hold_force(self, x: np.ndarray) -> float:
+        """Cart-centring PD within hold_force x force_limit; full force against a cart that
+        would otherwise not stop 2 cm before a rail end (deceleration taken as 0.6 force_limit
+        / M: the arms' reaction takes part of the force)."""
+        p = self.params
+        u = -p["hold_kp"] * x[0] - p["hold_kd"] * x[3]
+        lim = p["hold_force"] * self.force_limit
+        u = min(max(u, -lim), lim)
+        if math.isfinite(self.rail_half) and x[0] * x[3] > 0.0:
+            room = self.rail_half - abs(x[0]) - 0.02
+            a = 0.6 * self.force_limit / self.plant.mass.M
+            if x[3] * x[3] >= 2.0 * a * max(room, 0.0):
+                u = -math.copysign(self.force_limit, x[3])
+        return u
+
+    def predicted_catch(self, x: np.ndarray) -> bool:
+        """Does the upright discrete LQR (cart set point 0), saturated, sampled at dt, caught on
+        the nominal model from x for ``catch_horizon`` s, end upright and still within the rail?"""
+        steps = int(round(self.params["catch_horizon"] / self.dt))
+        e = state_error(x, np.array([0.0, np.pi, 0.0, 0.0, 0.0, 0.0]))
+        if steps == 0:
+            return bool(np.all(np.abs(e[1:3]) < 0.2) and np.all(np.abs(e[4:]) < 0.5))
+        if np.max(np.abs(e[1:3])) > 1.0:
+            return False
+        xs = np.array(x, dtype=float)
+        K = self.K_up[0]
+        h = 0.5 * self.dt
+        edge = self.rail_half - 0.02
+        for _ in range(steps):
+            e = state_error(xs, np.array([0.0, np.pi, 0.0, 0.0, 0.0, 0.0]))
+            u = min(max(-float(K @ e), -self.force_limit), self.force_limit)
+            for _ in range(2):
+                xs = self._step(xs, u, h)
+            if not np.all(np.isfinite(xs)) or abs(xs[0]) > edge or np.max(np.abs(e[1:3])) > 1.5:
+                return False
+        e = state_error(xs, np.array([0.0, np.pi, 0.0, 0.0, 0.0, 0.0]))
+        return bool(np.all(np.abs(e[1:3]) < _CATCH_ANGLE) and np.all(np.abs(e[4:]) < _CATCH_RATE))
+
+    # -- the interface ---------------------------------------------------------------------
+    def _reset_state(self):
+        self._mode = "hold"
+        self._future = None
+        self._k_request = self._k_adopt = 0
+        self._x_start = None
+        self._why = ""
+        self.plan = None
+        self.solution = None
+        self._k_plan = 0
+        self._x_final = np.array([0.0, np.pi, 0.0, 0.0, 0.0, 0.0])
+        self._K_final = self.K_up
+        self._phase = "swingup"
+        self._message = ""
+
+    def reset(self, t0: float, x0: np.ndarray) -> None:
+        x0 = np.asarray(x0, dtype=float)
+        self._t0 = float(t0)
+        self._reset_state()
+        self._start(0, x0, "reset")
+
+    def _start(self, k: int, x: np.ndarray, why: str) -> None:
+        """Choose what to do from state x at step k: catch, the rest plan, or a new plan."""
+        if self.predicted_catch(x):
+            self._mode = "balance"
+            self._x_final = np.array([0.0, np.pi, 0.0, 0.0, 0.0, 0.0])
+            self._K_final = self.K_up
+            self._message = f"{why}: in the upright catch region: balancing"
+            return
+        rest = state_error(x, np.zeros(6))
+        if np.all(np.abs(rest[:3]) < 0.02) and np.all(np.abs(rest[3:]) < 0.1):
+            self._adopt(k, self.rest_solution, self.rest_plan)
+            self._message = f"{why}: at rest hanging: the cached minimum-time plan " \
+                            f"({self.rest_solution.duration:.3f} s)"
+            return
+        self._request(k, x, why)
+        self._message = (f"{why}: planning from the state predicted at "
+                         f"t + {self._n_latency * self.dt:.3f} s; holding (cart centring)")
+
+    def _adopt(self, k_from: int, sol: SwingupSolution, plan: TVLQRPlan) -> None:
+        self._mode = "track"
+        self.solution, self.plan = sol, plan
+        self._k_plan = k_from
+        self._x_final = sol.x[-1].copy()
+        self._K_final = plan.K_final
+
+    def _control(self, t: float, x: np.ndarray) -> float:
+        if self._t0 is None:
+            self.reset(t, x)
+        self._energy_error = float(dyn.total_energy(self.plant, x)) - self._target_energy
+        if self._mode == "fault":
+            return 0.0
+        if self.rail_length is not None and abs(x[0]) >= self.rail_half:
+            self._mode, self._phase = "fault", "fault"
+            self._message = (f"cart at the rail end stop (q1 = {x[0]:+.3f} m, rail +-"
+                             f"{self.rail_half:g} m) at t = {t - self._t0:.3f} s: unsafe, "
+                             "zero force until reset")
+            return 0.0
+        k = int(round((t - self._t0) / self.dt))
+        if self._mode in ("track", "balance") and math.isfinite(self.rail_half) and \
+                abs(x[0]) > self.rail_half - self.params["rail_guard"]:
+            return self._lost(k, x, f"cart {x[0]:+.3f} m within rail_guard "
+                              f"{self.params['rail_guard']:g} m of the rail end at t = "
+                              f"{t - self._t0:.3f} s")
+        if self._mode == "hold":
+            u = self._hold(k, t, x)
+            if u is not None:
+                return u
+        if self._mode == "track":
+            j = k - self._k_plan
+            if j < self.plan.n_steps:
+                j = max(j, 0)
+                e = state_error(x, self.plan.x[j])
+                dev = float(np.max(np.abs(e[1:3])))
+                if dev <= self.params["replan_deviation"]:
+                    self._phase = "swingup"
+                    return float(self.plan.u[j] - (self.plan.K[j] @ e)[0])
+                return self._lost(k, x, f"tracking error {dev:.3g} rad > replan_deviation "
+                                  f"{self.params['replan_deviation']:g} rad at t = "
+                                  f"{t - self._t0:.3f} s")
+            self._mode = "balance"
+        # balance
+        e = state_error(x, self._x_final)
+        dev = float(np.max(np.abs(e[1:3])))
+        if dev > self.params["balance_exit"]:
+            return self._lost(k, x, f"arm {dev:.3g} rad from upright > balance_exit "
+                              f"{self.params['balance_exit']:g} rad at t = {t - self._t0:.3f} s")
+        self._phase = "balance" if dev < _BALANCED else "catch"
+        return float(-(self._K_final @ e)[0])
+
+    def _lost(self, k: int, x: np.ndarray, why: str) -> float:
+        self._start(k, x, why)
+        if self._mode == "balance":
+            self._phase = "catch"
+            e = state_error(x, self._x_final)
+            return float(-(self._K_final @ e)[0])
+        self._phase = "swingup"
+        return self._hold_force(x)
+
+    def _hold(self, k: int, t: float, x: np.ndarray):
+        """The hold while a plan is pending; None once a plan is adopted (track it now)."""
+        self._phase = "swingup"
+        if k >= self._k_adopt and self._future is not None and \
+                (not self._realtime or self._future.done()):
+            fut, self._future = self._future, None
+            t_req = self._t0 + self._k_request * self.dt
+            t_ad = self._t0 + self._k_adopt * self.dt
+            try:
+                sol, plan, wall = fut.result()
+            except TrajectoryOptimizationError as exc:
+                self.plans.append(PlanRecord(t_req, t_ad, self._x_start, math.nan, math.nan,
+                                             math.nan, f"failed: {exc.status}"))
+                self._request(k, x, "re-plan after a failed plan")
+                self._message = (f"plan from t = {t_req - self._t0:.3f} s failed "
+                                 f"({exc.status}); re-planning from t = {t - self._t0:.3f} s, "
+                                 "holding")
+                return self._hold_force(x)
+            self._solve_wall = wall
+            self.plans.append(PlanRecord(t_req, t_ad, self._x_start, sol.duration, wall, t, "ok"))
+            self._adopt(self._k_adopt, sol, plan)
+            late = k - self._k_adopt
+            self._message = (f"{self._why}: adopted a {sol.duration:.3f} s plan (solved in "
+                             f"{wall * 1e3:.0f} ms{f', {late} periods late' if late else ''})")
+            return None
+        return self._hold_force(x)
