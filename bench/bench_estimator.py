@@ -17,7 +17,10 @@ Tables
    rail end stops) where the controller sees the true state (``full state``), or the estimate from
    noisy positions only (0.5 mm, 1 mrad; the estimator with its defaults, given the force it
    commanded), the same with samples at 100 Hz only (the control ticks between samples get
-   ``predict``), or backward finite differences of the same noisy positions; on the nominal plant
+   ``predict``), or backward finite differences of the same noisy positions; and with a command
+   delay of 10 or 20 ms (2 or 4 control periods: the command computed from the sample at t_k acts
+   from t_k + delay), the controller given the estimate at t_k (uncompensated) or the state that the
+   estimator predicts at t_k + delay under the commands in flight (compensated); on the nominal plant
    and on plants with parameter errors (the controller and the estimator keep the nominal model).
    Columns: time to upright (|q2 - pi|, |q3| < 0.05 rad for 2 s), the RMS and largest velocity
    error of what the controller saw during the swing-up (0.1 s to 2.5 s) and in balance (2.5 s to
@@ -55,7 +58,9 @@ NOISE = np.array([5e-4, 1e-3, 1e-3])
 FORCE_LIMIT = 40.0
 T_SWING = 6.0                    # s of closed loop
 REPEATS = 7
-MODES = ("full state", "estimator", "estimator, 100 Hz samples", "finite differences")
+MODES = ("full state", "estimator", "estimator, 100 Hz samples", "finite differences",
+         "delay 10 ms, uncompensated", "delay 10 ms, compensated",
+         "delay 20 ms, uncompensated", "delay 20 ms, compensated")
 
 
 def _per_call_us(fn, n):
@@ -153,6 +158,9 @@ class _EstimatedLoop:
         if self.mode == "full state":
             return x.copy()
         q = x[:3] + self.rng.standard_normal(3) * NOISE
+        if self.mode.startswith("delay"):
+            self.queue = [0.0] * self._steps()          # commands in flight, oldest first
+            return self.est.reset(t, q, force=0.0)
         if self.mode == "estimator":
             return self.est.reset(t, q, force=0.0) if first else self.est.update(t, q, force=self.u)
         if self.mode == "estimator, 100 Hz samples":
@@ -167,12 +175,40 @@ class _EstimatedLoop:
         return np.concatenate([q, qd])
 
     def __call__(self, t, x):
+        if self.mode.startswith("delay"):
+            return self._delayed(t, np.asarray(x, dtype=float))
         seen = self._seen(t, np.asarray(x, dtype=float))
         self.log.append(np.concatenate([[t], x, seen]))
         self.u = float(np.clip(self.ctrl(t, seen), -FORCE_LIMIT, FORCE_LIMIT))
         if self.mode == "estimator, 100 Hz samples":
             self.est.set_force(t, self.u)
         return self.u
+
+
+    def _steps(self) -> int:
+        """Control periods of command delay of a "delay N ms" mode."""
+        return int(round(float(self.mode.split()[1]) * 1e-3 / DT))
+
+    def _delayed(self, t, x):
+        """A whole number of control periods of delay: the command computed at t_k acts from
+        t_k + delay (the estimator and the plant both see it then).
+
+        The estimator is told when each command acts (set_force).  "compensated": the controller
+        gets the state predicted at t_k + delay (when its command will act) and its clock reads
+        t_k + delay; "uncompensated": the estimate at t_k.
+        """
+        delay = self._steps() * DT
+        q = x[:3] + self.rng.standard_normal(3) * NOISE
+        xh = self.est.update(t, q)
+        self.log.append(np.concatenate([[t], x, xh]))
+        if self.mode.endswith(", compensated"):
+            u = self.ctrl(t + delay, self.est.predict(t + delay))
+        else:
+            u = self.ctrl(t, xh)
+        u = float(np.clip(u, -FORCE_LIMIT, FORCE_LIMIT))
+        self.est.set_force(t + delay, u)
+        self.queue.append(u)
+        return self.queue.pop(0)
 
 
 def _wrap(a):
@@ -207,7 +243,7 @@ def _closed_loop(pt, mode, seed):
     tr = simulate(pt, np.zeros(6), T_SWING, dt_out=DT, controller=loop, control_period=DT,
                   force_limit=FORCE_LIMIT, method="rk4", dt=1e-3,
                   end_stops=EndStops.for_plant(pt, 1.0))
-    return tr, np.array(loop.log), time.perf_counter() - w0
+    return tr, np.array(loop.log), time.perf_counter() - w0, loop.est.resets
 
 
 def _swingup() -> list[dict]:
@@ -216,7 +252,7 @@ def _swingup() -> list[dict]:
     rows = []
     for pname, pt in _plants().items():
         for mode in MODES:
-            tr, L, wall = _closed_loop(pt, mode, seed=1)
+            tr, L, wall, resets = _closed_loop(pt, mode, seed=1)
             t, err = L[:, 0], L[:, 10:13] - L[:, 4:7]
             sw, bal = (t >= 0.1) & (t < 2.5), t >= 2.5
             tsu = swingup_time(tr.t, tr.x)
@@ -230,6 +266,7 @@ def _swingup() -> list[dict]:
                 "balance rms v err": np.sqrt(np.mean(err[bal] ** 2, axis=0)).round(4).tolist(),
                 "final |q2-pi|, |q3| rad": [round(float(abs(_wrap(xf[1] - math.pi))), 4),
                                             round(float(abs(_wrap(xf[2]))), 4)],
+                "estimator_resets": resets if mode.startswith(("estimator", "delay")) else "-",
                 "wall_s": round(wall, 1),
             })
     return rows
@@ -247,7 +284,7 @@ def _seeds() -> list[dict]:
         for mode in MODES[1:]:
             times = []
             for seed in range(SEEDS):
-                tr, _, _ = _closed_loop(pt, mode, seed=100 + seed)
+                tr, _, _, _ = _closed_loop(pt, mode, seed=100 + seed)
                 times.append(swingup_time(tr.t, tr.x))
             ok = [t for t in times if math.isfinite(t)]
             rows.append({"plant": pname, "controller sees": mode,
