@@ -102,8 +102,9 @@ _STEP_SIZE = 17
 _HMAX, _JUMP, _QC, _HJAC = 0, 1, 2, 5
 _CFG_SIZE = 6
 #: RK4 step bound of the flows whose differences give the Jacobian Phi, s.  Phi only propagates the
-#: covariance; one RK4 step over a 5 ms interval gives it to ~1e-7 relative (h^4 |A|^4 / 120 with
-#: |A| ~ 20 1/s), far below what matters there, at a quarter of the cost of 1 ms steps.
+#: covariance; one RK4 step over a 5 ms interval gives it to 9e-8 relative at a swinging lab state
+#: and 1.5e-6 at 15 rad/s (against 0.1 ms steps), far below what matters there, at a quarter of the
+#: cost of 1 ms steps.
 JACOBIAN_MAX_STEP = 5e-3
 
 
@@ -116,7 +117,7 @@ def _ekf_step(packed, cfg, x, P, ts, fs, step):
     ``cfg`` = [max_step, jump_threshold, qc (3)].  On success x, P are overwritten and the
     normalised innovation squared is written to step[NIS].  Returns 0 (ok), 1 (a position
     innovation beyond jump_threshold; x, P unchanged) or 2 (non-finite; unchanged).
-    Few arguments on purpose: numba's dispatch costs about 0.5 us per argument.
+    Few arguments on purpose: numba's dispatch cost grows with their number.
     """
     c = fast._consts(packed)
     hmax = cfg[_HMAX]
