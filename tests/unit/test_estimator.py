@@ -512,3 +512,18 @@ def test_latency_compensation_in_the_loop_keeps_balance_that_is_lost_without_it(
         worst[compensated] = max(np.max(np.abs(tr.x[late, 1] - math.pi)),
                                  np.max(np.abs(tr.x[late, 2])))
     assert worst[True] < 0.01 and worst[False] > 0.5, worst
+
+
+def test_absolute_ros_stamps(regular):
+    """Stamps of a real clock (1.7e9 s, float resolution 0.24 us): the estimates equal those with
+    stamps from 0 up to the effect of the stamps' own rounding (measured: 2.1e-4 rad/s, 1.9e-6 rad;
+    the stamps are off by up to 0.11 us, at rates up to 13 and 36 rad/s)."""
+    times, forces, X = regular
+    over = np.concatenate([[0.0], forces[:-1]])
+    t_abs = 1.7e9 + times
+    a, _ = run_filter(StateEstimator(LAB), times, X, over)
+    b, _ = run_filter(StateEstimator(LAB), t_abs, X, over)
+    assert np.max(np.abs(a - b)[:, :3]) < 1e-5 and np.max(np.abs(a - b)[20:, 3:]) < 1e-3
+    est = StateEstimator(LAB)
+    est.update(t_abs[0], X[0, :3])
+    assert est.t == t_abs[0]
