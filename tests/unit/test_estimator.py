@@ -30,7 +30,8 @@ DOC = Path(__file__).resolve().parents[2] / "docs" / "estimator.md"
 
 
 def force_signal(t):
-    """The known force, N: two sines (the cart moves +-0.15 m, the arms swing +-1 rad)."""
+    """The known force, N: two sines (from X0 the cart travels 0.73 m on a rail without stops, the
+    arms swing up to 1.6 rad at up to 13 and 36 rad/s: a hard case)."""
     return 8.0 * math.sin(2 * math.pi * 0.8 * t) + 4.0 * math.sin(2 * math.pi * 2.3 * t + 1.0)
 
 
