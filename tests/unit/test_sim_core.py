@@ -59,7 +59,7 @@ def reference(plant, x0, t_final, force=lambda t: 0.0, breaks=()):
     (dict(command_timeout=0.001), "command_timeout must be at least one control period"),
     (dict(initial_state=[0, 0, 0]), "initial_state must have 6 numbers"),
     (dict(initial_state=[0, 0, float("inf"), 0, 0, 0]), "initial_state[2] must be finite"),
-    (dict(initial_state=[0.6, 0, 0, 0, 0, 0]), "lies beyond the end stops at +-rail_length/2 = +-0.5 m"),
+    (dict(initial_state=[0.6, 0, 0, 0, 0, 0]), "lies beyond the end stops (end_stops true) at +-rail_length/2 = +-0.5 m"),
     (dict(sensor_noise_std=[0.1, 0.2]), "sensor_noise_std must be a number or 6 numbers"),
     (dict(sensor_noise_std=-0.1), "sensor_noise_std must be >= 0"),
     (dict(noise_seed=-3), "noise_seed must be an integer >= 0"),

@@ -82,6 +82,23 @@ COMMAND_DELAY_MAX = 5.0                      # s; a whole number of physics step
 REPORT_RATE_RANGE = (0.1, 1000.0)            # Hz: status_rate and diagnostics_rate (wall-clock timers)
 SENSOR_NOISE_MAX = 10.0                      # state units (m, rad, m/s, rad/s)
 MAX_REALTIME_FACTOR_MAX = 1000.0             # lockstep pacing: 0 (unpaced) or up to this
+PLANT_MASS_MAX = 1e6                         # kg: total moving mass the simulator takes (end-stop stiffness)
+
+
+def check_plant_for_simulation(plant: PlantParams, names: Iterable[str] = ()) -> None:
+    """The simulator's own rule on a (valid) plant: the total moving mass M must be at most
+    ``PLANT_MASS_MAX`` (the end stops are a spring of stiffness M (2 pi 50 Hz)^2, which must be finite).
+
+    Raises
+    ------
+    ConfigError
+        Naming the changed ``plant.*`` parameters (``names``) and the rule.
+    """
+    total = float(plant.mass.M)
+    if not (math.isfinite(total) and 0 < total <= PLANT_MASS_MAX):
+        which = ", ".join(f"plant.{n}" for n in names) or "the plant.* parameters"
+        raise ConfigError(f"{which}: the total moving mass plant.cart_mass + plant.bob_mass + arm masses "
+                          f"must be within (0, {PLANT_MASS_MAX:g}] kg for the simulator, got {total:g} kg")
 
 
 def _number(name: str, value: Any, unit: str) -> float:
@@ -266,7 +283,7 @@ class SimConfig:
         set_("end_stops", bool(self.end_stops))
         x0 = _state6("initial_state", self.initial_state)
         if self.end_stops and abs(x0[0]) > self.rail_length / 2:
-            raise ConfigError(f"initial_state q1 = {x0[0]:g} m lies beyond the end stops at "
+            raise ConfigError(f"initial_state q1 = {x0[0]:g} m lies beyond the end stops (end_stops true) at "
                               f"+-rail_length/2 = +-{self.rail_length / 2:g} m")
         set_("initial_state", x0)
         noise = self.sensor_noise_std
@@ -450,6 +467,7 @@ class SimCore:
             raise TypeError(f"plant must be a PlantParams, got {type(plant).__name__}")
         if not isinstance(config, SimConfig):
             raise TypeError(f"config must be a SimConfig, got {type(config).__name__}")
+        check_plant_for_simulation(plant)
         self._install(plant, config)
         self._rng = np.random.Generator(np.random.PCG64(config.noise_seed))
         self._k = 0                      # physics steps since construction (the clock)
@@ -497,6 +515,8 @@ class SimCore:
             if name in SimConfig.STARTUP_ONLY and value != getattr(self.config, name):
                 raise ConfigError(SimConfig.STARTUP_ONLY[name])
         plant = self.plant.replace(**dict(plant_changes or {})) if plant_changes else self.plant
+        if plant_changes:
+            check_plant_for_simulation(plant, plant_changes)
         unknown = sorted(set(config_changes) - set(SimConfig.names()))
         if unknown:
             raise ConfigError(f"unknown simulator parameter(s) {', '.join(unknown)}")
@@ -520,8 +540,17 @@ class SimCore:
         settings (``SimConfig.STARTUP_ONLY``) cannot change.  A new ``initial_state`` is used by the
         next plain reset; ``command_delay`` applies to commands that arrive afterwards.
         """
-        plant, config = self.validate_changes(plant_changes, config_changes)
-        self._install(plant, config)
+        try:
+            plant, config = self.validate_changes(plant_changes, config_changes)
+            self._install(plant, config)   # builds everything first, swaps it in only at the end
+        except ParameterError:
+            raise
+        except (ArithmeticError, ValueError) as exc:   # e.g. an overflow deriving the plant's quantities
+            names = [f"plant.{n}" for n in (plant_changes or {})] + list(config_changes or {})
+            values = ", ".join(f"{n} = {v!r}" for n, v in zip(names, [*(plant_changes or {}).values(),
+                                                                      *(config_changes or {}).values()]))
+            raise ConfigError(f"{values}: the simulator's quantities derived from it are not finite "
+                              f"({type(exc).__name__}: {exc}); parameters must be physically sensible") from None
 
     # ------------------------------------------------------------------ time and state
     @property
@@ -568,7 +597,8 @@ class SimCore:
         """The state as the sensors report it: the true state plus seeded Gaussian noise (if any)."""
         if self._noise is None:
             return self._x.copy()
-        return self._x + self._noise * self._rng.standard_normal(6)
+        with np.errstate(all="ignore"):   # the node checks the result before publishing
+            return self._x + self._noise * self._rng.standard_normal(6)
 
     def tip_position(self) -> tuple[float, float]:
         """Position of the bob B (x, y) in ``world`` (m, y up, pivot C at height 0), true state.
@@ -583,7 +613,8 @@ class SimCore:
 
     def energy(self) -> float:
         """Total mechanical energy of the true state, J (``dynamics.total_energy``)."""
-        return float(dynamics.total_energy(self.plant, self._x))
+        with np.errstate(all="ignore"):   # a huge (finite) state may overflow: the node checks the result
+            return float(dynamics.total_energy(self.plant, self._x))
 
     @property
     def rail_contact(self) -> bool:

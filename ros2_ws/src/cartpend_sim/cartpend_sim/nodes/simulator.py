@@ -143,6 +143,7 @@ class Simulator(Node):
         kwargs.setdefault("allow_undeclared_parameters", True)
         super().__init__(NODE_NAME, **kwargs)
         self._lock = threading.RLock()      # held by every callback and by each pacing-thread tick
+        self._log_gate: dict[str, tuple[float, int]] = {}   # _log_throttled: key -> (last log, skipped)
         self._pacing_thread = None
         self._stop_pacing = threading.Event()
         self.sched_fifo_granted = False
@@ -285,12 +286,25 @@ class Simulator(Node):
         except Exception as exc:   # noqa: BLE001 - the last line of defence of the parameter service
             names = ", ".join(p.name for p in params)
             reason = f"parameter change of {names} rejected: {type(exc).__name__}: {exc}"
-            self.get_logger().warn(reason)
+            self._log_throttled("refused", "warn", reason)
             return SetParametersResult(successful=False, reason=reason)
 
     def _refuse(self, reason: str) -> SetParametersResult:
-        self.get_logger().warn(f"parameter change rejected: {reason}")
+        self._log_throttled("refused", "warn", f"parameter change rejected: {reason}")
         return SetParametersResult(successful=False, reason=reason)
+
+    def _log_throttled(self, key: str, level: str, text: str, period_s: float = 1.0) -> None:
+        """Log at most once per ``period_s`` for ``key``, saying how many were left out.  rclpy's own
+        ``throttle_duration_sec`` inspects the caller's frame (source file included) on every call, a few
+        ms each: too much for a flood of bad commands."""
+        now = time.monotonic()
+        last, skipped = self._log_gate.get(key, (-math.inf, 0))
+        if now - last < period_s:
+            self._log_gate[key] = (last, skipped + 1)
+            return
+        self._log_gate[key] = (now, 0)
+        more = f" ({skipped} more like it in the last {now - last:.3g} s)" if skipped else ""
+        getattr(self.get_logger(), level)(text + more)
 
     def _set_parameters(self, params) -> SetParametersResult:
         plant_changes, config_changes = {}, {}
@@ -356,8 +370,8 @@ class Simulator(Node):
             # last line of defence (the state is finite and the noise bounded, so this should not happen):
             # nothing non-finite is ever published; the state is dropped, counted and reported
             self.suppressed_nonfinite += 1
-            self.get_logger().error(f"a non-finite measured state at t = {core.time:.6g} s was not published "
-                                    f"({self.suppressed_nonfinite} so far)", throttle_duration_sec=1.0)
+            self._log_throttled("nonfinite", "error", f"a non-finite measured state at t = {core.time:.6g} s was not "
+                                f"published ({self.suppressed_nonfinite} so far)")
             return
         x.pop()
         js = self._js
@@ -698,9 +712,9 @@ class Simulator(Node):
         core = self.core
         result = core.apply_command(msg.force, _stamp_ns(msg.header.stamp) - self._stamp_offset_ns)
         if result == CommandResult.REJECTED_NONFINITE:
-            self.get_logger().warn(f"rejected a non-finite force command ({msg.force!r} N); "
-                                   f"{core.counters.rejected_nonfinite} so far; the force stays "
-                                   f"{core.applied_force:.4g} N", throttle_duration_sec=1.0)
+            self._log_throttled("nonfinite_command", "warn", f"rejected a non-finite force command ({msg.force!r} N); "
+                                f"{core.counters.rejected_nonfinite} so far; the force stays "
+                                f"{core.applied_force:.4g} N")
             return
         if result == CommandResult.STALE:
             self.get_logger().debug(f"ignored a stale force command stamped {msg.header.stamp.sec}."
