@@ -528,3 +528,20 @@ def test_absolute_ros_stamps(regular):
     est = StateEstimator(LAB)
     est.update(t_abs[0], X[0, :3])
     assert est.t == t_abs[0]
+
+
+def test_reported_force_replaces_the_interval_and_keeps_later_commands(regular):
+    times, forces, X = regular
+    est = StateEstimator(LAB)
+    est.reset(times[0], X[0, :3], X[0, 3:], force=1.0)
+    est.set_force(times[0] + 0.001, 2.0)          # within (t0, t1]: replaced by the reported force
+    est.set_force(times[1] + 0.002, 5.0)          # after t1: a command still in flight, kept
+    ref = Predictor(LAB).predict(X[0], times[0], times[1], 3.0)
+    twin = StateEstimator(LAB)
+    twin.reset(times[0], X[0, :3], X[0, 3:], force=3.0)
+    np.testing.assert_array_equal(est.update(times[1], ref[:3], force=3.0),
+                                  twin.update(times[1], ref[:3]))
+    t = est.t
+    np.testing.assert_allclose(est.predict(t + 0.004),
+                               Predictor(LAB).predict(est.x, t, t + 0.004, [(t, 3.0), (t + 0.002, 5.0)]),
+                               rtol=0, atol=1e-12)
