@@ -17,6 +17,14 @@ lockstep
     joint_states message over topics: simulator and controller in one process (one executor), and in two
     processes (the ``simulator`` executable plus the controller here), with rclpy's
     SingleThreadedExecutor and EventsExecutor.
+lockstep paced (``max_realtime_factor``)
+    The same one-process loop with ``max_realtime_factor`` 0 (unpaced), 0.5, 1 and 2: the measured
+    real-time factor (simulated s per wall s over the run), the largest simulated time advanced in any
+    100 ms of wall time (the bound is max_realtime_factor x (100 ms + the pacer's 20 ms slack) + one
+    period) and the CPU share of the process.
+step call
+    The wall time of one ``simulator/step`` call of the largest request (2000 control periods, lockstep,
+    a subscriber on joint_states), i.e. how long the executor is busy with it; and of a refused 100000.
 
 Targets (issue 4): real-time factor 1.00 +- 0.01, p99 jitter <= 1 ms, lockstep >= 5,000 steps/s in one
 process.  Every ROS participant runs with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and a domain id of its
@@ -250,6 +258,98 @@ def bench_lockstep_two_processes(kind, seconds=LOCKSTEP_S) -> float:
             proc.wait()
 
 
+# ------------------------------------------------------------------------------------------ paced lockstep
+class _TimedController(_Controller):
+    """The PD controller, also recording (monotonic ns, stamp ns) of every state it answers."""
+
+    def __init__(self, node):
+        super().__init__(node)
+        self.log = []
+
+    def on_state(self, msg):
+        self.log.append((time.monotonic_ns(), msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec))
+        super().on_state(msg)
+
+
+def bench_lockstep_paced(max_rtf, seconds=LOCKSTEP_S, kind="events") -> dict:
+    import numpy as np
+    import rclpy.node
+    from cartpend_sim.nodes.simulator import PACER_SLACK_NS, Simulator
+    ctx = _context(_domain())
+    sim = Simulator(context=ctx, parameter_overrides=_params({"mode": "lockstep", "command_timeout": 5.0,
+                                                               "max_realtime_factor": float(max_rtf)}))
+    node = rclpy.node.Node("bench_controller", context=ctx)
+    ctrl = _TimedController(node)
+    executor = _executor(kind, ctx)
+    executor.add_node(sim)
+    executor.add_node(node)
+    try:
+        cpu0 = _cpu()
+        rate = _measure(executor, ctrl, seconds)
+        cpu = _cpu() - cpu0
+    finally:
+        sim.stop_pacing()
+        executor.shutdown()
+        node.destroy_node()
+        sim.destroy_node()
+        ctx.try_shutdown()
+    log = np.array(ctrl.log[20:], dtype=np.int64)
+    wall, stamp = log[:, 0], log[:, 1]
+    rtf = float((stamp[-1] - stamp[0]) / (wall[-1] - wall[0]))
+    window = 100_000_000
+    ends = np.searchsorted(wall, wall + window, side="right") - 1
+    advance_ms = float((stamp[ends] - stamp).max() * 1e-6)
+    period_ms = 1e3 / LAB["publish_rate"]
+    bound_ms = max_rtf * (window + PACER_SLACK_NS) * 1e-6 + period_ms if max_rtf > 0 else float("nan")
+    return {"max_realtime_factor": max_rtf, "executor": kind, "load_1min": round(os.getloadavg()[0], 2),
+            "seconds": seconds, "steps_per_s": rate, "real_time_factor": rtf,
+            "max_sim_ms_in_100ms_wall": advance_ms, "bound_ms": bound_ms,
+            "within_bound": bool(max_rtf == 0 or advance_ms <= bound_ms),
+            "cpu_share": cpu / seconds}
+
+
+def bench_step_call(kind="events") -> dict:
+    import rclpy.node
+    from cartpend_msgs.srv import Step
+    from cartpend_sim.nodes.simulator import Simulator
+    from std_srvs.srv import SetBool
+    ctx = _context(_domain())
+    sim = Simulator(context=ctx, parameter_overrides=_params({"mode": "lockstep", "command_timeout": 5.0}))
+    node = rclpy.node.Node("bench_listener", context=ctx)
+    from sensor_msgs.msg import JointState
+    node.create_subscription(JointState, "joint_states", lambda msg: None, 10)
+    executor = _executor(kind, ctx)
+    executor.add_node(sim)
+    executor.add_node(node)
+    try:
+        sim._on_pause(SetBool.Request(data=True), SetBool.Response())
+        most = sim.max_step_request()
+        t0 = time.perf_counter()
+        ok = sim._on_step(Step.Request(steps=most), Step.Response()).success
+        t_most = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        refused = not sim._on_step(Step.Request(steps=100_000), Step.Response()).success
+        t_refused = time.perf_counter() - t0
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        sim.destroy_node()
+        ctx.try_shutdown()
+    return {"steps": most, "succeeded": ok, "call_s": t_most, "sim_s": most / LAB["publish_rate"],
+            "refused_100000": refused, "refusal_s": t_refused, "load_1min": round(os.getloadavg()[0], 2)}
+
+
+def run_pacing() -> dict:
+    """The rows of the paced lockstep and the step call (also run alone: ``--only pacing``)."""
+    paced = []
+    for rtf in (0.0, 0.5, 1.0, 2.0):
+        try:
+            paced.append(bench_lockstep_paced(rtf))
+        except Exception as exc:  # report, keep going
+            paced.append({"max_realtime_factor": rtf, "error": f"{type(exc).__name__}: {exc}"})
+    return {"lockstep_paced": paced, "step_call": bench_step_call()}
+
+
 # ------------------------------------------------------------------------------------------ entry
 def run() -> dict:
     _isolate()
@@ -277,7 +377,9 @@ def run() -> dict:
                and r["priority_asked"] == 0]
     best = max(default, key=lambda r: r["jitter_ms_p99"])
     one = [r["steps_per_s"] for r in lockstep if r["case"] == "one process" and r["executor"] == "events"][0]
+    pacing = run_pacing()
     return {
+        **pacing,
         "quick": QUICK,
         "load_average_1_5_15": [round(v, 2) for v in load],
         "cpu_count": os.cpu_count(),
@@ -297,7 +399,11 @@ def run() -> dict:
 if __name__ == "__main__":
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
     from run_all import print_result
-    result = run()
+    if "--only" in sys.argv and sys.argv[sys.argv.index("--only") + 1] == "pacing":
+        _isolate()
+        result = {"quick": QUICK, "load_average_1_5_15": [round(v, 2) for v in os.getloadavg()], **run_pacing()}
+    else:
+        result = run()
     print_result("bench_simulator", result)
     if "--json" in sys.argv:
         print(json.dumps(result, indent=2))
