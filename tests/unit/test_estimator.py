@@ -545,3 +545,9 @@ def test_reported_force_replaces_the_interval_and_keeps_later_commands(regular):
     np.testing.assert_allclose(est.predict(t + 0.004),
                                Predictor(LAB).predict(est.x, t, t + 0.004, [(t, 3.0), (t + 0.002, 5.0)]),
                                rtol=0, atol=1e-12)
+
+
+def test_warm_up_compiles_the_kernels_and_reports_its_time():
+    from cartpend_control.estimator import warm_up
+
+    assert 0.0 < warm_up(LAB) < 600.0

@@ -50,7 +50,7 @@ from cartpend_sim.model.params import PlantParams
 from .base import Param, parse_params
 from .predict import MAX_SCHEDULE, MAX_STEPS, Predictor, _flow6, _flow_into
 
-__all__ = ["StateEstimator", "StampError", "ESTIMATOR_PARAMS"]
+__all__ = ["StateEstimator", "StampError", "ESTIMATOR_PARAMS", "warm_up"]
 
 _TWO_PI = 2.0 * math.pi
 
@@ -571,3 +571,23 @@ class StateEstimator:
             out[:3] = q
             out[3:] = qd
         return out
+
+
+def warm_up(plant: PlantParams) -> float:
+    """Compile (or load from numba's cache) every kernel the estimator and the predictor use.
+
+    The first call of a kernel in a process compiles it (seconds on a cold cache, ~0.1 s to load a
+    cached one); a node calls this at start-up, before its control loop.  Returns the wall time, s.
+    """
+    import time
+
+    start = time.perf_counter()
+    est = StateEstimator(plant)
+    est.reset(0.0, np.zeros(3))
+    est.set_force(0.002, 1.0)
+    est.update(0.005, np.zeros(3))
+    est.update(0.01, np.zeros(3), np.zeros(3), force=0.0)
+    est.predict(0.02)
+    Predictor(plant).predict(np.zeros(6), 0.0, 0.01, [(0.0, 0.0), (0.005, 1.0)])
+    return time.perf_counter() - start
+
