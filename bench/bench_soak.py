@@ -1,0 +1,448 @@
+#!/usr/bin/env python3
+"""Soak: the simulator, the controller and the recorder as processes, in real time, under a command flood
+and a parameter storm; no crash, bounded memory, a complete bag.
+
+    python bench/bench_soak.py                 # 60 s (what `make bench` runs)
+    python bench/bench_soak.py --minutes 10    # the full soak
+
+Processes (the installed executables, lab preset, a namespace of this run's own, LOCALHOST discovery, the
+caller's ROS_DOMAIN_ID or one derived from the pid, never 0): ``simulator`` (realtime), ``controller``
+(``lqr_hanging``), ``cartpend record`` of the namespace's topics.  This process adds
+
+* a **command flood**: ``force_command`` at ``FLOOD_HZ`` (random forces, 1 in 10 NaN, +-inf or 1e308), each
+  marked ``header.frame_id = "flood"`` and counted by its publisher (a history deep enough that a slow
+  reader does not lose them at the writer);
+* a **parameter storm**: ``STORM_HZ`` random runtime parameter changes through the ``set_parameters``
+  services of both nodes, valid ones and invalid ones (NaN, inf, 1e308, negative, wrong types, unknown
+  names); every answer is counted (accepted / refused) and a refusal must give a reason;
+* a **probe** subscribing to the nodes' topics (reliable, deep), as the independent count of what the
+  nodes published; when the simulator reports a halt (a non-finite state after an absurd plant value it
+  accepted) the soak restores the preset's plant values and resets it, at most once a second, as an
+  operator would.
+
+Pass: both nodes and the recorder alive until the end and exiting 0 on SIGINT, no traceback and no
+``[FATAL]`` in their output; no invalid value accepted and every refusal with a reason; RSS
+growth (VmRSS from /proc, median of the last three samples minus the median of the first three after the
+warm-up, a fifth of the run but at least 20 s) under 5 MB for each process; the bag complete (readable,
+metadata.yaml) with exactly the flood messages the publisher counted, and for every node topic the same
+messages as the probe over the time both were subscribed (joint_states compared stamp by stamp).
+
+Returns the usual ``run() -> dict`` of bench/run_all.py: ``processes`` (RSS rows), ``topics`` (count rows),
+``storm`` and ``checks``.  ``python bench/bench_soak.py`` prints the tables and writes
+bench/results/soak.json.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import pathlib
+import random
+import shutil
+import signal
+import statistics
+from collections import Counter
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+
+HERE = pathlib.Path(__file__).resolve().parent
+FLOOD_HZ = 3000.0
+STORM_HZ = 20.0
+SAMPLE_S = 2.0            # RSS sampling period
+RSS_LIMIT_MB = 5.0
+NODE_TOPICS = ("joint_states", "tip_position", "simulator/status", "controller/status")
+
+
+def _isolate() -> int:
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    os.environ.pop("ROS_STATIC_PEERS", None)
+    given = os.environ.get("ROS_DOMAIN_ID", "")
+    domain = int(given) if given.isdigit() and int(given) != 0 else 1 + (os.getpid() * 7 + 29) % 100
+    os.environ["ROS_DOMAIN_ID"] = str(domain)
+    return domain
+
+
+def _rss_mb(pid: int) -> float:
+    try:
+        for line in pathlib.Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return math.nan
+
+
+def _cpu_s(pid: int) -> float:
+    """User + system CPU time of a process, s (/proc/PID/stat)."""
+    try:
+        fields = pathlib.Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return math.nan
+
+
+def _stamp_ns(header) -> int:
+    return header.stamp.sec * 1_000_000_000 + header.stamp.nanosec
+
+
+# ---- the parameter storm ---------------------------------------------------------------------------
+def _storm_choices(rng: random.Random):
+    """(node, name, value) of one random change: about half valid, half invalid."""
+    # invalid for every parameter below (NaN, infinities, absurd magnitudes, negatives, wrong types)
+    bad_numbers = [math.nan, math.inf, -math.inf, 1e308, -1e308, -1.0]
+    sim_valid = [("force_limit", lambda: rng.uniform(20.0, 40.0)),
+                 ("command_timeout", lambda: rng.uniform(0.05, 0.5)),
+                 ("sensor_noise_std", lambda: rng.uniform(0.0, 1e-3)),
+                 ("end_stops", lambda: True)]
+    sim_invalid = ["force_limit", "command_timeout", "sensor_noise_std", "rail_length", "command_delay",
+                   "plant.cart_mass", "plant.bob_mass", "plant.gravity", "plant.foo", "status_rate"]
+    ctl_valid = [("controller", lambda: "lqr_hanging")]
+    ctl_invalid = ["controller", "control_rate", "force_limit", "state_timeout", "jump_threshold", "no_such"]
+    kind = rng.random()
+    if kind < 0.3:
+        name, value = rng.choice(sim_valid)
+        return "simulator", name, value(), True
+    if kind < 0.4:
+        name, value = rng.choice(ctl_valid)
+        return "controller", name, value(), True
+    node, names = ("simulator", sim_invalid) if kind < 0.75 else ("controller", ctl_invalid)
+    name = rng.choice(names)
+    value = rng.choice(bad_numbers + ["a string", [1.0, 2.0], "no_such_controller"])
+    if name == "controller" and not isinstance(value, str):
+        value = "no_such_controller"
+    return node, name, value, False
+
+
+def _parameter_msg(name, value):
+    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+
+    v = ParameterValue()
+    if isinstance(value, bool):
+        v.type, v.bool_value = ParameterType.PARAMETER_BOOL, value
+    elif isinstance(value, float):
+        v.type, v.double_value = ParameterType.PARAMETER_DOUBLE, value
+    elif isinstance(value, str):
+        v.type, v.string_value = ParameterType.PARAMETER_STRING, value
+    elif isinstance(value, list):
+        v.type, v.double_array_value = ParameterType.PARAMETER_DOUBLE_ARRAY, value
+    return Parameter(name=name, value=v)
+
+
+# ---- the run ---------------------------------------------------------------------------------------
+def soak(seconds: float = 60.0, seed: int = 12, out_dir: pathlib.Path | None = None) -> dict:
+    domain = _isolate()
+    import rclpy
+    import rclpy.context
+    import rclpy.node
+    from cartpend_msgs.msg import ControllerStatus, ForceCommand, SimulatorStatus
+    from cartpend_msgs.srv import Reset
+    from geometry_msgs.msg import PointStamped
+    from rcl_interfaces.srv import SetParameters
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState
+
+    from cartpend_bringup import presets
+    from cartpend_bringup.cli import _node_executable
+    from cartpend_bringup.record import read_bag
+
+    rng = random.Random(seed)
+    ns = f"/soak_{os.getpid()}"
+    lab = str(presets.preset_path("lab"))
+    tmp = pathlib.Path(tempfile.mkdtemp(prefix="cartpend_soak_")) if out_dir is None else out_dir
+    bag = tmp / "bag"
+    env = dict(os.environ, PYTHONUNBUFFERED="1", FASTDDS_BUILTIN_TRANSPORTS="UDPv4")
+    logs = {name: open(tmp / f"{name}.log", "w+") for name in ("simulator", "controller", "recorder")}
+
+    ctx = rclpy.context.Context()
+    rclpy.init(context=ctx, domain_id=domain)
+    node = rclpy.node.Node("soak_probe", context=ctx, namespace=ns)
+    deep = QoSProfile(depth=20000, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE)
+    seen = {t: [] for t in NODE_TOPICS}
+    halted = {"now": False}
+    kinds = {"joint_states": JointState, "tip_position": PointStamped, "simulator/status": SimulatorStatus,
+             "controller/status": ControllerStatus}
+
+    def on_msg(m, t):
+        seen[t].append(_stamp_ns(m.header))
+        if t == "simulator/status":
+            halted["now"] = bool(m.halted)
+    for t, k in kinds.items():
+        node.create_subscription(k, t, lambda m, t=t: on_msg(m, t), deep)
+    flood_pub = node.create_publisher(ForceCommand, "force_command", deep)
+    clients = {n: node.create_client(SetParameters, f"{ns}/{n}/set_parameters") for n in ("simulator", "controller")}
+    reset_client = node.create_client(Reset, f"{ns}/simulator/reset")
+    executor = SingleThreadedExecutor(context=ctx)
+    executor.add_node(node)
+
+    procs = {}
+    topics = [f"{ns}/{t}" for t in (*NODE_TOPICS, "force_command")]
+    procs["recorder"] = subprocess.Popen([_node_executable("cartpend_bringup", "cartpend"), "record", "-o", str(bag),
+                                          "--quiet", *topics], env=env, stdout=logs["recorder"],
+                                         stderr=subprocess.STDOUT, start_new_session=True)
+
+    def spin_until(pred, timeout):
+        end = time.monotonic() + timeout
+        while not pred() and time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.02)
+        return pred()
+
+    # the recorder subscribes to the named topics at once: wait until it is matched with the flood
+    if not spin_until(lambda: flood_pub.get_subscription_count() >= 1, 60.0):
+        raise RuntimeError("the recorder did not subscribe to force_command")
+    common = ["--ros-args", "--params-file", lab, "-r", f"__ns:={ns}"]
+    procs["simulator"] = subprocess.Popen([_node_executable("cartpend_sim", "simulator"), *common],
+                                          env=env, stdout=logs["simulator"], stderr=subprocess.STDOUT,
+                                          start_new_session=True)
+    procs["controller"] = subprocess.Popen([_node_executable("cartpend_control", "controller"), *common,
+                                            "-p", "controller:=lqr_hanging"], env=env, stdout=logs["controller"],
+                                           stderr=subprocess.STDOUT, start_new_session=True)
+    if not spin_until(lambda: all(seen[t] for t in NODE_TOPICS) and all(c.service_is_ready()
+                                                                           for c in clients.values()), 120.0):
+        raise RuntimeError(f"the nodes did not start: {[(t, len(v)) for t, v in seen.items()]}")
+
+    # flood thread: its own context-free loop, publishing through the probe node's publisher (thread safe)
+    stop = threading.Event()
+    flood = {"sent": 0, "nonfinite": 0}
+
+    def flood_loop():
+        frng = random.Random(seed + 1)
+        period = 1.0 / FLOOD_HZ
+        next_t = time.monotonic()
+        while not stop.is_set():
+            r = frng.random()
+            if r < 0.1:
+                f = frng.choice([math.nan, math.inf, -math.inf, 1e308])
+                flood["nonfinite"] += 1
+            else:
+                f = frng.gauss(0.0, 30.0)
+            msg = ForceCommand(force=f)
+            msg.header.frame_id = "flood"
+            msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(flood["sent"], 1_000_000_000)
+            flood_pub.publish(msg)
+            flood["sent"] += 1
+            next_t += period
+            delay = next_t - time.monotonic()
+            if delay > 0.0005:
+                time.sleep(delay)
+            elif delay < -0.1:              # far behind (a busy machine): do not burst to catch up
+                next_t = time.monotonic()
+
+    storm = {"sent": 0, "accepted": 0, "refused": 0, "refused_without_reason": 0, "unanswered": 0,
+             "invalid_accepted": 0, "halts_reset": 0}
+    reset_pending = None
+    next_reset = 0.0
+    lab_plant = {k: v for k, v in presets.load_preset("lab")[1].items()
+                 if k in ("plant.cart_mass", "plant.bob_mass", "plant.gravity")}
+    invalid_accepted = []
+    pending = []
+    rss = {name: [] for name in procs}
+    t0 = time.monotonic()
+    warmup = max(20.0, seconds / 5.0)
+    next_storm, next_sample = t0, t0
+    flood_thread = threading.Thread(target=flood_loop, daemon=True)
+    flood_thread.start()
+    died = {}
+    try:
+        while time.monotonic() - t0 < seconds:
+            executor.spin_once(timeout_sec=0.005)
+            now = time.monotonic()
+            if now >= next_storm:
+                next_storm += 1.0 / STORM_HZ
+                target, name, value, valid = _storm_choices(rng)
+                req = SetParameters.Request(parameters=[_parameter_msg(name, value)])
+                pending.append((clients[target].call_async(req), now, target, name, value, valid))
+                storm["sent"] += 1
+            for item in list(pending):
+                fut, sent_at, target, name, value, valid = item
+                if fut.done():
+                    pending.remove(item)
+                    res = fut.result().results[0]
+                    if res.successful:
+                        storm["accepted"] += 1
+                        if not valid:
+                            storm["invalid_accepted"] += 1
+                            invalid_accepted.append(f"{target} {name}={value!r}")
+                    else:
+                        storm["refused"] += 1
+                        if not res.reason.strip():
+                            storm["refused_without_reason"] += 1
+                elif now - sent_at > 10.0:
+                    pending.remove(item)
+                    storm["unanswered"] += 1
+            # a halted simulator (a non-finite state after an accepted absurd value) is reset, as an
+            # operator would, so that the soak keeps its message flow
+            if halted["now"] and (reset_pending is None or reset_pending.done()) and now >= next_reset:
+                # the plant parameters back to the preset's, then the reset
+                restore = SetParameters.Request(parameters=[_parameter_msg(k, float(v)) for k, v in lab_plant.items()])
+                fut = clients["simulator"].call_async(restore)
+                spin_until(fut.done, 10.0)
+                halted["now"] = False
+                reset_pending = reset_client.call_async(Reset.Request(use_initial_state=True))
+                storm["halts_reset"] += 1
+                next_reset = now + 1.0
+            if now >= next_sample:
+                next_sample += SAMPLE_S
+                for name, p in procs.items():
+                    if p.poll() is not None and name not in died:
+                        died[name] = (round(now - t0, 1), p.returncode)
+                    rss[name].append((now - t0, _rss_mb(p.pid)))
+            if died:
+                break
+    finally:
+        stop.set()
+        flood_thread.join(timeout=5.0)
+    elapsed = time.monotonic() - t0
+    cpu = {name: _cpu_s(p.pid) for name, p in procs.items()}
+    load = os.getloadavg()[0]
+    # answers still due (a request arriving during a node's shutdown is another test: not this soak's)
+    spin_until(lambda: all(f.done() for f, *_ in pending), 10.0)
+    # the flood is over: the nodes stop first, the probe drains, then the recorder closes the bag
+    codes = {}
+    for name in ("controller", "simulator"):
+        p = procs[name]
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+    for name in ("controller", "simulator"):
+        try:
+            codes[name] = procs[name].wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            procs[name].kill()
+            codes[name] = "killed after 30 s"
+    last = -1
+    while sum(map(len, seen.values())) != last:
+        last = sum(map(len, seen.values()))
+        spin_until(lambda: False, 1.0)
+    time.sleep(1.0)
+    procs["recorder"].send_signal(signal.SIGINT)
+    try:
+        codes["recorder"] = procs["recorder"].wait(timeout=120)
+    except subprocess.TimeoutExpired:
+        procs["recorder"].kill()
+        codes["recorder"] = "killed after 120 s"
+    executor.shutdown(timeout_sec=1.0)
+    node.destroy_node()
+    ctx.try_shutdown()
+    outputs = {}
+    for name, f in logs.items():
+        f.flush()
+        f.seek(0)
+        outputs[name] = f.read()
+        f.close()
+
+    # ---- the bag against the counts -------------------------------------------------------------------
+    bag_stamps = {t: [] for t in NODE_TOPICS}
+    bag_flood = bag_other_fc = 0
+    bag_ok, bag_error = True, ""
+    try:
+        for topic, _t, msg in read_bag(bag):
+            short = topic[len(ns) + 1:]
+            if short == "force_command":
+                if msg.header.frame_id == "flood":
+                    bag_flood += 1
+                else:
+                    bag_other_fc += 1
+            elif short in bag_stamps:
+                bag_stamps[short].append(_stamp_ns(msg.header))
+        bag_ok = (bag / "metadata.yaml").is_file()
+    except Exception as exc:  # a bag that cannot be read is a failed soak, reported as such
+        bag_ok, bag_error = False, f"{type(exc).__name__}: {exc}"
+    topic_rows = [{"topic": "force_command (flood)", "published": flood["sent"], "probe": "", "bag": bag_flood,
+                   "missing_in_bag": flood["sent"] - bag_flood, "extra_in_bag": ""}]
+    topics_equal = bag_flood == flood["sent"]
+    for t in NODE_TOPICS:
+        # both subscribed before the nodes started and stayed until they stopped: the same messages
+        # (compared as multisets of header stamps: a simulator reset repeats stamps)
+        probe, got = Counter(seen[t]), Counter(bag_stamps[t])
+        missing, extra = sum((probe - got).values()), sum((got - probe).values())
+        topics_equal &= missing == 0 and extra == 0 and bool(seen[t])
+        topic_rows.append({"topic": t, "published": "", "probe": len(seen[t]), "bag": len(bag_stamps[t]),
+                           "missing_in_bag": missing, "extra_in_bag": extra})
+    topic_rows.append({"topic": "force_command (controller)", "published": "", "probe": "", "bag": bag_other_fc,
+                       "missing_in_bag": "", "extra_in_bag": ""})
+
+    proc_rows, rss_ok = [], True
+    for name, samples in rss.items():
+        after = [mb for t, mb in samples if t >= warmup and math.isfinite(mb)]
+        growth = statistics.median(after[-3:]) - statistics.median(after[:3]) if len(after) >= 6 else math.nan
+        ok = math.isfinite(growth) and growth < RSS_LIMIT_MB
+        rss_ok &= ok
+        proc_rows.append({"process": name, "rss_start_MB": round(samples[0][1], 1) if samples else math.nan,
+                          "rss_after_warmup_MB": round(statistics.median(after[:3]), 2) if len(after) >= 3 else math.nan,
+                          "rss_end_MB": round(statistics.median(after[-3:]), 2) if len(after) >= 3 else math.nan,
+                          "growth_MB": round(growth, 3), "cpu_percent": round(100 * cpu[name] / elapsed, 1),
+                          "exit": codes.get(name),
+                          "traceback": "Traceback" in outputs[name], "fatal": "[FATAL]" in outputs[name]})
+    alive = not died and all(codes[n] == 0 for n in codes)
+    checks = {
+        "no_crash": alive,
+        "no_traceback_or_fatal_in_logs": not any("Traceback" in o or "[FATAL]" in o for o in outputs.values()),
+        "rss_growth_under_5MB": rss_ok,
+        "bag_complete": bag_ok,
+        "bag_counts_equal": topics_equal,
+        "every_refusal_has_a_reason": storm["refused_without_reason"] == 0,
+        "no_invalid_value_accepted": storm["invalid_accepted"] == 0,
+    }
+    result = {
+        "seconds": round(elapsed, 1),
+        "domain_id": domain,
+        "load_average_1min_at_end": round(load, 2),
+        "flood_rate_Hz": round(flood["sent"] / elapsed, 1),
+        "flood_nonfinite": flood["nonfinite"],
+        "processes": proc_rows,
+        "topics": topic_rows,
+        "storm": dict(storm, rate_Hz=round(storm["sent"] / elapsed, 1)),
+        "invalid_accepted_examples": invalid_accepted[:5],
+        "checks": checks,
+        "passed": all(checks.values()),
+    }
+    if died:
+        result["died"] = died
+    if bag_error:
+        result["bag_error"] = bag_error
+    if not result["passed"]:
+        result["log_tails"] = {n: o[-1500:] for n, o in outputs.items()}
+        fatal = {n: o[o.index("[FATAL]"):][:1500] for n, o in outputs.items() if "[FATAL]" in o}
+        if fatal:
+            result["fatal"] = fatal
+    if out_dir is None:
+        shutil.rmtree(tmp, ignore_errors=True)
+    else:
+        result["bag"] = str(bag)
+    return result
+
+
+def run() -> dict:
+    """60 s (15 s with CARTPEND_BENCH_QUICK=1), for bench/run_all.py."""
+    quick = os.environ.get("CARTPEND_BENCH_QUICK", "") not in ("", "0")
+    return soak(15.0 if quick else 60.0)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--minutes", type=float, default=1.0, help="length of the soak (default 1)")
+    parser.add_argument("--seed", type=int, default=12)
+    parser.add_argument("--keep", type=pathlib.Path, metavar="DIR",
+                        help="keep the bag and the process logs in DIR (must not exist)")
+    parser.add_argument("--output", type=pathlib.Path, default=HERE / "results" / "soak.json")
+    args = parser.parse_args(argv)
+    if not (math.isfinite(args.minutes) and 0.25 <= args.minutes <= 24 * 60):
+        parser.error(f"--minutes must be in [0.25, 1440], got {args.minutes}")
+    if args.keep is not None:
+        args.keep.mkdir(parents=True)
+    result = soak(60.0 * args.minutes, seed=args.seed, out_dir=args.keep)
+    sys.path.insert(0, str(HERE))
+    from run_all import print_result
+    print_result("bench_soak", result)
+    args.output.parent.mkdir(parents=True, exist_ok=True)
+    args.output.write_text(json.dumps(result, indent=2, default=str) + "\n")
+    print(f"\nbench_soak: wrote {args.output}")
+    return 0 if result["passed"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
