@@ -19,7 +19,8 @@ import pytest
 
 from _helpers import executable, probe_context, spin_until  # noqa: F401 (probe_context)
 
-pytestmark = [pytest.mark.ros, pytest.mark.multiproc]
+# the timeouts only bound a failure: a loaded machine starts a recorder process slowly
+pytestmark = [pytest.mark.ros, pytest.mark.multiproc, pytest.mark.timeout(300)]
 
 
 def cartpend() -> str:
@@ -47,7 +48,7 @@ def read_independently(bag: pathlib.Path):
     return out, types
 
 
-def _stop(proc, sig, timeout=20.0):
+def _stop(proc, sig, timeout=60.0):
     proc.send_signal(sig)
     out, err = proc.communicate(timeout=timeout)
     return proc.returncode, out, err
@@ -91,7 +92,7 @@ def test_record_named_topics_sigint_custom_types(tmp_path, multiproc_env, probe_
     executor = SingleThreadedExecutor(context=probe_context)
     executor.add_node(node)
     try:
-        assert spin_until(executor, lambda: all(p.get_subscription_count() >= 2 for p in pubs.values()), 30.0,
+        assert spin_until(executor, lambda: all(p.get_subscription_count() >= 2 for p in pubs.values()), 90.0,
                           step=0.02), \
             "the recorder did not subscribe: " + str({t: p.get_subscription_count() for t, p in pubs.items()})
         N = 60
@@ -119,7 +120,7 @@ def test_record_named_topics_sigint_custom_types(tmp_path, multiproc_env, probe_
             for _ in range(3):
                 executor.spin_once(timeout_sec=0.001)
         assert spin_until(executor, lambda: all(len(seen[t]) == (1 if t == "robot_description" else N)
-                                                for t in seen), 30.0, step=0.02)
+                                                for t in seen), 90.0, step=0.02)
         executor.spin_once(timeout_sec=0.5)          # the recorder is another process: let it drain
         time.sleep(0.5)
     finally:
@@ -191,7 +192,7 @@ def test_record_all_topics_sigterm_complete_and_gapless(tmp_path, multiproc_env,
     stop = threading.Event()
     th, sent = _timer_source(probe_context, 0.005, stop)
     try:
-        end = time.monotonic() + 30.0
+        end = time.monotonic() + 90.0
         while len(sent) < 200 and time.monotonic() < end:
             time.sleep(0.05)
         assert len(sent) >= 200, "nobody subscribed to the counting source"
@@ -212,7 +213,7 @@ def test_killed_recorder_leaves_no_half_bag(tmp_path, multiproc_env):
     bag = tmp_path / "killed"
     rec = subprocess.Popen([cartpend(), "record", "-o", str(bag), f"{NS}/joint_states"], env=multiproc_env,
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
-    end = time.monotonic() + 30.0
+    end = time.monotonic() + 90.0
     while not (tmp_path / "killed.partial").exists() and time.monotonic() < end:
         time.sleep(0.05)
     rec.kill()

@@ -32,6 +32,8 @@ from cartpend_bringup import msgdefs
 
 #: s of wall time between chunk flushes: a killed recorder loses at most about this much
 FLUSH_PERIOD = 0.5
+#: messages a subscription queues while the recorder is busy (a 3 kHz topic: 3 s of a starved process)
+SUBSCRIPTION_DEPTH = 10000
 
 
 def _partial(path: pathlib.Path) -> pathlib.Path:
@@ -47,7 +49,7 @@ def _qos_for(node, topic: str):
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
     infos = node.get_publishers_info_by_topic(topic)
-    qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000)
+    qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=SUBSCRIPTION_DEPTH)
     if infos:
         reliable = all(i.qos_profile.reliability == ReliabilityPolicy.RELIABLE for i in infos)
         latched = all(i.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL for i in infos)
