@@ -116,3 +116,41 @@ def test_in_process_contexts_are_unreachable_from_other_processes(ros_context, t
     assert names_off == {"insider_off"}, sorted(names_off)  # OFF: not even the LOCALHOST context's node
     assert "insider_localhost" in seen, seen[-2000:]        # the control: the other process sees it
     assert "insider_off" not in seen, seen[-2000:]
+
+
+_TRY_LOCKS = r"""
+import fcntl, os, sys
+held = []
+for d in sys.argv[2:]:
+    fd = os.open(os.path.join(sys.argv[1], d + ".lock"), os.O_RDWR | os.O_CREAT, 0o666)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        held.append(d)
+    except OSError:
+        pass
+    os.close(fd)
+print(" ".join(held))
+"""
+
+
+def test_reserved_domain_ids_are_distinct_nonzero_and_locked_against_other_processes():
+    """30 reservations at once: distinct, never 0 nor the caller's ROS_DOMAIN_ID, and another process
+    cannot take any of them while they are held; released, it can."""
+    import subprocess
+    import sys
+
+    import conftest
+
+    held = [conftest.reserve_domain_id(check_graph=False) for _ in range(30)]
+    ids = [r.domain_id for r in held]
+    try:
+        assert len(set(ids)) == 30 and 0 not in ids and conftest._CALLER_DOMAIN not in ids
+        assert all(1 <= d <= 232 for d in ids)
+        probe = [sys.executable, "-c", _TRY_LOCKS, str(conftest.LOCK_DIR), *map(str, ids)]
+        assert subprocess.run(probe, capture_output=True, text=True, timeout=60).stdout.split() == []
+    finally:
+        for r in held:
+            r.release()
+    taken = subprocess.run(probe, capture_output=True, text=True, timeout=60).stdout.split()
+    # (a concurrent test run on this machine may just have taken one or two of them)
+    assert set(map(int, taken)) <= set(ids) and len(taken) >= 25
