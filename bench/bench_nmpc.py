@@ -17,8 +17,10 @@ nominal
 monte_carlo
     Both controllers on the same >= 200 perturbed plants and noise sequences: success rate (swing-up
     within 2.5 s, cart never at an end stop), runs only one of them wins, swing-up time median / p95,
-    peak force p95, largest |q1| p95, nmpc solver failures.  The runs are spread over ``workers``
-    processes (one controller of each kind per process); the results do not depend on the split.
+    peak force p95, largest |q1| p95, nmpc solver failures, median ratio of the swing-up time to the
+    rig's minimum time (cartpend_control.mintime), controller wall time per call.  The runs go
+    through ``cartpend evaluate``'s library (cartpend_bringup.evaluate, stream ``sequential``) on
+    ``workers`` local Dask worker processes; the results do not depend on the split.
 rail
     Balancing from the cart at rest 0.38 m off centre, upright, usable rail +-0.40 m (margin 0.1 m):
     largest q1 of the upright LQR (the TVLQR's terminal gain) and of nmpc.
@@ -26,9 +28,7 @@ rail
 from __future__ import annotations
 
 import argparse
-import importlib
 import math
-import multiprocessing as mp
 import os
 import sys
 import tempfile
@@ -40,6 +40,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_trajopt as bt  # noqa: E402
 
+from cartpend_bringup import evaluate  # noqa: E402
+from cartpend_bringup.evaluate_run import closed_loop  # noqa: E402
 from cartpend_control.nmpc import NMPC  # noqa: E402
 from cartpend_control.trajopt import TrajoptSwingup  # noqa: E402
 from cartpend_control.tvlqr import state_error  # noqa: E402
@@ -48,105 +50,65 @@ SEED = 20251213
 T_FINAL = 4.6       # s: a swing-up by 2.5 s held for 2 s (and a sample)
 
 
-class _Timed:
-    """Wraps a controller, records its wall time per call (s)."""
-
-    def __init__(self, ctrl):
-        self.ctrl, self.times = ctrl, []
-
-    def reset(self, t0, x0):
-        self.ctrl.reset(t0, x0)
-
-    def __call__(self, t, x):
-        started = time.perf_counter()
-        u = self.ctrl(t, x)
-        self.times.append(time.perf_counter() - started)
-        return u
-
-    def status(self):
-        return self.ctrl.status()
-
-
 def _controllers(lab):
     kw = dict(dt=bt.DT, force_limit=bt.LAB_FORCE, rail_length=bt.LAB_RAIL)
     return {"nmpc": NMPC(lab, {}, **kw), "trajopt_swingup": TrajoptSwingup(lab, {}, **kw)}
 
 
-def draws(lab, runs: int, seed: int = SEED):
-    """(plant, generator state for its noise) per run, exactly as bench_trajopt.monte_carlo draws them."""
-    rng = np.random.default_rng(seed)
+def monte_carlo_campaign(lab, runs: int = 200, seed: int = SEED) -> dict:
+    """The Monte Carlo as a ``cartpend evaluate`` campaign: stream ``sequential`` with bench_trajopt's
+    stride (each run consumes the noise of a trajopt_swingup run, duration + 3 s), so run i meets the
+    plant and the noise of run i of bench_trajopt.monte_carlo; both controllers on the same draws."""
     steps = int(round((TrajoptSwingup(lab, {}, dt=bt.DT, force_limit=bt.LAB_FORCE,
                                       rail_length=bt.LAB_RAIL).solution.duration + 3.0) / bt.DT))
-    out = []
-    for _ in range(runs):
-        p = bt.perturbed(lab, rng, 0.10)
-        out.append((p, rng.bit_generator.state))
-        rng.standard_normal((steps, 6))          # the noise bench_trajopt's run consumes
-    return out
-
-
-_WORKER: dict = {}
-
-
-def _init(cache: str):
-    os.environ["CARTPEND_CACHE_DIR"] = cache
-    _WORKER["ctrls"] = _controllers(bt.lab_plant())
-
-
-def _one(job):
-    i, p, state = job
-    row = {"run": i, "gravity_ratio": p.gravity / bt.lab_plant().gravity}
-    for name, ctrl in _WORKER["ctrls"].items():
-        rng = np.random.default_rng()
-        rng.bit_generator.state = state
-        before = getattr(ctrl, "solver_failures", 0)
-        x, f = bt.closed_loop(p, ctrl, T_FINAL, force_limit=bt.LAB_FORCE, rail=bt.LAB_RAIL,
-                              noise=bt.NOISE_SIGMA, delay=1, rng=rng)
-        ts = bt.swingup_time(x)
-        on_rail = bool(np.max(np.abs(x[:, 0])) < bt.LAB_RAIL / 2)
-        row[name] = {"ok": bool(ts <= 2.5 and on_rail), "t": ts, "peak": float(np.max(np.abs(f))),
-                     "q1": float(np.max(np.abs(x[:, 0]))),
-                     "failures": getattr(ctrl, "solver_failures", 0) - before}
-    return row
+    return evaluate.load_campaign(None, preset="lab", controllers=["nmpc", "trajopt_swingup"],
+                                  runs=runs, seed=seed, stream="sequential", stream_steps=steps,
+                                  t_final=T_FINAL, plant=0.10, noise=1.0, delay=1, initial="hanging",
+                                  within=2.5)
 
 
 def monte_carlo(lab, runs: int = 200, workers: int = 2, seed: int = SEED) -> list[dict]:
-    jobs = [(i, p, s) for i, (p, s) in enumerate(draws(lab, runs, seed))]
-    cache = os.environ.get("CARTPEND_CACHE_DIR") or tempfile.mkdtemp(prefix="cartpend_bench_")
-    if workers > 1:
-        # the workers unpickle _init and _one by module name: bench/run_all.py loads this file without
-        # registering it in sys.modules, so take the functions of the importable module (bench/ is on
-        # sys.path above, and spawn passes sys.path to the children)
-        mod = importlib.import_module("bench_nmpc")
-        with mp.get_context("spawn").Pool(workers, initializer=mod._init, initargs=(cache,)) as pool:
-            rows = pool.map(mod._one, jobs, chunksize=1)
-    else:
-        _init(cache)
-        rows = [_one(j) for j in jobs]
+    """Both controllers on the same draws, through cartpend evaluate's library on ``workers`` local
+    Dask worker processes (0: this process); the results do not depend on the split."""
+    c = monte_carlo_campaign(lab, runs, seed)
+    with tempfile.TemporaryDirectory(prefix="cartpend_bench_mc_") as out:
+        summary = evaluate.run_campaign(c, out, workers=workers, progress=False, figures=False,
+                                        log=lambda m: None)
+        _, rows = evaluate.read_runs(Path(out) / "runs.csv")
+    by = {name: {int(r["run"]): r for r in rows if r["controller"] == name}
+          for name in ("nmpc", "trajopt_swingup")}
     out = []
     for name, other in (("nmpc", "trajopt_swingup"), ("trajopt_swingup", "nmpc")):
-        ok = np.array([r[name]["ok"] for r in rows])
-        ok_other = np.array([r[other]["ok"] for r in rows])
-        t = np.array([r[name]["t"] for r in rows])
+        mine = [by[name][i] for i in range(runs)]
+        ok = np.array([r["success"] == "1" for r in mine])
+        ok_other = np.array([by[other][i]["success"] == "1" for i in range(runs)])
+        t = np.array([float(r["swingup_time_s"]) for r in mine])
         fin = t[np.isfinite(t)]
+        e = summary["controllers"][name]
         out.append({"controller": name, "runs": runs, "seed": seed, "success_rate": float(ok.mean()),
+                    "success_wilson95": "%.3f-%.3f" % tuple(e["success_rate_wilson95"]),
                     "only_this_succeeds": int(np.sum(ok & ~ok_other)),
                     "swingup_time_median_s": float(np.median(fin)) if fin.size else math.nan,
                     "swingup_time_p95_s": float(np.percentile(fin, 95)) if fin.size else math.nan,
-                    "peak_force_p95_N": float(np.percentile([r[name]["peak"] for r in rows], 95)),
-                    "max_abs_q1_p95_m": float(np.percentile([r[name]["q1"] for r in rows], 95)),
-                    "solver_failures": int(sum(r[name]["failures"] for r in rows)),
+                    "t_min_ratio_median": e["t_min_ratio_median"] if e["t_min_ratio_median"] is not None
+                    else math.nan,
+                    "peak_force_p95_N": float(np.percentile([float(r["peak_force_N"]) for r in mine], 95)),
+                    "max_abs_q1_p95_m": float(np.percentile([float(r["max_abs_q1_m"]) for r in mine], 95)),
+                    "solver_failures": int(sum(float(r["solver_failures"]) for r in mine)),
+                    "call_ms_median": e["call_ms_mean_median"],
                     "failed_runs_gravity_ratio": ", ".join(
-                        f"{r['gravity_ratio']:.3f}" for r in rows if not r[name]["ok"])})
+                        f"{1.0 + float(r['rel_gravity']):.3f}" for r in mine if r["success"] != "1")})
+    out[0]["t_min_s"] = out[1]["t_min_s"] = summary["t_min_s"]
     return out
 
 
 def nominal(lab) -> list[dict]:
     rows, per_call = [], {}
     for name, ctrl in _controllers(lab).items():
-        timed = _Timed(ctrl)
-        x, f = bt.closed_loop(lab, timed, T_FINAL, force_limit=bt.LAB_FORCE, rail=bt.LAB_RAIL)
-        ms = np.array(timed.times) * 1e3
+        times: list = []
+        x, f = closed_loop(lab, ctrl, T_FINAL, dt=bt.DT, substeps=bt.SUBSTEPS, force_limit=bt.LAB_FORCE,
+                           rail=bt.LAB_RAIL, timing=times)
+        ms = np.array(times) * 1e3
         per_call[name] = float(np.median(ms))
         rows.append({"controller": name, **bt.figures(x, f), "final_phase": ctrl.status().phase,
                      "call_ms_median": float(np.median(ms)), "call_ms_p95": float(np.percentile(ms, 95)),
