@@ -3,7 +3,7 @@
 A probe node plays the controller: it answers every joint_states message with a ForceCommand stamped
 with the state's stamp (the lockstep protocol), from a policy the test chooses.  Nothing sleeps: the
 executor is spun until a predicate holds, bounded.  Physics is checked against the independent
-symbolic model (tests/unit/reference_model.py) and the kinematics formula of DESIGN.md.
+symbolic model (tests/unit/reference_model.py) and the kinematics formula of docs/model.md.
 """
 from __future__ import annotations
 
@@ -20,6 +20,7 @@ pytestmark = pytest.mark.ros
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "unit"))
 
 from cartpend_bringup.presets import load_preset  # noqa: E402
+from _helpers import ros_context_discovery_off  # noqa: E402,F401  (fixture "ros_context": discovery OFF)
 
 # the lab rig's plant.* parameters (config/lab.yaml), so the arms move visibly within a few hundred periods
 LAB = {k: v for k, v in load_preset("lab")[1].items() if k.startswith("plant.")}
@@ -552,19 +553,11 @@ def _closed_loop_run(rtc, kind):
 
 
 def test_two_lockstep_runs_with_the_same_inputs_are_bit_identical(ros_context):
-    import rclpy
-    import rclpy.context
-    from conftest import RosTestContext, next_domain_id
+    from conftest import open_ros_context
 
     first = _closed_loop_run(ros_context, "single")
-    ctx = rclpy.context.Context()
-    domain = next_domain_id()
-    rclpy.init(context=ctx, domain_id=domain)
-    other = RosTestContext(ctx, domain)
-    try:
+    with open_ros_context(discovery="OFF") as other:
         second = _closed_loop_run(other, "events")    # another run, on the other executor
-    finally:
-        other.close()
     assert np.array_equal(first, second)
     assert np.any(np.abs(first[:, 6]) == 40.0)       # the run saturated the actuator (default 40 N)
 

@@ -2,7 +2,7 @@
 
 References: trajectories are checked against a tight-tolerance scipy solution of the independent
 symbolic model in ``reference_model.py`` (never against the core's own output); the end stop against
-the static balance F = k d; the URDF against the kinematics of DESIGN.md evaluated by chaining the
+the static balance F = k d; the URDF against the kinematics of docs/model.md evaluated by chaining the
 URDF's own joint transforms; the real-time schedule against floor(t * rate).
 """
 from __future__ import annotations
@@ -488,7 +488,7 @@ def test_urdf_carries_the_plant_parameters_and_reproduces_the_tip_position():
     rng = np.random.default_rng(5)
     L1, L2 = LAB.link1_length, LAB.link2_length
     for q in rng.uniform([-0.4, -4, -4], [0.4, 4, 4], size=(20, 3)):
-        expected = [q[0] + L1 * math.sin(q[1]) + L2 * math.sin(q[1] + q[2]),     # DESIGN.md r_B
+        expected = [q[0] + L1 * math.sin(q[1]) + L2 * math.sin(q[1] + q[2]),     # docs/model.md r_B
                     -(L1 * math.cos(q[1]) + L2 * math.cos(q[1] + q[2])), 0.0]
         np.testing.assert_allclose(_urdf_fk(root, q), expected, atol=1e-12)
 

@@ -603,7 +603,7 @@ class SimCore:
     def tip_position(self) -> tuple[float, float]:
         """Position of the bob B (x, y) in ``world`` (m, y up, pivot C at height 0), true state.
 
-        r_B = [q1 + L1 sin q2 + L2 sin(q2+q3), -(L1 cos q2 + L2 cos(q2+q3))] (DESIGN.md), evaluated with
+        r_B = [q1 + L1 sin q2 + L2 sin(q2+q3), -(L1 cos q2 + L2 cos(q2+q3))] (docs/model.md), evaluated with
         scalar math (this runs at every published state; ``kinematics.tip_position`` is the batched
         reference and the unit tests check that the two agree).
         """

@@ -1,4 +1,4 @@
-"""The ``simulator`` node: the cart with a double pendulum over the topic contract of DESIGN.md.
+"""The ``simulator`` node: the cart with a double pendulum over the topic contract (README, Topics).
 
 A thin adapter: the physics, the force path, the watchdog and the lockstep protocol live in
 :class:`cartpend_sim.sim_core.SimCore`; this node turns ROS parameters into a ``SimConfig`` and
@@ -263,7 +263,7 @@ class Simulator(Node):
                 self.undeclare_parameter(name)
             if name.startswith(PLANT_PREFIX):
                 default = getattr(plant_defaults, name[len(PLANT_PREFIX):])
-                text = "plant parameter (see DESIGN.md), SI units"
+                text = "plant parameter (see README, Parameters), SI units"
             else:
                 default = getattr(defaults, name)
                 text = _DESCRIPTIONS[name]
