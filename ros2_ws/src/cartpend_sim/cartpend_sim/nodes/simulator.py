@@ -496,7 +496,7 @@ class Simulator(Node):
             how = ("advanced by the watchdog without their answer" if self._lockstep else
                    "estimated from gaps in the stamps of the answered states")
             entry("input", WARN, f"{n.missed - self._reported_missed} state(s) never got their force_command since "
-                  f"the last report ({how}): commands or states lost on the way", vals)
+                  f"the last report ({how}): lost on the way, or skipped by the controller", vals)
         elif rejected > self._reported_rejections:
             entry("input", WARN, f"{rejected - self._reported_rejections} force command(s) rejected since the last "
                   f"report (non-finite force, or a stamp that is not the latest state's in lockstep)", vals)
