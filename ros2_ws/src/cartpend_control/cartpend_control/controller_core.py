@@ -209,6 +209,9 @@ class ControllerCore:
         self._predictor = Predictor(plant)
         # load the compiled kernel now (numba's cache, 0.1-1 s), not in the first state callback
         self._predictor.predict(np.zeros(6), 0.0, 1e-3, 0.0)
+        if config.estimator != "off":
+            from cartpend_control.estimator import warm_up
+            warm_up(plant)          # the estimator's kernels likewise (compiled once, seconds when cold)
         self._estimator_params = dict(estimator_params or {})
         self._estimator = None
         self.counts = dict(states=0, rejected=0, commands=0, saturated=0, stale_answers=0, errors=0,
