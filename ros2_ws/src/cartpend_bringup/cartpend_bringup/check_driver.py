@@ -4,10 +4,12 @@ It plays the controller's part of the driver contract (docs/driver-contract.md):
 ``joint_states``, answers every state with a ``force_command`` that carries the state's stamp (so lockstep
 simulators advance too), and checks
 
-  graph        a JointState publisher on joint_states and a ForceCommand subscriber on force_command, with
-               the contract's QoS (reliable), and no other node commanding force
+  graph        a JointState publisher on joint_states and a ForceCommand subscriber on force_command (QoS
+               reported: the controller matches reliable and best-effort state publishers), and no other
+               node commanding force
   names        the joints cart_slider, shoulder, elbow are present
-  lengths      position, velocity and effort have one entry per name
+  lengths      position and effort have one entry per name; velocity one per name, or none (a driver
+               that measures positions only: the controller estimates the rates)
   finite       every value of the three joints is finite
   stamps       header stamps strictly increase
   rate         the publish rate is at least --min-rate Hz (measured in wall time)
@@ -71,7 +73,10 @@ class DriverChecker:
         self.last_command_wall = None
         self._ForceCommand = ForceCommand
         self.pub = node.create_publisher(ForceCommand, "force_command", 10)
-        node.create_subscription(JointState, "joint_states", self._on_state, 10)
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        # best effort matches reliable and best-effort (sensor-data) publishers alike, as the controller does
+        node.create_subscription(JointState, "joint_states", self._on_state,
+                                 QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT))
         node.create_subscription(PointStamped, "tip_position", self.tips.append, 10)
         self.js_topic = msgdefs.absolute_topic("joint_states", node.get_namespace())
         self.fc_topic = msgdefs.absolute_topic("force_command", node.get_namespace())
@@ -189,17 +194,17 @@ class DriverChecker:
                      if p.topic_type != "sensor_msgs/msg/JointState"]
         problems += [f"{self.fc_topic} subscriber {s.node_name} has type {s.topic_type}" for s in subs
                      if s.topic_type != "cartpend_msgs/msg/ForceCommand"]
-        problems += [f"{self.js_topic} publisher {p.node_name} is not reliable" for p in pubs
-                     if p.qos_profile.reliability != ReliabilityPolicy.RELIABLE]
-        problems += [f"{self.fc_topic} subscriber {s.node_name} is not reliable" for s in subs
-                     if s.qos_profile.reliability != ReliabilityPolicy.RELIABLE]
         problems += [f"another node ({p.node_name}) publishes {self.fc_topic}: stop it first" for p in others]
         if not ok or problems:
             self.report("graph", False, "; ".join(problems) or "driver not found")
             return False
         drivers = sorted({f"{p.node_namespace.rstrip('/')}/{p.node_name}" for p in pubs})
-        self.report("graph", True, f"{', '.join(drivers)} publishes {self.js_topic} (JointState, reliable), "
-                                   f"subscribes {self.fc_topic} (ForceCommand, reliable)")
+        def rel(infos):
+            kinds = {"reliable" if i.qos_profile.reliability == ReliabilityPolicy.RELIABLE else "best effort"
+                     for i in infos}
+            return "/".join(sorted(kinds))
+        self.report("graph", True, f"{', '.join(drivers)} publishes {self.js_topic} (JointState, {rel(pubs)}), "
+                                   f"subscribes {self.fc_topic} (ForceCommand, {rel(subs)})")
         params = self._driver_parameters()
         limit = self.force_limit or params.get("force_limit")
         cmd_timeout = self.command_timeout or params.get("command_timeout")
@@ -319,8 +324,13 @@ class DriverChecker:
         missing = [list(m.name) for m in msgs if self._joint_index(m) is None]
         self.report("names", not missing, f"joints {', '.join(JOINT_NAMES)} in all {len(msgs)} messages"
                     if not missing else f"{len(missing)} messages lack them, e.g. names {missing[0]}")
-        bad_len = [m for m in msgs if not (len(m.position) == len(m.velocity) == len(m.effort) == len(m.name))]
-        self.report("lengths", not bad_len, "position, velocity, effort have one entry per name" if not bad_len
+        bad_len = [m for m in msgs if not (len(m.position) == len(m.effort) == len(m.name)
+                                           and len(m.velocity) in (0, len(m.name)))]
+        no_vel = sum(1 for m in msgs if not len(m.velocity))
+        self.report("lengths", not bad_len, ("position, velocity, effort have one entry per name" if not no_vel else
+                                             f"position, effort one entry per name; no velocities in {no_vel} of "
+                                             f"{len(msgs)} messages (positions only: the controller estimates them)")
+                    if not bad_len
                     else f"{len(bad_len)} messages with {len(bad_len[0].name)} names, {len(bad_len[0].position)} "
                          f"positions, {len(bad_len[0].velocity)} velocities, {len(bad_len[0].effort)} efforts")
         nonfinite = 0
@@ -328,7 +338,7 @@ class DriverChecker:
             idx = self._joint_index(m)
             if idx is None or bad_len:
                 continue
-            vals = [m.position[i] for i in idx] + [m.velocity[i] for i in idx] + [m.effort[idx[0]]]
+            vals = [m.position[i] for i in idx] + [m.velocity[i] for i in idx if len(m.velocity)] + [m.effort[idx[0]]]
             nonfinite += not all(math.isfinite(v) for v in vals)
         self.report("finite", nonfinite == 0, "all values finite" if nonfinite == 0
                     else f"{nonfinite} messages with non-finite values")
@@ -350,11 +360,11 @@ class DriverChecker:
         rows = []
         for w, m in self.states:
             idx = self._joint_index(m)
-            if t_from <= w <= t_to and idx is not None:
+            if t_from <= w <= t_to and idx is not None and len(m.velocity):
                 rows.append([m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec,
                              *[m.position[i] for i in idx], *[m.velocity[i] for i in idx]])
         if len(rows) < 10:
-            self.report("units", None, "not enough states during the force pulses")
+            self.report("units", None, "not enough states with velocities during the force pulses")
             return
         a = np.array(rows)
         dt = np.diff(a[:, 0])
