@@ -61,7 +61,8 @@ def test_a_params_file_that_is_not_yaml_gives_one_error_line(multiproc_env, tmp_
     assert lines[0].startswith("[simulator] error: ") and "params file" in lines[0], lines
 
 
-def test_lockstep_across_two_processes_and_a_clean_exit_on_sigint(multiproc_env):
+@pytest.mark.parametrize("max_rtf", [0.0, 1.0])   # 1.0: paced to the wall clock, with its pacing thread
+def test_lockstep_across_two_processes_and_a_clean_exit_on_sigint(multiproc_env, max_rtf):
     import rclpy
     import rclpy.context
     from cartpend_msgs.msg import ForceCommand
@@ -70,7 +71,7 @@ def test_lockstep_across_two_processes_and_a_clean_exit_on_sigint(multiproc_env)
     from conftest import spin_until
 
     sim = subprocess.Popen([_simulator_exe(), "--ros-args", "-p", "mode:=lockstep", "-p", "command_timeout:=2.0",
-                            "-p", "force_limit:=3.0"], env=multiproc_env, stdout=subprocess.PIPE,
+                            "-p", "force_limit:=3.0", "-p", f"max_realtime_factor:={max_rtf}"], env=multiproc_env, stdout=subprocess.PIPE,
                            stderr=subprocess.STDOUT, text=True)
     ctx = rclpy.context.Context()
     rclpy.init(context=ctx, domain_id=int(multiproc_env["ROS_DOMAIN_ID"]))
