@@ -32,6 +32,8 @@ HOLD = "pid_cart"          # holds the cart (at rest: zero force) until the reco
 RECORDED = ("/joint_states", "/tip_position", "/simulator/status", "/force_command", "/controller/status",
             "/diagnostics")
 HANGING_AT_REST = "[0.0, 0.0, 0.0, 0.0, 0.0, 0.0]"
+#: s of wall time a lockstep simulator waits for an answer before it free-runs (a dead controller)
+LOCKSTEP_COMMAND_TIMEOUT = 3.0
 
 
 def log(text: str) -> None:
@@ -261,8 +263,10 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--params-file", metavar="FILE", help="ROS parameter file instead of a preset")
     p.add_argument("--duration", type=float, default=10.0, metavar="S",
                    help="sim seconds to run after the first force command (default 10)")
-    p.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime",
-                   help="simulator mode (default realtime; lockstep runs on sim time)")
+    p.add_argument("--mode", choices=("realtime", "sim_time", "lockstep"), default="realtime",
+                   help="realtime (default: what a real cart needs), sim_time (lockstep paced to the wall clock at "
+                        "most: sim time, real-time factor below 1 when the machine is slow) or lockstep (as fast "
+                        "as the controller answers)")
     p.add_argument("-o", "--out", default="out/demo", metavar="DIR", help="output directory (default out/demo)")
     p.add_argument("--domain-id", type=int, metavar="N",
                    help="ROS domain id of the run (default: ROS_DOMAIN_ID if exported, else 101 + pid %% 100, "
@@ -338,7 +342,15 @@ def main(argv: list[str]) -> int:
     procs: dict[str, subprocess.Popen] = {}
     rec = mon = None
     failure = None
-    lockstep = ["-p", "use_sim_time:=true"] if args.mode == "lockstep" else []
+    # sim_time: lockstep paced to the wall clock at most (/clock published, both nodes on sim time, the
+    # real-time factor below 1 when the machine is slow, the physics exact), as Gazebo runs
+    lockstep = ["-p", "use_sim_time:=true"] if args.mode in ("lockstep", "sim_time") else []
+    sim_mode = ["-p", "mode:=lockstep", "-p", "max_realtime_factor:=1.0"] if args.mode == "sim_time" else \
+        ["-p", f"mode:={args.mode}"]
+    if lockstep:
+        # the lockstep plant waits for each answer; on a loaded machine one can take longer than the preset's
+        # realtime watchdog (0.1 s), and a plant that then free-runs at 0 N drops the pendulum
+        sim_mode += ["-p", f"command_timeout:={LOCKSTEP_COMMAND_TIMEOUT}"]
     rt = ["-p", f"realtime_priority:={prio}"] if args.mode == "realtime" and prio else []
     try:
         mon = Monitor()
@@ -359,7 +371,7 @@ def main(argv: list[str]) -> int:
 
         common = ["--ros-args", "--params-file", str(params_file)]
         procs["simulator"] = start(node_command("cartpend_sim", "simulator") + common +
-                                   ["-p", f"mode:={args.mode}", "-p", f"initial_state:={HANGING_AT_REST}"] + rt,
+                                   sim_mode + ["-p", f"initial_state:={HANGING_AT_REST}"] + rt,
                                    env, out / "simulator.log")
         spin_until(lambda: mon.first_state is not None, args.startup_timeout, "waiting for joint_states")
         log(f"demo: simulator up ({time.monotonic() - wall0:.1f} s)")

@@ -433,10 +433,21 @@ def _make_node_class():
         def _stamp_msg(self, ns: int):
             return self._msg_types[5](sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
 
+        def _send(self, pub, msg) -> bool:
+            """Publish; a publisher whose context a signal has just shut down is the shutdown, not an error."""
+            try:
+                pub.publish(msg)
+            except Exception:
+                if self.context.ok():
+                    raise
+                return False
+            return True
+
         def _publish(self, header, force: float) -> None:
-            self.pub_force.publish(self._msg_types[0](header=header, force=float(force)))
+            if not self._send(self.pub_force, self._msg_types[0](header=header, force=float(force))):
+                return
             if self.pub_effort is not None:
-                self.pub_effort.publish(self._msg_types[7](data=[float(force)]))
+                self._send(self.pub_effort, self._msg_types[7](data=[float(force)]))
             self.core.published(self._now())
 
         def _on_fault_change(self) -> None:
@@ -481,7 +492,7 @@ def _make_node_class():
             msg.states_missed = int(core.counts["missed"])
             msg.header.stamp = (self._stamp_msg(core.stamp_ns) if (self.lockstep and core.stamp_ns is not None)
                                 else self.get_clock().now().to_msg())
-            self.pub_status.publish(msg)
+            self._send(self.pub_status, msg)
 
         def _on_watch(self) -> None:
             """Wall-clock check: in lockstep on sim time, a plant that stopped publishing is a fault."""
@@ -550,7 +561,7 @@ def _make_node_class():
             st.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
             arr = DiagnosticArray(status=[st])
             arr.header.stamp = self.get_clock().now().to_msg()
-            self.pub_diag.publish(arr)
+            self._send(self.pub_diag, arr)
 
     return ControllerNode
 
