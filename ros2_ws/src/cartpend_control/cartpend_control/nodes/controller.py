@@ -591,7 +591,7 @@ def main(args: list[str] | None = None) -> int:
     import rclpy
     from rclpy.executors import ExternalShutdownException
 
-    from cartpend_sim.nodes.simulator import make_executor
+    from cartpend_sim.nodes.simulator import _init_holding_back_rcl_errors, make_executor
 
     def spin(executor) -> None:
         # spin_once, not spin(): the EventsExecutor's spin() does not return on SIGINT in this build; and
@@ -608,7 +608,7 @@ def main(args: list[str] | None = None) -> int:
                 raise
 
     try:
-        rclpy.init(args=args)
+        _init_holding_back_rcl_errors(args)      # rcl's own error line is dropped: ours says it
     except Exception as exc:  # malformed --ros-args or params file: one line, no traceback
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         print(f"controller: error: {first}", file=sys.stderr)
