@@ -119,7 +119,7 @@ class ReplanSwingup(Controller):
         "elbow_turns": Param(True, "", "plans may end with the elbow a whole turn round",
                              kind="bool"),
         "intervals": Param(40, "", "collocation intervals of a plan", kind="int", low=8, high=400),
-        "replan_intervals": Param(30, "", "collocation intervals of a re-plan", kind="int",
+        "replan_intervals": Param(40, "", "collocation intervals of a re-plan", kind="int",
                                   low=8, high=400),
         "replan_max_iter": Param(100, "", "IPOPT iterations per re-plan try", kind="int", low=1),
         "rail_guard": Param(0.05, "m", "tracking or balancing with the cart closer than this to "

@@ -1,0 +1,271 @@
+"""mintime (the minimum-time swing-up planner) and replan_swingup (swing-up from any state, re-planned).
+
+References independent of the code under test: an accurate re-simulation of a plan's force with
+scipy's DOP853 (the plan's T and end, the limits along the whole motion), the closed loop integrated
+by cartpend_sim.integrate.simulate (RK4 1 kHz with the rail end stops), the swing-up criterion of
+swingup_criterion.py.  The quoted figures (T_min on lab) are asserted within the tolerance measured
+for the mesh used here (docs/planner.md).
+"""
+from __future__ import annotations
+
+import math
+import threading
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+casadi = pytest.importorskip("casadi")
+
+from cartpend_sim.integrate.simulate import simulate  # noqa: E402
+from cartpend_sim.integrate.stepper import EndStops  # noqa: E402
+from cartpend_sim.model import dynamics as dyn  # noqa: E402
+from cartpend_sim.model.params import ParameterError, PlantParams  # noqa: E402
+
+from cartpend_control import registry  # noqa: E402
+from cartpend_control.mintime import MinTimePlanner, solve_min_time, upright_ends  # noqa: E402
+from cartpend_control.replan import ReplanSwingup  # noqa: E402
+from cartpend_control.trajopt import TrajectoryOptimizationError  # noqa: E402
+from swingup_criterion import swingup_time  # noqa: E402
+
+LAB = PlantParams(
+    cart_mass=1.2, link1_length=0.30, link1_mass=0.10, link1_com=0.15, link1_inertia=7.5e-4,
+    link2_length=0.25, link2_mass=0.08, link2_com=0.125, link2_inertia=4.1667e-4, bob_mass=0.10,
+    bob_inertia=9.0e-6, gravity=9.81, cart_friction=4.0, joint1_friction=2.0e-4,
+    joint2_friction=2.0e-4)
+RAIL, FORCE, DT = 1.0, 40.0, 0.005
+UP = np.array([0.0, math.pi, 0.0, 0.0, 0.0, 0.0])
+
+
+def resimulate(plant, sol):
+    """The plan's force u(t) applied open loop from its x0, DOP853 at 1e-11 (steps within a mesh
+    interval, where u is one quadratic); dense states at 2 ms."""
+    h = sol.duration / sol.intervals
+    ts = np.linspace(0.0, sol.duration, int(round(sol.duration / 0.002)) + 1)
+    r = solve_ivp(lambda t, x: dyn.state_derivative(plant, x, float(sol.force(t))),
+                  (0.0, sol.duration), sol.x[0], method="DOP853", rtol=1e-11, atol=1e-11,
+                  t_eval=ts, max_step=h / 2)
+    assert r.success
+    return r.y.T
+
+
+def wrapped(a):
+    return (np.asarray(a) + math.pi) % (2 * math.pi) - math.pi
+
+
+# ---- the planner -----------------------------------------------------------------------------
+
+def test_upright_ends_are_the_upright_equivalents_nearest_the_start():
+    ends = upright_ends([0.0, 0.0, 0.0, 0, 0, 0])
+    assert len(ends) == 6
+    for q2f, q3f in ends:
+        assert abs(wrapped(q2f - math.pi)) < 1e-12 and abs(wrapped(q3f)) < 1e-12   # upright
+        assert abs(q2f) == pytest.approx(math.pi) and abs(q3f) <= 2 * math.pi + 1e-12
+    assert ends[0][1] == 0.0                     # the elbow without a turn is the nearest
+    x = [0.0, 7.0, -6.0, 0, 0, 0]                # arm 1 past a full turn, elbow near -2 pi
+    e = upright_ends(x, elbow_turns=False)
+    assert sorted(q2 for q2, _ in e) == pytest.approx([math.pi, 3 * math.pi])
+    assert all(q3 == pytest.approx(-2 * math.pi) for _, q3 in e)
+
+
+def test_minimum_time_with_the_elbow_turn_is_the_quoted_limit_and_resimulates():
+    """Lab, 40 N, rail +-0.5 m, cart end free: the issue's independent T_min = 0.679 s (elbow one
+    turn round). Measured here (N = 40): 0.6793 s; the plan meets the limits and an accurate
+    re-simulation of its force ends upright."""
+    planner = MinTimePlanner(LAB, force_limit=FORCE, intervals=40, effort_weight=0.01)
+    sol = planner.solve(np.zeros(6), rail_length=RAIL, ends=[(math.pi, -2 * math.pi)],
+                        guesses=(), rollouts=2, rollout_samples=512)
+    rep = sol.settings["report"]
+    assert sol.duration == pytest.approx(0.679, abs=0.005)
+    assert rep["force_bound"] == FORCE and rep["rail_bound"] == 0.5 and rep["force_margin"] == 0
+    assert rep["peak_force"] <= FORCE + 1e-6
+    assert np.mean(np.abs(np.r_[sol.u, sol.u_mid]) > 0.95 * FORCE) > 0.8      # bang-bang
+    xs = resimulate(LAB, sol)
+    assert np.max(np.abs(xs[:, 0])) <= 0.5 + 2e-3
+    end = xs[-1]
+    assert abs(end[1] - math.pi) < 0.02 and abs(end[2] + 2 * math.pi) < 0.02   # the turn
+    assert np.max(np.abs(end[3:])) < 0.2
+    assert np.max(np.abs(end - sol.x[-1])) < 0.2
+
+
+def test_minimum_time_with_margins_and_the_elbow_straight():
+    """q3(T) = 0: 1.013 s (issue; measured 1.0135 s at N = 60, here N = 40); under the trajopt's
+    margins (32 N, +-0.4 m, cart back at 0) 1.12 s (issue; measured 1.1197 s)."""
+    planner = MinTimePlanner(LAB, force_limit=FORCE, intervals=40, effort_weight=1e-3)
+    s1 = planner.solve(np.zeros(6), rail_length=RAIL, ends=[(math.pi, 0.0)], guesses=("swing-",))
+    assert s1.duration == pytest.approx(1.013, abs=0.01)
+    s2 = planner.solve(np.zeros(6), rail_length=RAIL, ends=[(math.pi, 0.0)], guesses=("swing-",),
+                       force_fraction=0.8, rail_margin=0.1, cart_final=0.0)
+    rep = s2.settings["report"]
+    assert s2.duration == pytest.approx(1.12, abs=0.01)
+    assert rep["force_bound"] == pytest.approx(32.0) and rep["force_margin"] == pytest.approx(8.0)
+    assert rep["rail_bound"] == pytest.approx(0.4) and rep["rail_margin"] == pytest.approx(0.1)
+    assert rep["peak_force"] <= 32.0 + 1e-6 and rep["peak_cart"] <= 0.4 + 1e-6
+    assert s2.x[-1, 0] == pytest.approx(0.0, abs=1e-9)
+    # open loop, the upright's unstable modes (16 1/s) amplify the mesh error over the last
+    # 0.4 s (measured end error 0.48 rad at N = 40, 0.13 rad at N = 80): compare the first half
+    xs = resimulate(LAB, s2)
+    ts = np.linspace(0.0, s2.duration, len(xs))
+    half = ts <= 0.5 * s2.duration
+    assert np.max(np.abs(xs[half, :3] - s2.state(ts[half])[:, :3])) < 0.02   # measured 0.008
+
+
+def test_planner_refuses_what_cannot_be_planned():
+    with pytest.raises(ValueError, match="outside the usable rail"):
+        solve_min_time(LAB, force_limit=FORCE, rail_length=RAIL, x0=[0.45, 0, 0, 0, 0, 0],
+                       rail_margin=0.1, intervals=8)
+    with pytest.raises(ValueError, match="force_fraction"):
+        solve_min_time(LAB, force_limit=FORCE, rail_length=RAIL, force_fraction=1.5, intervals=8)
+    # 0.5 N cannot raise the arms (2 J) within 1 s on the rail
+    with pytest.raises(TrajectoryOptimizationError) as err:
+        solve_min_time(LAB, force_limit=0.5, rail_length=RAIL, max_time=1.0, intervals=20,
+                       ends=[(math.pi, 0.0)], guesses=("straight",))
+    assert "did not converge" in str(err.value)
+
+
+# ---- replan_swingup ---------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def ctrl(tmp_path_factory):
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("CARTPEND_CACHE_DIR", str(tmp_path_factory.mktemp("replan_cache")))
+        c = ReplanSwingup(LAB, {}, dt=DT, force_limit=FORCE, rail_length=RAIL)
+        assert not c.loaded_from_cache
+        again = ReplanSwingup(LAB, {}, dt=DT, force_limit=FORCE, rail_length=RAIL)
+        assert again.loaded_from_cache
+        assert again.rest_solution.duration == c.rest_solution.duration
+    return c
+
+
+def closed_loop(ctrl, x0, t_final):
+    return simulate(LAB, x0, t_final, dt_out=DT, controller=ctrl, control_period=DT,
+                    force_limit=FORCE, method="rk4", dt=1e-3,
+                    end_stops=EndStops.for_plant(LAB, RAIL))
+
+
+def test_registered_and_every_controller_has_the_realtime_hook():
+    assert "replan_swingup" in registry.CONTROLLERS
+    for name in ("pid_cart", "lqr_upright"):
+        c = registry.make_controller(name, {}, LAB, dt=DT, force_limit=FORCE, rail_length=RAIL)
+        assert c.set_realtime(True) is None          # the base class's no-op
+    with pytest.raises(ParameterError, match="replan_swingup.nope"):
+        ReplanSwingup(LAB, {"replan_swingup.nope": 1}, dt=DT, force_limit=FORCE, rail_length=RAIL)
+
+
+def test_swing_up_from_rest_along_the_cached_minimum_time_plan(ctrl):
+    T = ctrl.rest_solution.duration
+    rep = ctrl.rest_solution.settings["report"]
+    assert rep["force_bound"] == pytest.approx(32.0) and rep["rail_bound"] == pytest.approx(0.4)
+    assert T < 1.0                                  # measured 0.925 s (the elbow a turn round)
+    ctrl.plans.clear()
+    tr = closed_loop(ctrl, np.zeros(6), T + 2.6)
+    ts = swingup_time(tr.t, tr.x)
+    assert ts <= T + 0.05                           # measured 0.90 s
+    assert np.max(np.abs(tr.x[:, 0])) < 0.45 and np.max(np.abs(tr.force)) <= FORCE
+    assert ctrl.status().phase == "balance" and ctrl.plans == []
+
+
+@pytest.fixture(scope="module")
+def mid_swing(ctrl):
+    """The state 0.3 s into the nominal swing-up (arms moving fast, far from upright)."""
+    tr = closed_loop(ctrl, np.zeros(6), 0.3)
+    x = tr.x[-1].copy()
+    assert np.max(np.abs(wrapped(x[1:3] - UP[1:3]))) > 1.0 and np.max(np.abs(x[4:])) > 3.0
+    return x
+
+
+def test_restart_mid_swing_replans_and_balances_deterministically(ctrl, mid_swing):
+    """A controller reset at a state mid-swing (a restart, a simulator reset): it holds, plans from
+    the state predicted planning_latency ahead, adopts the plan exactly then, swings up and
+    balances; the run is reproducible bit for bit."""
+    runs = []
+    for _ in range(2):
+        ctrl.plans.clear()
+        tr = closed_loop(ctrl, mid_swing, 4.0)
+        runs.append((tr.x.copy(), [p for p in ctrl.plans]))
+        assert ctrl.status().phase == "balance"
+        assert swingup_time(tr.t, tr.x, hold=1.0) < 3.0
+        assert np.max(np.abs(tr.x[:, 0])) < 0.5
+        first = ctrl.plans[0]
+        assert first.requested == 0.0 and first.adopt_at == pytest.approx(0.3)
+        for rec in ctrl.plans:          # deterministic: adopted exactly planning_latency later
+            if rec.status == "ok":
+                assert rec.adopted == pytest.approx(rec.adopt_at)
+                assert rec.adopt_at == pytest.approx(rec.requested + 0.3)
+    assert np.array_equal(runs[0][0], runs[1][0])
+    assert [p.duration for p in runs[0][1]] == [p.duration for p in runs[1][1]]
+
+
+def test_recovers_from_a_push_while_balancing(ctrl):
+    """Balancing at upright, the arms are kicked (q2' += 4 rad/s, beyond the catch): no latched
+    fault, a re-plan, upright again."""
+    stops = EndStops.for_plant(LAB, RAIL)
+    ctrl.plans.clear()
+    tr1 = closed_loop(ctrl, UP + [0, 0.05, 0, 0, 0, 0], 1.0)
+    assert ctrl.status().phase == "balance" and ctrl.plans == []
+    x = tr1.x[-1] + [0, 0, 0, 0, 4.0, 0]
+    from cartpend_sim.integrate.stepper import rk4_step
+    phases, xs = set(), [x]
+    for k in range(int(4.0 / DT)):
+        u = ctrl(1.0 + k * DT, x)
+        phases.add(ctrl.status().phase)
+        for _ in range(5):
+            x = rk4_step(LAB, x, u, DT / 5, stops)
+        xs.append(x)
+    xs = np.array(xs)
+    assert "fault" not in phases and len(ctrl.plans) >= 1
+    assert swingup_time(np.arange(len(xs)) * DT, xs, hold=1.0) < 3.0
+    assert ctrl.status().phase == "balance"
+
+
+def test_catches_near_upright_without_a_plan(ctrl):
+    ctrl.plans.clear()
+    tr = closed_loop(ctrl, UP + [0.05, 0.15, -0.15, 0, 0.3, 0], 3.0)
+    assert ctrl.plans == []
+    assert swingup_time(tr.t, tr.x, hold=1.0) < 1.5
+
+
+def test_the_rail_end_is_the_only_latched_stop_and_says_so(ctrl):
+    ctrl.reset(0.0, np.zeros(6))
+    assert ctrl(0.0, np.zeros(6)) != 0.0 or ctrl.status().phase == "swingup"
+    assert ctrl(DT, np.array([0.5, 0.3, 0.0, 0.8, 0.0, 0.0])) == 0.0
+    st = ctrl.status()
+    assert st.phase == "fault" and "rail end stop" in st.message and "unsafe" in st.message
+    assert ctrl(2 * DT, np.zeros(6)) == 0.0 and ctrl.status().phase == "fault"   # latched
+    ctrl.reset(3 * DT, np.zeros(6))
+    assert ctrl.status().phase != "fault"
+    with pytest.raises(ValueError, match="finite"):
+        ctrl(4 * DT, np.array([0.0, np.nan, 0, 0, 0, 0]))
+
+
+def test_realtime_mode_never_waits_for_the_planner(ctrl, mid_swing):
+    """set_realtime(True): while the worker is busy the call returns the hold at once; the plan is
+    adopted at the first call after it is ready (late), indexed from its adoption time."""
+    gate = threading.Event()
+    real_work = ctrl._work
+
+    def slow_work(x_start):
+        gate.wait(60.0)
+        return real_work(x_start)
+
+    ctrl._work = slow_work
+    try:
+        ctrl.set_realtime(True)
+        ctrl._solve_wall = None     # no measured solve time yet: the latency is planning_latency
+        ctrl.plans.clear()
+        ctrl.reset(0.0, mid_swing)
+        x = mid_swing
+        for k in range(int(0.5 / DT)):                # past the adoption time (0.3 s)
+            u = ctrl(k * DT, x)
+            assert u == pytest.approx(ctrl._hold_force(x))
+        assert ctrl.plans == [] and ctrl.status().phase == "swingup"
+        gate.set()
+        ctrl._future.result(timeout=120.0)            # synchronisation, not a timing assertion
+        ctrl(0.5, x)
+        rec = ctrl.plans[-1]
+        assert rec.status == "ok" and rec.adopt_at == pytest.approx(0.3) and rec.adopted == 0.5
+        assert ctrl._k_plan == 60                     # indexed from t_a = 0.3 s
+    finally:
+        ctrl._work = real_work
+        ctrl.set_realtime(False)
+        gate.set()
