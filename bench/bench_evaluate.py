@@ -139,7 +139,8 @@ def engines(runs: int = 200) -> tuple[list[dict], float]:
                      "startup_s": startup, "runs_per_s": runs / wall,
                      "runs_per_s_after_startup": runs / (wall - startup),
                      "own_cost_ms": own * 1e3, "cost_per_run_ms": busy * 1e3,
-                     "overhead_per_run": busy / own - 1.0})
+                     "overhead_per_run": busy / own - 1.0,
+                     "load_average_1min": os.getloadavg()[0]})
 
     row("in process (no Dask)", 1, _timed(c, workers=0), 0.0)
     for w in (1, 2):
@@ -165,6 +166,7 @@ def big(runs: int, rows: list[dict], own: float, workers: int = 2) -> list[dict]
     per_run = workers * wall / runs                       # s of one worker per run, measured here
     est64 = runs * per_run / (64 * min(1.0, eff)) if math.isfinite(eff) else math.nan
     return [{"runs": runs, "workers": workers, "batch": 20, "wall_s": wall,
+             "load_average_1min": os.getloadavg()[0],
              "runs_per_s": runs / wall, "success_rate": e["success_rate"],
              "success_wilson95": "%.4f-%.4f" % tuple(e["success_rate_wilson95"]),
              "worker_s_per_run": per_run, "own_cost_ms": own * 1e3,

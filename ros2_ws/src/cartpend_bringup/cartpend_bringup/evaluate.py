@@ -236,6 +236,11 @@ def _normalise(c: dict) -> dict:
         if not isinstance(c["levels"], (list, tuple)) or not c["levels"]:
             raise CampaignError(f"levels must be a non-empty list of numbers, got {c['levels']!r}")
         c["levels"] = [_num("levels", v, lo=0) for v in c["levels"]]
+    low_force = min(p["force_scale"]) if isinstance(p["force_scale"], list) else p["force_scale"]
+    top = max(c["levels"] or [1.0])
+    if 1.0 - (1.0 - low_force) * top <= 0.0:
+        raise CampaignError(f"perturb.force_scale {p['force_scale']!r} at level {top:g} leaves no force "
+                            f"(1 - (1 - low) x level must be > 0)")
     s = c["success"]
     if s["criterion"] not in ("within", "final"):
         raise CampaignError(f"success.criterion must be 'within' or 'final', got {s['criterion']!r}")

@@ -99,7 +99,7 @@ class RunSpec:
 
 # ---- draws ----------------------------------------------------------------------------------------
 
-def _draw_range(rng, spec, scale=1.0, integer=False):
+def _draw_range(rng, spec, integer=False):
     """A fixed value (number) draws nothing; [lo, hi] draws U(lo, hi) (integers inclusive)."""
     if isinstance(spec, (int, float)):
         return spec
@@ -108,9 +108,7 @@ def _draw_range(rng, spec, scale=1.0, integer=False):
         return int(lo) if lo == hi else int(rng.integers(int(lo), int(hi) + 1))
     if lo == hi:
         return float(lo)
-    centre = 0.5 * (lo + hi)
-    half = 0.5 * (hi - lo) * scale
-    return float(centre + rng.uniform(-half, half))
+    return float(rng.uniform(lo, hi))
 
 
 def _draw_one(c: dict, nominal: PlantParams, i: int, rng, scale: float) -> RunSpec:
@@ -124,13 +122,16 @@ def _draw_one(c: dict, nominal: PlantParams, i: int, rng, scale: float) -> RunSp
     else:
         p, ratios = nominal, {}
     delay = _draw_range(rng, pert["delay"], integer=True)
-    fscale = _draw_range(rng, pert["force_scale"], scale)
+    # a sweep level multiplies every deviation from nominal: the force-limit deficit 1 - scale,
+    # the push impulse (nominal 0), below the initial offset from its centre
+    fscale = 1.0 + (_draw_range(rng, pert["force_scale"]) - 1.0) * scale if scale != 1.0 \
+        else _draw_range(rng, pert["force_scale"])
     push = pert["push"]
     if push is None:
         pt, pj = math.nan, 0.0
     else:
         pt = _draw_range(rng, push["time"])
-        pj = _draw_range(rng, push["impulse"], scale)
+        pj = _draw_range(rng, push["impulse"]) * scale
     init = c["initial"]
     if "cycle" in init:
         x0 = list(map(float, init["cycle"][i % len(init["cycle"])]))
