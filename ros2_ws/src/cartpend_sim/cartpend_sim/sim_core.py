@@ -703,6 +703,12 @@ class SimCore:
                 return
         gaps.append(gap)
 
+    def restart_answer_tracking(self) -> None:
+        """Realtime: forget the answered-stamp sequence (the node calls it when its stamps jump, after a
+        slip), so that answers to states stamped before the jump are not taken for a gap."""
+        self._last_answer_period = None
+        self._answer_gaps.clear()
+
     def _take_effect(self) -> None:
         while self._pending and self._pending[0][0] <= self._k:
             _, self._cmd = self._pending.popleft()
@@ -831,8 +837,7 @@ class SimCore:
         self._clear_command()
         self._last_answered_ns = self.time_ns   # a late answer to the replaced state is a harmless duplicate
         self._answered = False
-        self._last_answer_period = None
-        self._answer_gaps.clear()
+        self.restart_answer_tracking()
         self._k += int(skip_steps)
         self._steps = 0
         self.counters.resets += 1

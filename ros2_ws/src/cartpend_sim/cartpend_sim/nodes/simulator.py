@@ -611,6 +611,7 @@ class Simulator(Node):
             # stamps jump by their duration so that they keep tracking ROS time
             self._stamp_offset_ns += self.core.step_time_ns(self._schedule.slipped - self._slipped_offset_seen)
             self._slipped_offset_seen = self._schedule.slipped
+            core.restart_answer_tracking()
         substeps = self._substeps
         while owed > 0:
             m = min(owed, substeps - core.total_steps % substeps)
