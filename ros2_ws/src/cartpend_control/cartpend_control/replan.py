@@ -37,6 +37,7 @@ Phases: ``swingup`` (holding for a plan, or tracking one), ``catch`` (balancing,
 from __future__ import annotations
 
 import concurrent.futures
+import concurrent.futures.process
 import math
 import time
 from dataclasses import dataclass
@@ -191,8 +192,35 @@ class ReplanSwingup(Controller):
     # -- the hook for the node -------------------------------------------------------------
     def set_realtime(self, flag: bool) -> None:
         """True: never wait for the planner (adopt a plan when it is ready); False (default):
-        a call at the adoption time waits for the plan (deterministic closed loop)."""
+        a call at the adoption time waits for the plan (deterministic closed loop).
+
+        In real time the planner runs in a worker *process* (started and warmed up here): CasADi
+        keeps Python's GIL for a whole IPOPT solve, so a planner thread would stall the node's
+        state path for as long as it plans (measured: a 672 ms p99 state-to-command latency
+        during a re-plan).  Offline the worker is a thread (same results, see the tests).
+        """
         self._realtime = bool(flag)
+        if self._realtime:
+            self._process_pool().submit(_worker_solve, self._spec(), None)     # warm up
+
+    def _spec(self) -> tuple:
+        """A hashable, picklable description from which a worker process rebuilds this controller."""
+        def frozen(v):
+            if isinstance(v, (list, tuple, np.ndarray)):
+                return tuple(float(a) for a in v)
+            return v
+        return (tuple(sorted(self.plant.to_ros_params().items())),
+                tuple(sorted((k, frozen(v)) for k, v in self.params.items())),
+                self.dt, self.force_limit, self.rail_length)
+
+    def _process_pool(self) -> concurrent.futures.ProcessPoolExecutor:
+        pool = getattr(self, "_pool", None)
+        if pool is None or getattr(pool, "_broken", False):
+            import multiprocessing
+            pool = self._pool = concurrent.futures.ProcessPoolExecutor(
+                max_workers=1, mp_context=multiprocessing.get_context("spawn"),
+                initializer=_worker_init)
+        return pool
 
     # -- planning ----------------------------------------------------------------------------
     def _plan_kwargs(self):
@@ -346,10 +374,18 @@ class ReplanSwingup(Controller):
             # in real time, plan for the latency the worker has shown (1.5 x its last solve)
             n_lat = max(n_lat, int(math.ceil(1.5 * self._solve_wall / self.dt)))
         x_start = self._predict_hold(x, n_lat)
-        if self._executor is None:
-            self._executor = concurrent.futures.ThreadPoolExecutor(
-                max_workers=1, thread_name_prefix="replan_swingup")
-        self._future = self._executor.submit(self._work, x_start.copy())
+        if self._realtime:
+            try:
+                fut = self._process_pool().submit(_worker_solve, self._spec(), x_start.copy())
+            except concurrent.futures.process.BrokenProcessPool:
+                self._pool = None
+                fut = self._process_pool().submit(_worker_solve, self._spec(), x_start.copy())
+            self._future = _ProcessPlan(fut)
+        else:
+            if self._executor is None:
+                self._executor = concurrent.futures.ThreadPoolExecutor(
+                    max_workers=1, thread_name_prefix="replan_swingup")
+            self._future = self._executor.submit(self._work, x_start.copy())
         self._k_request, self._k_adopt, self._x_start = k, k + n_lat, x_start
         self._mode = "hold"
         self._why = why
@@ -533,3 +569,54 @@ class ReplanSwingup(Controller):
                              f"{wall * 1e3:.0f} ms{f', {late} periods late' if late else ''})")
             return None
         return self._hold_force(x)
+
+
+# ----------------------------------------------------------------------------------------------
+# the planner process (real time): a ReplanSwingup rebuilt from its _spec() solves there
+
+_WORKER: dict = {}
+
+
+def _worker_init() -> None:
+    import signal
+    signal.signal(signal.SIGINT, signal.SIG_IGN)        # Ctrl-C is the node's; the pool ends with it
+
+
+def _worker_solve(spec: tuple, x_start):
+    """In the worker process: ``("ok", solution, plan, wall)`` or ``("failed", message, status, 0)``;
+    ``x_start`` None only builds (and keeps) the controller."""
+    ctrl = _WORKER.get(spec)
+    if ctrl is None:
+        plant_items, param_items, dt, force_limit, rail_length = spec
+        params = {f"{ReplanSwingup.name}.{k}": (list(v) if isinstance(v, tuple) else v) for k, v in param_items}
+        ctrl = ReplanSwingup(PlantParams.from_ros_params(dict(plant_items)), params, dt=dt,
+                             force_limit=force_limit, rail_length=rail_length)
+        _WORKER.clear()
+        _WORKER[spec] = ctrl
+    if x_start is None:
+        return ("ready", None, None, 0.0)
+    try:
+        return ("ok", *ctrl._work(np.asarray(x_start, dtype=float)))
+    except TrajectoryOptimizationError as exc:
+        return ("failed", str(exc), exc.status, 0.0)
+
+
+class _ProcessPlan:
+    """A worker process's future with the thread future's interface: ``result()`` gives
+    (solution, plan, wall) or raises TrajectoryOptimizationError."""
+
+    def __init__(self, future):
+        self._future = future
+
+    def done(self) -> bool:
+        return self._future.done()
+
+    def result(self):
+        try:
+            kind, a, b, c = self._future.result()
+        except concurrent.futures.process.BrokenProcessPool as exc:
+            raise TrajectoryOptimizationError(f"replan_swingup: the planner process died ({exc})",
+                                              "worker_died") from None
+        if kind == "failed":
+            raise TrajectoryOptimizationError(a, b)
+        return a, b, c
