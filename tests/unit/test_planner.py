@@ -269,3 +269,26 @@ def test_realtime_mode_never_waits_for_the_planner(ctrl, mid_swing):
         ctrl._work = real_work
         ctrl.set_realtime(False)
         gate.set()
+
+
+# ---- cartpend plan ----------------------------------------------------------------------------
+
+def test_cartpend_plan_prints_the_plan_and_writes_it(tmp_path, capsys):
+    from cartpend_bringup import plan_cli
+    out = tmp_path / "plan.csv"
+    rc = plan_cli.main(["--preset", "lab", "--force-fraction", "0.8", "--rail-margin", "0.1",
+                        "--cart-end", "centre", "--no-elbow-turns", "--intervals", "30",
+                        "--rollouts", "0", "--csv", str(out)])
+    text = capsys.readouterr().out
+    assert rc == 0
+    T = float(text.split("T = ")[1].split(" s")[0])
+    assert T == pytest.approx(1.12, abs=0.02)
+    assert "force bound 32 N (margin 8 N" in text and "rail bound +-0.4 m (margin 0.1 m" in text
+    data = np.loadtxt(out, delimiter=",", skiprows=1)
+    assert open(out).readline().strip() == "t,q1,q2,q3,q1d,q2d,q3d,u"
+    assert data[-1, 0] == pytest.approx(T, abs=1e-4)
+    assert abs(wrapped(data[-1, 2] - math.pi)) < 1e-6 and abs(data[-1, 1]) < 1e-6
+    assert np.max(np.abs(data[:, 7])) <= 32.0 + 1e-6
+    assert plan_cli.main(["--intervals", "3"]) == 2
+    assert plan_cli.main(["--cart-end", "left"]) == 2
+    assert "cartpend plan: error:" in capsys.readouterr().err

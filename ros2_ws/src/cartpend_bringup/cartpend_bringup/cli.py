@@ -122,6 +122,8 @@ COMMANDS = {
     "check-driver": (_lazy("cartpend_bringup.check_driver"),
                      "check a running simulator or cart driver against the driver contract"),
     "presets": (_presets, "list the preset configuration files"),
+    "plan": (_lazy("cartpend_bringup.plan_cli"),
+             "minimum-time swing-up plan of a preset: T, margins, CSV and plot; docs/planner.md"),
     "evaluate": (_lazy("cartpend_bringup.evaluate"),
                  "robustness campaign of controllers (offline; in process or on Dask); docs/evaluate.md"),
 }

@@ -1,0 +1,286 @@
+"""Figures of the minimum-time planner (mintime) and replan_swingup (issue 11 items 1, 2, 3, 5).
+
+Run through ``bench/run_all.py`` (``make bench``) or alone: ``python bench/bench_planner.py [TABLE ...]``
+(tables: t_min, nominal, random_states, monte_carlo, tradeoff, leaderboard; default all).
+Nothing here is a test.  Conventions of bench/bench_trajopt.py: RK4 at 1 kHz with the rail end stops,
+200 Hz control with the force held; Monte Carlo: every nonzero plant parameter within +-10 %, the
+measurement noise of bench_trajopt, one control period of delay, success = swing-up (both arms
+within 0.05 rad of upright for 2 s) within 2.5 s and no end-stop contact.
+
+Tables
+------
+t_min
+    The minimum-time swing-up on lab from hanging at rest (N = 60) for the issue's four cases, T and
+    the solve time: 40 N and the whole rail (elbow may turn), q3(T) = 0, the trajopt's margins (32 N,
+    +-0.4 m, cart back at 0, q3 = 0), 20 N.
+nominal
+    replan_swingup on nominal lab from hanging at rest: the rest plan's T and margins, the swing-up
+    time and its ratio to T_min.
+random_states
+    replan_swingup from random states (arms uniform in [-pi, pi), rates within +-2 rad/s, cart
+    within +-0.2 m at rest), 6 s each, nominal plant: balanced (swing-up criterion met) and on the
+    rail; every re-plan's wall time (the worker's solve and TVLQR design).
+monte_carlo
+    replan_swingup from hanging at rest under the bench's perturbations.
+tradeoff
+    Swing-up time (nominal) and Monte Carlo success against the force headroom (force_fraction);
+    writes docs/planner_tradeoff.png.
+leaderboard
+    RealAIGym leaderboard figures (cartpend_control.metrics.run_metrics) of every swing-up
+    controller on nominal lab from rest, with the ratio of the swing-up time to T_min.
+"""
+from __future__ import annotations
+
+import math
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+_ROOT = Path(__file__).resolve().parent.parent
+for _pkg in ("cartpend_sim", "cartpend_control", "cartpend_bringup"):
+    _src = str(_ROOT / "ros2_ws" / "src" / _pkg)
+    if _src not in sys.path:
+        sys.path.append(_src)
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from bench_trajopt import (DT, LAB_FORCE, LAB_RAIL, NOISE_SIGMA, SUBSTEPS, closed_loop,  # noqa: E402
+                           lab_plant, perturbed, swingup_time)
+from cartpend_sim.integrate.stepper import EndStops, rk4_step  # noqa: E402
+
+from cartpend_control import metrics  # noqa: E402
+from cartpend_control.mintime import MinTimePlanner  # noqa: E402
+from cartpend_control.registry import make_controller  # noqa: E402
+from cartpend_control.replan import ReplanSwingup  # noqa: E402
+from cartpend_control.trajopt import TrajectoryOptimizationError  # noqa: E402
+
+try:
+    from cartpend_sim.model.fast import FastPlant  # noqa: E402
+except ImportError:  # pragma: no cover
+    FastPlant = None
+
+#: s, T_min measured by t_min() (N = 60); the leaderboard's reference
+T_MIN_CASES = [
+    ("40 N, rail +-0.5 m, cart free, elbow may turn", dict(force_fraction=1.0, rail_margin=0.0),
+     [(math.pi, 0.0), (math.pi, -2 * math.pi)]),
+    ("40 N, rail +-0.5 m, cart free, q3(T) = 0", dict(force_fraction=1.0, rail_margin=0.0),
+     [(math.pi, 0.0)]),
+    ("32 N, rail +-0.4 m, cart back at 0, q3(T) = 0 (trajopt margins)",
+     dict(force_fraction=0.8, rail_margin=0.1, cart_final=0.0), [(math.pi, 0.0)]),
+    ("20 N, rail +-0.5 m, cart free, elbow may turn", dict(force_fraction=0.5, rail_margin=0.0),
+     [(math.pi, 0.0), (math.pi, -2 * math.pi)]),
+]
+
+
+def search(planner, ends, **kw):
+    """Every end from the straight line, both counter-swings and 4 bang-bang rollouts (1024 samples,
+    seed 1); the least T.  Mirror symmetry of the rest start: q2 -> +pi only."""
+    best, tried = None, []
+    for end in ends:
+        try:
+            sol = planner.solve(np.zeros(6), rail_length=LAB_RAIL, ends=[end],
+                                guesses=("straight", "swing-", "swing+"), rollouts=4,
+                                rollout_samples=1024, seed=1, time_guess=1.0, **kw)
+        except TrajectoryOptimizationError as exc:
+            tried.append(str(exc))
+            continue
+        tried += sol.settings["report"]["tried"]
+        if best is None or sol.duration < best.duration:
+            best = sol
+    return best, tried
+
+
+def t_min(lab, intervals: int = 60) -> list[dict]:
+    planner = MinTimePlanner(lab, force_limit=LAB_FORCE, intervals=intervals, effort_weight=1e-3)
+    rows = []
+    for label, kw, ends in T_MIN_CASES:
+        started = time.perf_counter()
+        sol, tried = search(planner, ends, **kw)
+        wall = time.perf_counter() - started
+        rep = sol.settings["report"]
+        n_ok = sum("Succeeded" in t for t in tried)
+        rows.append({"case": label, "T_min_s": sol.duration, "end_q2_q3": str(np.round(rep["end"], 3)),
+                     "peak_force_N": rep["peak_force"], "peak_abs_q1_m": rep["peak_cart"],
+                     "time_at_bound": float(np.mean(np.abs(np.r_[sol.u, sol.u_mid])
+                                                    > 0.98 * rep["force_bound"])),
+                     "tries_converged": f"{n_ok}/{len(tried)}", "wall_s": wall,
+                     "intervals": intervals})
+    return rows
+
+
+def _loop(plant, ctrl, x0, t_final, *, noise=None, delay=0, rng=None):
+    """Closed loop from x0 (bench_trajopt.closed_loop starts at rest only)."""
+    stops = EndStops.for_plant(plant, LAB_RAIL)
+    fast = FastPlant(plant, stops) if FastPlant is not None else None
+    K = int(round(t_final / DT))
+    x = np.array(x0, dtype=float)
+    xs, fs = np.empty((K + 1, 6)), np.empty(K)
+    xs[0] = x
+    ctrl.reset(0.0, x.copy())
+    queue = [0.0] * delay
+    h = DT / SUBSTEPS
+    for k in range(K):
+        meas = x if noise is None else x + rng.standard_normal(6) * noise
+        u = float(np.clip(ctrl(k * DT, meas), -LAB_FORCE, LAB_FORCE))
+        queue.append(u)
+        u = queue.pop(0)
+        for _ in range(SUBSTEPS):
+            x = fast.step(x, u, h) if fast is not None else rk4_step(plant, x, u, h, stops)
+        xs[k + 1], fs[k] = x, u
+    return xs, fs
+
+
+def nominal(lab, t_min_s: float) -> list[dict]:
+    c = ReplanSwingup(lab, {}, dt=DT, force_limit=LAB_FORCE, rail_length=LAB_RAIL)
+    x, f = closed_loop(lab, c, c.rest_solution.duration + 3.0, force_limit=LAB_FORCE, rail=LAB_RAIL)
+    m = metrics.run_metrics(x, f, DT, force_limit=LAB_FORCE, rail_length=LAB_RAIL, within=2.5)
+    rep = c.rest_solution.settings["report"]
+    return [{"controller": "replan_swingup (defaults)", "plan_T_s": c.rest_solution.duration,
+             "plan_end": str(np.round(rep["end"], 3)), "force_bound_N": rep["force_bound"],
+             "rail_bound_m": rep["rail_bound"], "swingup_time_s": m["swingup_time_s"],
+             "ratio_to_T_min": m["swingup_time_s"] / t_min_s, "peak_force_N": m["peak_force_N"],
+             "max_abs_q1_m": m["max_abs_q1_m"], "rest_plan_solve_s": rep["solve_time"]}]
+
+
+def random_states(lab, runs: int = 30, seed: int = 11, t_final: float = 6.0) -> tuple[list, list]:
+    c = ReplanSwingup(lab, {}, dt=DT, force_limit=LAB_FORCE, rail_length=LAB_RAIL)
+    rng = np.random.default_rng(seed)
+    rows, walls, fails = [], [], 0
+    for i in range(runs):
+        x0 = np.r_[rng.uniform(-0.2, 0.2), rng.uniform(-np.pi, np.pi, 2), 0.0, rng.uniform(-2, 2, 2)]
+        c.plans.clear()
+        x, f = _loop(lab, c, x0, t_final)
+        ts = swingup_time(x, hold=1.0)
+        on_rail = bool(np.max(np.abs(x[:, 0])) < LAB_RAIL / 2)
+        ok = math.isfinite(ts) and on_rail and c.status().phase == "balance"
+        walls += [p.solve_time for p in c.plans if p.status == "ok"]
+        fails += sum(p.status != "ok" for p in c.plans)
+        rows.append({"run": i, "x0": str(np.round(x0, 2)), "balanced": ok,
+                     "upright_from_s": ts, "plans": len(c.plans),
+                     "failed_plans": sum(p.status != "ok" for p in c.plans),
+                     "max_abs_q1_m": float(np.max(np.abs(x[:, 0]))), "final_phase": c.status().phase})
+    w = np.array(walls) if walls else np.array([math.nan])
+    ok = np.array([r["balanced"] for r in rows])
+    ts = np.array([r["upright_from_s"] for r in rows])
+    summary = [{"runs": runs, "balanced_rate": float(ok.mean()),
+                "upright_from_median_s": float(np.median(ts[np.isfinite(ts)])) if ok.any() else math.nan,
+                "plans_per_run_mean": float(np.mean([r["plans"] for r in rows])),
+                "failed_plans": int(fails),
+                "replan_wall_median_s": float(np.median(w)), "replan_wall_p95_s": float(np.percentile(w, 95)),
+                "replan_wall_max_s": float(np.max(w)), "replans_timed": int(np.isfinite(w).sum())}]
+    return summary, rows
+
+
+def monte_carlo(lab, runs: int = 200, seed: int = 20251213, params=None, label="default") -> dict:
+    c = ReplanSwingup(lab, dict(params or {}), dt=DT, force_limit=LAB_FORCE, rail_length=LAB_RAIL)
+    rng = np.random.default_rng(seed)
+    ts, on_rail, replans = [], [], []
+    for _ in range(runs):
+        p = perturbed(lab, rng, 0.10)
+        c.plans.clear()
+        x, f = closed_loop(p, c, c.rest_solution.duration + 3.0, force_limit=LAB_FORCE, rail=LAB_RAIL,
+                           noise=NOISE_SIGMA, delay=1, rng=rng)
+        ts.append(swingup_time(x))
+        on_rail.append(np.max(np.abs(x[:, 0])) < LAB_RAIL / 2)
+        replans.append(len(c.plans))
+    ts, on_rail = np.array(ts), np.array(on_rail)
+    ok = (ts <= 2.5) & on_rail
+    fin = ts[np.isfinite(ts)]
+    lo, hi = metrics.wilson_interval(int(ok.sum()), runs)
+    return {"design": label, "force_fraction": c.params["force_fraction"],
+            "plan_T_s": c.rest_solution.duration, "runs": runs, "success_rate": float(ok.mean()),
+            "wilson95": f"[{lo:.3f}, {hi:.3f}]",
+            "swingup_median_s": float(np.median(fin)) if fin.size else math.nan,
+            "swingup_p95_s": float(np.percentile(fin, 95)) if fin.size else math.nan,
+            "runs_with_replans": int(np.sum(np.array(replans) > 0))}
+
+
+def tradeoff(lab, fractions=(0.6, 0.7, 0.8, 0.9), runs: int = 60, png: Path | None = None) -> list:
+    rows = []
+    for ff in fractions:
+        row = monte_carlo(lab, runs=runs, params={"replan_swingup.force_fraction": ff},
+                          label=f"force_fraction {ff:g}")
+        c = ReplanSwingup(lab, {"replan_swingup.force_fraction": ff}, dt=DT, force_limit=LAB_FORCE,
+                          rail_length=LAB_RAIL)
+        x, f = closed_loop(lab, c, c.rest_solution.duration + 3.0, force_limit=LAB_FORCE, rail=LAB_RAIL)
+        row["nominal_swingup_s"] = swingup_time(x)
+        rows.append(row)
+    if png is not None:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for r in rows:
+            ax.errorbar(r["swingup_median_s"], 100 * r["success_rate"], fmt="o", color="C0")
+            ax.annotate(f"{r['force_fraction']:g} x 40 N", (r["swingup_median_s"], 100 * r["success_rate"]),
+                        textcoords="offset points", xytext=(6, 4), fontsize=8)
+        ax.plot([r["swingup_median_s"] for r in rows], [100 * r["success_rate"] for r in rows], "-", color="C0")
+        ax.axhline(95, color="C3", ls="--", lw=0.8, label="target 95 %")
+        ax.axvline(1.0, color="C2", ls="--", lw=0.8, label="target median 1.0 s")
+        ax.set_xlabel("median swing-up time (s), Monte Carlo")
+        ax.set_ylabel(f"success (%), {rows[0]['runs']} runs each")
+        ax.set_title("replan_swingup on lab: force headroom trade-off")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(png, dpi=110)
+        plt.close(fig)
+    return rows
+
+
+def leaderboard(lab, t_min_s: float) -> list[dict]:
+    rows = []
+    for name in ("energy_swingup", "trajopt_swingup", "nmpc", "replan_swingup"):
+        c = make_controller(name, {}, lab, dt=DT, force_limit=LAB_FORCE, rail_length=LAB_RAIL)
+        t_final = 8.0 if name == "energy_swingup" else 5.0
+        x, f = closed_loop(lab, c, t_final, force_limit=LAB_FORCE, rail=LAB_RAIL)
+        m = metrics.run_metrics(x, f, DT, force_limit=LAB_FORCE, rail_length=LAB_RAIL, criterion="final")
+        rows.append({"controller": name, "success": m["success"], "swingup_time_s": m["swingup_time_s"],
+                     "ratio_to_T_min": m["swingup_time_s"] / t_min_s, "energy_J": m["energy_J"],
+                     "int_F2_dt_N2s": m["force_squared_integral_N2s"],
+                     "force_smoothness_N": m["force_smoothness_N"], "velocity_cost": m["velocity_cost"],
+                     "peak_force_N": m["peak_force_N"], "max_abs_q1_m": m["max_abs_q1_m"],
+                     "run_s": t_final})
+    return rows
+
+
+def run(tables=None) -> dict:
+    tables = tables or ["t_min", "nominal", "random_states", "monte_carlo", "tradeoff", "leaderboard"]
+    lab = lab_plant()
+    out = {}
+    with tempfile.TemporaryDirectory(prefix="cartpend_bench_") as cache:
+        old = os.environ.get("CARTPEND_CACHE_DIR")
+        os.environ["CARTPEND_CACHE_DIR"] = cache
+        try:
+            t_min_s = 0.6793           # measured by t_min (N = 60: 0.6791 s, N = 40: 0.6793 s)
+            if "t_min" in tables:
+                out["t_min"] = t_min(lab)
+                t_min_s = out["t_min"][0]["T_min_s"]
+            if "nominal" in tables:
+                out["nominal"] = nominal(lab, t_min_s)
+            if "random_states" in tables:
+                out["random_states"], out["random_states_runs"] = random_states(lab)
+            if "monte_carlo" in tables:
+                out["monte_carlo"] = [monte_carlo(lab)]
+            if "tradeoff" in tables:
+                out["tradeoff"] = tradeoff(lab, png=_ROOT / "docs" / "planner_tradeoff.png")
+            if "leaderboard" in tables:
+                out["leaderboard"] = leaderboard(lab, t_min_s)
+        finally:
+            if old is None:
+                os.environ.pop("CARTPEND_CACHE_DIR", None)
+            else:
+                os.environ["CARTPEND_CACHE_DIR"] = old
+    out["conventions"] = {"noise_sigma": NOISE_SIGMA.tolist(), "delay_periods": 1, "dt_s": DT,
+                          "physics": "RK4 1 kHz, end stops", "fast_plant": FastPlant is not None}
+    return out
+
+
+if __name__ == "__main__":
+    from run_all import print_result
+
+    started = time.perf_counter()
+    print_result("bench_planner", run(sys.argv[1:] or None))
+    print(f"\nwall time {time.perf_counter() - started:.1f} s")
