@@ -19,7 +19,6 @@ every refusal names the rule (the parameter and a rule word, or the state / step
 from __future__ import annotations
 
 import math
-import os
 
 import numpy as np
 import pytest
@@ -29,7 +28,7 @@ from _helpers import ros_context_discovery_off  # noqa: F401  (fixture "ros_cont
 pytestmark = pytest.mark.ros
 
 SEED = 20261217
-OPERATIONS = int(os.environ.get("A1_FUZZ_OPS", 12_000))
+OPERATIONS = 12_000
 RULE_WORDS = ("must", "restart", "unknown", "would leave", "beyond", "within", "finite", "number", "singular")
 
 
