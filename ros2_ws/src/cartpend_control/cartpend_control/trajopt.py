@@ -231,10 +231,19 @@ class SwingupSolution:
         return h00 * self.x[k] + h10 * h * self.xdot[k] + h01 * self.x[k + 1] + h11 * h * self.xdot[k + 1]
 
     def force(self, t) -> np.ndarray:
-        """Nominal force u*(t) (...), N: the quadratic through u_k, u_{k+1/2}, u_{k+1}."""
+        """Nominal force u*(t) (...), N: the quadratic through u_k, u_{k+1/2}, u_{k+1}.
+
+        For a minimum-time plan (objective ``"min_time"``, :mod:`cartpend_control.mintime`) the
+        quadratic is clipped to the plan's force bound: a bang-bang switch inside an interval
+        makes it overshoot the bound between the samples the collocation constrains.
+        """
         k, s, _ = self._locate(t)
-        return 2 * (s - 0.5) * (s - 1) * self.u[k] - 4 * s * (s - 1) * self.u_mid[k] \
+        u = 2 * (s - 0.5) * (s - 1) * self.u[k] - 4 * s * (s - 1) * self.u_mid[k] \
             + 2 * s * (s - 0.5) * self.u[k + 1]
+        if self.objective == "min_time" and self.settings.get("force_bound"):
+            bound = float(self.settings["force_bound"])
+            u = np.clip(u, -bound, bound)
+        return u
 
     # -- (de)serialisation for the cache --------------------------------
     def to_arrays(self) -> dict[str, np.ndarray]:
