@@ -346,3 +346,53 @@ def test_stale_state_fault_and_zero_force(system):
     s.run_until(t_last + 2.0)
     assert s.ctrl_status[-1].phase != "fault" and s.ctrl_status[-1].state_stale is False
     assert upright_error(s.arrays()[1][-1])[0] < 0.01
+
+
+# ---- recovery (degrade, don't latch) -------------------------------------------------------------
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_controller_restarted_mid_swing_swings_up_again(system):
+    """The controller node dies mid-swing and a new one starts (a crash and a restart): the new
+    replan_swingup starts from the swinging state it finds, plans from there and balances."""
+    from cartpend_control.nodes.controller import node_class
+
+    s = system("replan_swingup", [0.0] * 6, command_timeout=0.05)
+    s.run_until(0.45)
+    assert np.max(np.abs(s.arrays(since=0.3)[2])) > 1.0         # it was swinging up
+    s.executor.remove_node(s.ctrl)
+    s.ctrl.destroy_node()
+    s.spin_wall(0.3)                                           # the plant free-runs at 0 N meanwhile
+    t_restart = s.t_last()
+    flat = dict(s.flat, controller="replan_swingup", control_rate=200.0, use_sim_time=True)
+    from _helpers import parameter_overrides
+    s.ctrl = node_class()(context=s.rtc.context, parameter_overrides=parameter_overrides(flat))
+    s.executor.add_node(s.ctrl)
+    s.run_until(t_restart + 6.0, wall_timeout=180.0)
+    t, x, effort = s.arrays(since=t_restart)
+    assert upright_error(x[:1])[0] > 0.5                       # it restarted far from upright
+    tu = time_to_upright(t, x)
+    assert tu is not None and tu - t_restart < 4.0, f"final error {upright_error(x[-1])[0]:.3f} rad"
+    assert np.max(np.abs(x[:, 0])) < float(s.flat["rail_length"]) / 2
+    assert "fault" not in {m.phase for m in s.ctrl_status[-20:]}
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+@pytest.mark.parametrize("state", [[0.05, 0.8, 0.3, 0.5, -3.0, 2.0], [0.0, math.pi - 0.4, 0.6, 0.3, 0.0, 0.0]])
+def test_simulator_reset_to_a_moving_state_mid_swing_is_recovered(system, state):
+    """Mid-swing the simulator is reset to a state the plan knows nothing of (arms anywhere, moving):
+    the controller sees the jump and re-plans (or catches) from there instead of latching a fault."""
+    from cartpend_msgs.srv import Reset
+
+    s = system("replan_swingup", [0.0] * 6)
+    s.run_until(0.5)
+    r = s.call(Reset, "simulator/reset", Reset.Request(use_initial_state=False, state=[float(v) for v in state]))
+    assert r.success, r.message
+    t_reset = s.t_last()
+    s.run_until(t_reset + 6.0, wall_timeout=180.0)
+    assert s.ctrl.counts["jumps"] >= 1
+    t, x, _ = s.arrays(since=t_reset)
+    tu = time_to_upright(t, x)
+    assert tu is not None and tu - t_reset < 4.0, f"final error {upright_error(x[-1])[0]:.3f} rad"
+    assert np.max(np.abs(x[:, 0])) < float(s.flat["rail_length"]) / 2
+    assert_every_state_answered_once(s, t_from=t_reset, t_to=t[-2])

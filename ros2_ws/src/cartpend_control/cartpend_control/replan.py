@@ -201,7 +201,13 @@ class ReplanSwingup(Controller):
         """
         self._realtime = bool(flag)
         if self._realtime:
-            self._process_pool().submit(_worker_solve, self._spec(), None)     # warm up
+            # start the worker and let it build its controller now (seconds: a new interpreter, the
+            # imports, the cached rest plan), not when the first re-plan is needed
+            warm = self._process_pool().submit(_worker_solve, self._spec(), None)
+            try:
+                warm.result(timeout=300.0)
+            except Exception as exc:  # noqa: BLE001 - a failed warm-up is retried by the first request
+                self._message = f"planner process not ready ({type(exc).__name__}: {exc})"
 
     def _spec(self) -> tuple:
         """A hashable, picklable description from which a worker process rebuilds this controller."""

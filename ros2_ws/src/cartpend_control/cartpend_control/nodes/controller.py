@@ -213,7 +213,6 @@ def _make_node_class():
                              estimator=estimator)
             self.reset_on_jump = cfg.reset_on_jump
             self.core = ControllerCore(cfg, self._build(get("controller")), self.plant, est_params)
-            self._set_realtime(self.core.ctrl)
             preload = get("preload")
             if isinstance(preload, str):
                 preload = [preload]
@@ -292,10 +291,13 @@ def _make_node_class():
                 raise ControllerConfigError(
                     f"unknown controller {name!r}: controller must be one of {', '.join(available)}")
             try:
-                return registry.make_controller(name, self._controller_params(), self.plant, dt=self.dt,
+                ctrl = registry.make_controller(name, self._controller_params(), self.plant, dt=self.dt,
                                                 force_limit=self.force_limit, rail_length=self.rail_length)
             except (ParameterError, ValueError, TypeError, RuntimeError, ImportError) as exc:
                 raise ControllerConfigError(f"cannot make controller {name!r}: {exc}") from None
+            # how it is run (a planner's worker starts here, during the build, not at the switch)
+            self._set_realtime(ctrl)
+            return ctrl
 
         def _set_realtime(self, ctrl) -> None:
             hook = getattr(ctrl, "set_realtime", None)
@@ -375,7 +377,6 @@ def _make_node_class():
             old = self.core.ctrl
             if old is not new and old.name not in self._ready:
                 self._ready[old.name] = old      # switching back is immediate too (reset at its next state)
-            self._set_realtime(new)
             self.core.install(new)
             self._build_error = ""
             self.get_logger().info(f"switched to controller '{new.name}'")
