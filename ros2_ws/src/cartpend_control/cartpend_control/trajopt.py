@@ -233,17 +233,16 @@ class SwingupSolution:
     def force(self, t) -> np.ndarray:
         """Nominal force u*(t) (...), N: the quadratic through u_k, u_{k+1/2}, u_{k+1}.
 
-        For a minimum-time plan (objective ``"min_time"``, :mod:`cartpend_control.mintime`) the
-        quadratic is clipped to the plan's force bound: a bang-bang switch inside an interval
-        makes it overshoot the bound between the samples the collocation constrains.
+        The collocation bounds the force only at the knots and midpoints: for a bang-bang
+        (minimum-time) plan with a switch inside an interval the quadratic overshoots the
+        bound between them (up to 39.96 N against a 32 N bound on the lab plan).  It is kept
+        unclipped: it is the force the Hermite-Simpson conditions are consistent with (an
+        accurate re-simulation of the clipped force ends 0.49 rad off upright on the lab T_min
+        plan, the unclipped one within 0.02 rad).
         """
         k, s, _ = self._locate(t)
-        u = 2 * (s - 0.5) * (s - 1) * self.u[k] - 4 * s * (s - 1) * self.u_mid[k] \
+        return 2 * (s - 0.5) * (s - 1) * self.u[k] - 4 * s * (s - 1) * self.u_mid[k] \
             + 2 * s * (s - 0.5) * self.u[k + 1]
-        if self.objective == "min_time" and self.settings.get("force_bound"):
-            bound = float(self.settings["force_bound"])
-            u = np.clip(u, -bound, bound)
-        return u
 
     # -- (de)serialisation for the cache --------------------------------
     def to_arrays(self) -> dict[str, np.ndarray]:
