@@ -12,10 +12,11 @@ Tables
 engines
     The same ``runs`` runs on each engine: in this process (no Dask), a LocalCluster of 1 and of 2
     worker processes (127.0.0.1), and an external ``dask scheduler`` + two ``dask worker`` processes
-    started from the command line on 127.0.0.1 (stopped after). Columns: wall time of the campaign
-    (s, cluster start-up included, measured apart in ``startup_s``), runs per second, and the
-    overhead per run: ``workers x (wall - startup) / runs`` against the run's own cost (the
-    simulation and metrics of one run timed alone in this process, ``own_cost_ms``).
+    started from the command line on 127.0.0.1 (stopped after). Clusters are warmed up by a 4-run
+    campaign first (imports, numba cache, controller design); their start-up is ``startup_s``.
+    Columns: wall time, runs per second, and the overhead per run in CPU time: all the CPU the
+    campaign took (client, scheduler, workers) per run against the CPU of one run alone in this
+    process (``own_cpu_ms``); CPU, unlike wall time, does not depend on how busy the machine is.
 big
     ``big`` runs (default 10,000 alone, 1,000 under run_all) on 2 local workers with ``--batch 20``;
     wall time and the time a 64-core cluster would take, from the measured per-run cost and the
@@ -53,16 +54,18 @@ def campaign(runs: int, seed: int = 1) -> dict:
                                   criterion="final", within=None)
 
 
-def own_cost(c: dict, n: int = 20) -> float:
-    """Seconds per run of run_one alone (simulation + metrics), in this process, after a warm-up."""
+def own_cost(c: dict, n: int = 20) -> tuple[float, float]:
+    """(wall s, CPU s) per run of run_one alone (simulation + metrics), in this process, after a
+    warm-up."""
     ctl = c["controllers"][0]
     specs = draw_runs(c, evaluate._nominal(c), range(min(n + 2, c["runs"])))
     evaluate.run_one(c, ctl, specs[0])              # numba compilation, controller design
     evaluate.run_one(c, ctl, specs[1])
-    started = time.perf_counter()
+    started, cpu0 = time.perf_counter(), time.process_time()
     for s in specs[2:]:
         evaluate.run_one(c, ctl, s)
-    return (time.perf_counter() - started) / max(1, len(specs) - 2)
+    n = max(1, len(specs) - 2)
+    return (time.perf_counter() - started) / n, (time.process_time() - cpu0) / n
 
 
 def _free_port() -> int:
@@ -109,48 +112,72 @@ class ExternalCluster:
         self.log.close()
 
 
-def _local_startup(workers: int) -> float:
+def _cpu(pids) -> float:
+    """CPU seconds (user + system) used so far by this process and the processes ``pids``."""
+    import psutil
+
+    t = os.times()
+    total = t.user + t.system
+    for pid in pids:
+        try:
+            c = psutil.Process(pid).cpu_times()
+            total += c.user + c.system
+        except psutil.Error:
+            pass
+    return total
+
+
+def _measure(c, warm, address, pids) -> tuple[float, float]:
+    """(wall s, CPU s of client + scheduler + workers) of campaign ``c`` on a warm cluster."""
+    with tempfile.TemporaryDirectory(prefix="cartpend_bench_eval_") as out:
+        evaluate.run_campaign(warm, out, scheduler=address, progress=False, figures=False,
+                              log=lambda m: None)   # imports, numba cache, controller design
+    with tempfile.TemporaryDirectory(prefix="cartpend_bench_eval_") as out:
+        cpu0, started = _cpu(pids), time.perf_counter()
+        evaluate.run_campaign(c, out, scheduler=address, progress=False, figures=False,
+                              log=lambda m: None)
+        return time.perf_counter() - started, _cpu(pids) - cpu0
+
+
+def engines(runs: int = 200) -> tuple[list[dict], float]:
+    """Each engine: wall time and runs/s on a warm cluster (start-up measured apart), and the overhead
+    per run in CPU time: all the CPU the campaign took (this process with the client and, for the
+    LocalCluster, the scheduler; the workers; the external scheduler) per run, against the CPU of
+    one run alone (``own_cpu_ms``): independent of how busy the machine is, unlike wall times."""
     import logging
 
     from distributed import Client, LocalCluster
 
-    started = time.perf_counter()
-    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                      dashboard_address=None, silence_logs=logging.ERROR) as cluster, Client(cluster):
-        pass
-    return time.perf_counter() - started
-
-
-def _timed(c, **kw) -> float:
-    with tempfile.TemporaryDirectory(prefix="cartpend_bench_eval_") as out:
-        started = time.perf_counter()
-        evaluate.run_campaign(c, out, progress=False, figures=False, log=lambda m: None, **kw)
-        return time.perf_counter() - started
-
-
-def engines(runs: int = 200) -> tuple[list[dict], float]:
     c = campaign(runs)
-    own = own_cost(c)
+    warm = campaign(4, seed=99)
+    own_wall, own_cpu = own_cost(c)
     rows = []
 
-    def row(engine, workers, wall, startup):
-        busy = workers * (wall - startup) / runs
+    def row(engine, workers, wall, cpu, startup):
         rows.append({"engine": engine, "workers": workers, "runs": runs, "wall_s": wall,
                      "startup_s": startup, "runs_per_s": runs / wall,
-                     "runs_per_s_after_startup": runs / (wall - startup),
-                     "own_cost_ms": own * 1e3, "cost_per_run_ms": busy * 1e3,
-                     "overhead_per_run": busy / own - 1.0,
+                     "own_wall_ms": own_wall * 1e3, "own_cpu_ms": own_cpu * 1e3,
+                     "cpu_per_run_ms": cpu / runs * 1e3, "overhead_per_run_cpu": cpu / runs / own_cpu - 1.0,
                      "load_average_1min": os.getloadavg()[0]})
 
-    row("in process (no Dask)", 1, _timed(c, workers=0), 0.0)
+    with tempfile.TemporaryDirectory(prefix="cartpend_bench_eval_") as out:
+        cpu0, started = _cpu([]), time.perf_counter()
+        evaluate.run_campaign(c, out, workers=0, progress=False, figures=False, log=lambda m: None)
+        row("in process (no Dask)", 1, time.perf_counter() - started, _cpu([]) - cpu0, 0.0)
     for w in (1, 2):
-        startup = _local_startup(w)
-        row(f"LocalCluster {w}", w, _timed(c, workers=w), startup)
+        started = time.perf_counter()
+        with LocalCluster(n_workers=w, threads_per_worker=1, processes=True, host="127.0.0.1",
+                          dashboard_address=None, silence_logs=logging.ERROR) as cluster, \
+                Client(cluster) as client:
+            startup = time.perf_counter() - started
+            pids = list(client.run(os.getpid).values())
+            wall, cpu = _measure(c, warm, cluster.scheduler_address, pids)
+        row(f"LocalCluster {w}", w, wall, cpu, startup)
     if shutil.which("dask"):
         with ExternalCluster(2) as ext:
-            wall = _timed(c, scheduler=ext.address)
-        row("dask scheduler + 2 dask worker (CLI)", 2, wall, 0.0)
-    return rows, own
+            wall, cpu = _measure(c, warm, ext.address, [p.pid for p in ext.procs])
+        row("dask scheduler + 2 dask worker (CLI)", 2, wall, cpu, ext.startup)
+    return rows, own_cpu
 
 
 def big(runs: int, rows: list[dict], own: float, workers: int = 2) -> list[dict]:
@@ -161,7 +188,7 @@ def big(runs: int, rows: list[dict], own: float, workers: int = 2) -> list[dict]
                                   log=lambda m: None, batch=20)
         wall = time.perf_counter() - started
     e = s["controllers"]["lqr_upright"]
-    rate = {r["workers"]: r["runs_per_s_after_startup"] for r in rows if r["engine"].startswith("Local")}
+    rate = {r["workers"]: r["runs_per_s"] for r in rows if r["engine"].startswith("Local")}
     eff = rate[2] / (2 * rate[1]) if 1 in rate and 2 in rate else math.nan
     per_run = workers * wall / runs                       # s of one worker per run, measured here
     est64 = runs * per_run / (64 * min(1.0, eff)) if math.isfinite(eff) else math.nan
@@ -169,7 +196,7 @@ def big(runs: int, rows: list[dict], own: float, workers: int = 2) -> list[dict]
              "load_average_1min": os.getloadavg()[0],
              "runs_per_s": runs / wall, "success_rate": e["success_rate"],
              "success_wilson95": "%.4f-%.4f" % tuple(e["success_rate_wilson95"]),
-             "worker_s_per_run": per_run, "own_cost_ms": own * 1e3,
+             "worker_s_per_run": per_run, "own_cpu_ms": own * 1e3,
              "scaling_1_to_2_workers": eff,
              "estimate_64_cores_s": est64,
              "estimate_10000_runs_64_cores_s": 10000 * per_run / (64 * min(1.0, eff))
@@ -179,8 +206,10 @@ def big(runs: int, rows: list[dict], own: float, workers: int = 2) -> list[dict]
 def run(runs: int = 200, big_runs: int = 1000) -> dict:
     started = time.perf_counter()
     rows, own = engines(runs)
-    out = {"engines": rows, "big": big(big_runs, rows, own), "cores": os.cpu_count(),
-           "load_average_1min": os.getloadavg()[0]}
+    out = {"engines": rows, "cores": os.cpu_count()}
+    if big_runs:
+        out["big"] = big(big_runs, rows, own)
+    out["load_average_1min"] = os.getloadavg()[0]
     out["bench_seconds"] = time.perf_counter() - started
     return out
 
@@ -191,6 +220,7 @@ if __name__ == "__main__":
 
     ap = argparse.ArgumentParser(description="cartpend evaluate throughput (see the module doc)")
     ap.add_argument("--runs", type=int, default=200, help="runs per engine (default 200)")
-    ap.add_argument("--big", type=int, default=10000, help="runs of the big campaign (default 10,000)")
+    ap.add_argument("--big", type=int, default=10000,
+                    help="runs of the big campaign (default 10,000; 0: none)")
     a = ap.parse_args()
     print_result("bench_evaluate", run(a.runs, a.big))
