@@ -238,17 +238,24 @@ def test_the_rail_end_is_the_only_latched_stop_and_says_so(ctrl):
         ctrl(4 * DT, np.array([0.0, np.nan, 0, 0, 0, 0]))
 
 
-def test_realtime_mode_never_waits_for_the_planner(ctrl, mid_swing):
+def test_realtime_mode_never_waits_for_the_planner(ctrl, mid_swing, monkeypatch):
     """set_realtime(True): while the worker is busy the call returns the hold at once; the plan is
-    adopted at the first call after it is ready (late), indexed from its adoption time."""
+    adopted at the first call after it is ready (late), indexed from its adoption time.  (In real
+    time the worker is a process; here a thread stands in for it, gated by the test.)"""
+    import concurrent.futures
+    from cartpend_control import replan
+
     gate = threading.Event()
-    real_work = ctrl._work
 
-    def slow_work(x_start):
-        gate.wait(60.0)
-        return real_work(x_start)
+    def gated_worker(spec, x_start):
+        if x_start is None:
+            return ("ready", None, None, 0.0)
+        gate.wait(120.0)
+        return ("ok", *ctrl._work(np.asarray(x_start, dtype=float)))
 
-    ctrl._work = slow_work
+    pool = concurrent.futures.ThreadPoolExecutor(max_workers=1)
+    monkeypatch.setattr(replan, "_worker_solve", gated_worker)
+    monkeypatch.setattr(ctrl, "_process_pool", lambda: pool)
     try:
         ctrl.set_realtime(True)
         ctrl._solve_wall = None     # no measured solve time yet: the latency is planning_latency
@@ -260,15 +267,16 @@ def test_realtime_mode_never_waits_for_the_planner(ctrl, mid_swing):
             assert u == pytest.approx(ctrl._hold_force(x))
         assert ctrl.plans == [] and ctrl.status().phase == "swingup"
         gate.set()
-        ctrl._future.result(timeout=120.0)            # synchronisation, not a timing assertion
+        fut = ctrl._future
+        getattr(fut, "_future", fut).result(timeout=300.0)   # synchronisation, not a timing assertion
         ctrl(0.5, x)
         rec = ctrl.plans[-1]
         assert rec.status == "ok" and rec.adopt_at == pytest.approx(0.3) and rec.adopted == 0.5
         assert ctrl._k_plan == 60                     # indexed from t_a = 0.3 s
     finally:
-        ctrl._work = real_work
-        ctrl.set_realtime(False)
         gate.set()
+        ctrl._realtime = False
+        pool.shutdown(wait=True)
 
 
 # ---- cartpend plan ----------------------------------------------------------------------------
