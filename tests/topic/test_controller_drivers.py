@@ -13,7 +13,7 @@ import pytest
 from _helpers import ros_context_discovery_off  # noqa: F401 (ros_context)
 from test_system import System, time_to_upright, upright_error
 
-pytestmark = pytest.mark.ros
+pytestmark = [pytest.mark.ros, pytest.mark.timeout(600)]   # lockstep: bounded by work, not time
 
 
 @pytest.fixture

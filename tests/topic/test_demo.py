@@ -18,7 +18,7 @@ import sys
 import numpy as np
 import pytest
 
-pytestmark = [pytest.mark.ros, pytest.mark.multiproc, pytest.mark.slow]
+pytestmark = [pytest.mark.ros, pytest.mark.multiproc, pytest.mark.slow, pytest.mark.timeout(900)]
 
 
 def _bag_stamps(bag):

@@ -19,7 +19,7 @@ import pytest
 
 from _helpers import executable, lab_flat, probe_context  # noqa: F401 (probe_context fixture)
 
-pytestmark = [pytest.mark.ros, pytest.mark.multiproc, pytest.mark.slow]
+pytestmark = [pytest.mark.ros, pytest.mark.multiproc, pytest.mark.slow, pytest.mark.timeout(900)]
 
 HOG = "import time\nend = time.monotonic() + 60\nwhile time.monotonic() < end:\n    pass\n"
 
@@ -63,6 +63,7 @@ def test_realtime_balance_between_processes_beside_a_cpu_bound_neighbour(multipr
                    and "waiting" not in status[-1].message) and time.monotonic() < end:
             ex.spin_once(timeout_sec=0.05)
         from cartpend_msgs.srv import Reset
+        end = time.monotonic() + 120
         client = node.create_client(Reset, "simulator/reset")
         while not client.service_is_ready() and time.monotonic() < end:
             ex.spin_once(timeout_sec=0.05)
@@ -70,6 +71,7 @@ def test_realtime_balance_between_processes_beside_a_cpu_bound_neighbour(multipr
         while not future.done() and time.monotonic() < end:
             ex.spin_once(timeout_sec=0.05)
         assert future.done() and future.result().success, "simulator/reset failed"
+        end = time.monotonic() + 120
         while not (status and status[-1].phase == "balance") and time.monotonic() < end:
             ex.spin_once(timeout_sec=0.05)
             assert all(p.poll() is None for p in procs[1:]), (tmp_path / "sim.log").read_text()[-2000:]

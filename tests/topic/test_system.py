@@ -19,7 +19,7 @@ import pytest
 
 from _helpers import lab_flat, parameter_overrides, ros_context_discovery_off  # noqa: F401 (ros_context)
 
-pytestmark = pytest.mark.ros
+pytestmark = [pytest.mark.ros, pytest.mark.timeout(600)]   # lockstep: bounded by work, not time
 
 RATE = 200.0             # Hz: simulator publish rate = controller control rate
 DT = 1.0 / RATE          # s
@@ -79,7 +79,8 @@ class System:
         s = self.states[-1].header.stamp
         return s.sec + 1e-9 * s.nanosec
 
-    def run_until(self, t_sim: float, wall_timeout: float = 60.0) -> None:
+    def run_until(self, t_sim: float, wall_timeout: float = 400.0) -> None:
+        # the wall limit only bounds a failure: lockstep runs as fast as the machine allows
         ok = self.rtc.spin_until(self.executor, lambda: self.t_last() >= t_sim - 1e-9,
                                  timeout_sec=wall_timeout, max_iterations=10**7, spin_timeout_sec=0.05)
         assert ok, f"the loop stalled at t = {self.t_last():.4f} s (wanted {t_sim} s)"
@@ -367,7 +368,7 @@ def test_controller_restarted_mid_swing_swings_up_again(system):
     from _helpers import parameter_overrides
     s.ctrl = node_class()(context=s.rtc.context, parameter_overrides=parameter_overrides(flat))
     s.executor.add_node(s.ctrl)
-    s.run_until(t_restart + 6.0, wall_timeout=180.0)
+    s.run_until(t_restart + 6.0)
     t, x, effort = s.arrays(since=t_restart)
     assert upright_error(x[:1])[0] > 0.5                       # it restarted far from upright
     tu = time_to_upright(t, x)
@@ -389,7 +390,7 @@ def test_simulator_reset_to_a_moving_state_mid_swing_is_recovered(system, state)
     r = s.call(Reset, "simulator/reset", Reset.Request(use_initial_state=False, state=[float(v) for v in state]))
     assert r.success, r.message
     t_reset = s.t_last()
-    s.run_until(t_reset + 6.0, wall_timeout=180.0)
+    s.run_until(t_reset + 6.0)
     assert s.ctrl.counts["jumps"] >= 1
     t, x, _ = s.arrays(since=t_reset)
     tu = time_to_upright(t, x)

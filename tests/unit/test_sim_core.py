@@ -604,3 +604,13 @@ def test_lockstep_pacer_rejects_meaningless_settings():
     assert p.wait_ns(123) == 0            # nothing taken yet: the first period may go at once
     p.took(1000)
     assert p.wait_ns(1000) == 2 * MS and p.wait_ns(1000 + 2 * MS) == 0
+
+
+def test_a_gravity_beyond_100_g_is_refused_naming_the_rule():
+    """A runtime plant.gravity of 1e308 was accepted; every state then became non-finite (soak run)."""
+    from cartpend_sim.model.params import PlantParams
+    from cartpend_sim.sim_core import ConfigError, check_plant_for_simulation
+
+    check_plant_for_simulation(PlantParams(gravity=1000.0))
+    with pytest.raises(ConfigError, match=r"plant.gravity must be within \[0, 1000\] m/s\^2"):
+        check_plant_for_simulation(PlantParams(gravity=1e308))

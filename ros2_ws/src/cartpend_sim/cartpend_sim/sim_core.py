@@ -83,10 +83,12 @@ REPORT_RATE_RANGE = (0.1, 1000.0)            # Hz: status_rate and diagnostics_r
 SENSOR_NOISE_MAX = 10.0                      # state units (m, rad, m/s, rad/s)
 MAX_REALTIME_FACTOR_MAX = 1000.0             # lockstep pacing: 0 (unpaced) or up to this
 PLANT_MASS_MAX = 1e6                         # kg: total moving mass the simulator takes (end-stop stiffness)
+GRAVITY_MAX = 1000.0                         # m/s^2: 100 g; beyond it RK4 at any sensible rate is unstable
 
 
 def check_plant_for_simulation(plant: PlantParams, names: Iterable[str] = ()) -> None:
-    """The simulator's own rule on a (valid) plant: the total moving mass M must be at most
+    """The simulator's own rules on a (valid) plant: gravity at most ``GRAVITY_MAX`` (a gravity of
+    1e308 was accepted and made every state non-finite), and the total moving mass M at most
     ``PLANT_MASS_MAX`` (the end stops are a spring of stiffness M (2 pi 50 Hz)^2, which must be finite).
 
     Raises
@@ -95,6 +97,9 @@ def check_plant_for_simulation(plant: PlantParams, names: Iterable[str] = ()) ->
         Naming the changed ``plant.*`` parameters (``names``) and the rule.
     """
     total = float(plant.mass.M)
+    if not plant.gravity <= GRAVITY_MAX:
+        raise ConfigError(f"plant.gravity must be within [0, {GRAVITY_MAX:g}] m/s^2 for the simulator, "
+                          f"got {plant.gravity:g} m/s^2")
     if not (math.isfinite(total) and 0 < total <= PLANT_MASS_MAX):
         which = ", ".join(f"plant.{n}" for n in names) or "the plant.* parameters"
         raise ConfigError(f"{which}: the total moving mass plant.cart_mass + plant.bob_mass + arm masses "

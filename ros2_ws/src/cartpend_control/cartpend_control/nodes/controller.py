@@ -439,9 +439,12 @@ def _make_node_class():
             try:
                 pub.publish(msg)
             except Exception:
-                if self.context.ok():
-                    raise
-                return False
+                # the signal handler invalidates the publisher a moment before the context reports it
+                for _ in range(20):
+                    if not self.context.ok():
+                        return False
+                    time.sleep(0.01)
+                raise
             return True
 
         def _publish(self, header, force: float) -> None:
