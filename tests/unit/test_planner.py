@@ -17,6 +17,9 @@ from scipy.integrate import solve_ivp
 
 casadi = pytest.importorskip("casadi")
 
+# IPOPT solves (the rest plan, re-plans): about 40 s in all on a quiet machine, minutes at a load of 15
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
+
 from cartpend_sim.integrate.simulate import simulate  # noqa: E402
 from cartpend_sim.integrate.stepper import EndStops  # noqa: E402
 from cartpend_sim.model import dynamics as dyn  # noqa: E402
