@@ -18,9 +18,10 @@ engines
     campaign took (client, scheduler, workers) per run against the CPU of one run alone in this
     process (``own_cpu_ms``); CPU, unlike wall time, does not depend on how busy the machine is.
 big
-    ``big`` runs (default 10,000 alone, 1,000 under run_all) on 2 local workers with ``--batch 20``;
-    wall time and the time a 64-core cluster would take, from the measured per-run cost and the
-    measured 1 -> 2 worker scaling (an estimate, not a measurement).
+    ``big`` runs (default 10,000 alone, 1,000 under run_all) on 2 local workers with ``--batch 20``:
+    wall time (on this shared machine it says mostly how busy it was), and what 64 cores would take:
+    the CPU per run with Dask (the LocalCluster 2 row, overhead included) times the runs, over 64
+    workers (an estimate: it assumes the scheduler keeps up, which 20 runs per task make easy).
 """
 from __future__ import annotations
 
@@ -127,7 +128,7 @@ def _cpu(pids) -> float:
     return total
 
 
-def _measure(c, warm, address, pids) -> tuple[float, float]:
+def _measure(c, warm, address, pids, batch=None) -> tuple[float, float]:
     """(wall s, CPU s of client + scheduler + workers) of campaign ``c`` on a warm cluster."""
     with tempfile.TemporaryDirectory(prefix="cartpend_bench_eval_") as out:
         evaluate.run_campaign(warm, out, scheduler=address, progress=False, figures=False,
@@ -135,7 +136,7 @@ def _measure(c, warm, address, pids) -> tuple[float, float]:
     with tempfile.TemporaryDirectory(prefix="cartpend_bench_eval_") as out:
         cpu0, started = _cpu(pids), time.perf_counter()
         evaluate.run_campaign(c, out, scheduler=address, progress=False, figures=False,
-                              log=lambda m: None)
+                              log=lambda m: None, batch=batch)
         return time.perf_counter() - started, _cpu(pids) - cpu0
 
 
@@ -171,12 +172,16 @@ def engines(runs: int = 200) -> tuple[list[dict], float]:
                 Client(cluster) as client:
             startup = time.perf_counter() - started
             pids = list(client.run(os.getpid).values())
+            if w == 2:
+                wall, cpu = _measure(c, warm, cluster.scheduler_address, pids, batch=1)
+                row(f"LocalCluster {w}, 1 run per task", w, wall, cpu, startup)
             wall, cpu = _measure(c, warm, cluster.scheduler_address, pids)
-        row(f"LocalCluster {w}", w, wall, cpu, startup)
+        row(f"LocalCluster {w}, {evaluate.auto_batch(runs, w)} runs per task", w, wall, cpu, startup)
     if shutil.which("dask"):
         with ExternalCluster(2) as ext:
             wall, cpu = _measure(c, warm, ext.address, [p.pid for p in ext.procs])
-        row("dask scheduler + 2 dask worker (CLI)", 2, wall, cpu, ext.startup)
+        row(f"dask scheduler + 2 dask worker (CLI), {evaluate.auto_batch(runs, 2)} runs per task", 2, wall,
+            cpu, ext.startup)
     return rows, own_cpu
 
 
@@ -188,19 +193,21 @@ def big(runs: int, rows: list[dict], own: float, workers: int = 2) -> list[dict]
                                   log=lambda m: None, batch=20)
         wall = time.perf_counter() - started
     e = s["controllers"]["lqr_upright"]
-    rate = {r["workers"]: r["runs_per_s"] for r in rows if r["engine"].startswith("Local")}
-    eff = rate[2] / (2 * rate[1]) if 1 in rate and 2 in rate else math.nan
-    per_run = workers * wall / runs                       # s of one worker per run, measured here
-    est64 = runs * per_run / (64 * min(1.0, eff)) if math.isfinite(eff) else math.nan
+    # 64 cores: the CPU one run costs with Dask (LocalCluster 2 row: client, scheduler and workers
+    # per run, which includes the per-task overhead) spread over 64 workers; wall time on a busy
+    # machine says how busy it was, CPU time what the work costs
+    cpu = {r["workers"]: r["cpu_per_run_ms"] / 1e3 for r in rows
+           if r["engine"].startswith("LocalCluster 2,") and "1 run per task" not in r["engine"]}
+    per_run_cpu = cpu.get(2, own)
+    est64 = runs * per_run_cpu / 64
     return [{"runs": runs, "workers": workers, "batch": 20, "wall_s": wall,
              "load_average_1min": os.getloadavg()[0],
              "runs_per_s": runs / wall, "success_rate": e["success_rate"],
              "success_wilson95": "%.4f-%.4f" % tuple(e["success_rate_wilson95"]),
-             "worker_s_per_run": per_run, "own_cpu_ms": own * 1e3,
-             "scaling_1_to_2_workers": eff,
+             "worker_wall_s_per_run": workers * wall / runs, "own_cpu_ms": own * 1e3,
+             "dask_cpu_ms_per_run": per_run_cpu * 1e3,
              "estimate_64_cores_s": est64,
-             "estimate_10000_runs_64_cores_s": 10000 * per_run / (64 * min(1.0, eff))
-             if math.isfinite(eff) else math.nan}]
+             "estimate_10000_runs_64_cores_s": 10000 * per_run_cpu / 64}]
 
 
 def run(runs: int = 200, big_runs: int = 1000) -> dict:

@@ -571,8 +571,8 @@ def run_campaign(c: dict, out, *, workers: int | None = None, scheduler: str | N
     ``workers`` 0: in this process, no Dask; N >= 1: a LocalCluster of N single-thread worker
     processes on 127.0.0.1 (default: one per core); ``scheduler`` / ``scheduler_file``: an existing
     Dask cluster (``timeout`` s to reach it). ``resume``: keep the runs of ``out/runs.csv`` and run
-    only the missing ones (the campaign must be the same). ``batch``: runs per task (default: 1, or
-    more so that there are at most about 50 tasks per worker for cheap campaigns).
+    only the missing ones (the campaign must be the same). ``batch``: runs per Dask task (default
+    :func:`auto_batch`: about 8 tasks per worker, at most 20 runs each).
     """
     t_start = time.perf_counter()
     say = log or (lambda msg: print(msg, file=sys.stderr))
@@ -606,24 +606,16 @@ def run_campaign(c: dict, out, *, workers: int | None = None, scheduler: str | N
         specs = {s.index: s for s in draw_runs(c, _nominal(c), need)} if need else {}
         n_workers = workers if workers is not None else (None if scheduler or scheduler_file
                                                          else min(_default_workers(), 64))
-        if batch is None:
-            batch = 1
-        groups: list[tuple[dict, list]] = []
-        for ctl in c["controllers"]:
-            idx = [i for cc, i in todo if cc is ctl]
-            for j in range(0, len(idx), batch):
-                groups.append((ctl, [specs[i] for i in idx[j:j + batch]]))
         bar = _Progress(len(todo), progress)
         try:
             if n_workers == 0:
-                for ctl, group in groups:
-                    for row in run_batch(c, ctl, group, t_min):
-                        runs_file.append(row)
-                    bar.update(len(group))
+                for ctl, i in todo:
+                    runs_file.append(run_one(c, ctl, specs[i], t_min))
+                    bar.update(1)
                 engine = "in process"
             else:
-                engine = _run_dask(c, groups, runs_file, bar, n_workers, scheduler, scheduler_file,
-                                   timeout, t_min)
+                engine = _run_dask(c, todo, specs, runs_file, bar, n_workers, scheduler,
+                                   scheduler_file, timeout, t_min, batch)
         finally:
             bar.close()
         rows = runs_file.finish([ctl["label"] for ctl in c["controllers"]])
@@ -649,14 +641,29 @@ def run_campaign(c: dict, out, *, workers: int | None = None, scheduler: str | N
     return summary
 
 
-def _run_dask(c, groups, runs_file, bar, n_workers, scheduler, scheduler_file, timeout, t_min) -> str:
+def auto_batch(runs: int, workers: int) -> int:
+    """Runs per task by default: about 8 tasks per worker, at most 20 runs each (a task costs the
+    client, scheduler and worker some 20 ms of CPU: bench_evaluate), at least 1."""
+    return max(1, min(20, runs // (8 * max(1, workers))))
+
+
+def _run_dask(c, todo, specs, runs_file, bar, n_workers, scheduler, scheduler_file, timeout, t_min,
+              batch) -> str:
     from distributed import as_completed
 
     client, cluster = _connect(scheduler, scheduler_file, n_workers, timeout)
     try:
+        n = n_workers if cluster is not None else len(client.scheduler_info().get("workers", {}))
+        if batch is None:
+            batch = auto_batch(len(todo), n)
+        groups: list[tuple[dict, list]] = []
+        for ctl in c["controllers"]:
+            idx = [i for cc, i in todo if cc is ctl]
+            for j in range(0, len(idx), batch):
+                groups.append((ctl, [specs[i] for i in idx[j:j + batch]]))
         engine = (f"dask LocalCluster, {n_workers} worker processes" if cluster is not None
-                  else f"dask scheduler {scheduler or scheduler_file}, "
-                       f"{len(client.scheduler_info().get('workers', {}))} workers")
+                  else f"dask scheduler {scheduler or scheduler_file}, {n} workers")
+        engine += f", {batch} runs per task"
         futures = [client.submit(run_batch, c, ctl, group, t_min, pure=False, retries=2,
                                  key=f"cartpend-run-{ctl['label']}-{group[0].index}-{len(group)}-"
                                      f"{c['seed']}-{os.getpid()}")
@@ -731,7 +738,8 @@ def build_parser() -> argparse.ArgumentParser:
     eng.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="an existing Dask scheduler")
     eng.add_argument("--scheduler-file", metavar="FILE", help="an existing Dask scheduler's file")
     eng.add_argument("--timeout", type=float, default=10.0, help="s to reach the scheduler (default 10)")
-    eng.add_argument("--batch", type=int, metavar="N", help="runs per Dask task (default 1)")
+    eng.add_argument("--batch", type=int, metavar="N",
+                     help="runs per Dask task (default: about 8 tasks per worker, at most 20 runs each)")
     eng.add_argument("--resume", action="store_true", help="keep DIR's finished runs, run the others")
     eng.add_argument("--no-progress", action="store_true", help="no progress bar")
     eng.add_argument("--no-figures", action="store_true", help="no PNG figures")
