@@ -153,7 +153,9 @@ def test_with_springs_the_hanging_equilibrium_is_included_and_lowest(p):
     assert np.any(np.all(np.abs(eq - HANGING) < 1e-12, axis=1))
     V = ref.potential_energy(p, np.concatenate([eq, np.zeros_like(eq)], axis=1))
     assert np.argmin(V) == 0 and np.allclose(eq[0], HANGING, atol=1e-12)
-    assert np.all(np.diff(V) >= 0)  # sorted by energy
+    # sorted by energy; mirror-image equilibria have equal energies, which the reference model computes
+    # to within rounding (-3.6e-15 J was seen), so ties are equal to 1e-12 relative
+    assert np.all(np.diff(V) >= -1e-12 * (1.0 + np.max(np.abs(V))))
 
 
 def test_stiff_springs_leave_only_the_hanging_equilibrium():
