@@ -5,7 +5,7 @@ The same plant as cartpend_sim.model.dynamics, built from a PlantParams:
 * a slide joint ``cart_slider`` along world x for the cart (q1), a hinge ``shoulder`` at the cart
   (q2) and a hinge ``elbow`` at the end of arm 1 (q3, relative to arm 1); both hinges turn about
   world -y, so that with gravity along -z the bob sits at
-  x = q1 + L1 sin q2 + L2 sin(q2 + q3), z = -(L1 cos q2 + L2 cos(q2 + q3)) as in DESIGN.md;
+  x = q1 + L1 sin q2 + L2 sin(q2 + q3), z = -(L1 cos q2 + L2 cos(q2 + q3)) as in docs/model.md;
 * each arm a body with its mass, centre of mass (on the arm, ``link*_com`` from its proximal
   joint) and inertia about the hinge axis at the centre of mass; the bob a body welded at the end
   of arm 2 with ``bob_mass`` and ``bob_inertia`` (Gz) about the hinge axis;

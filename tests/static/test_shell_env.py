@@ -1,4 +1,4 @@
-"""env.sh as DESIGN.md fixes it: sourceable under `set -u` from any directory, and it provides `cartpend`."""
+"""env.sh as README promises it: sourceable under `set -u` from any directory, and it provides `cartpend`."""
 import os
 import pathlib
 import subprocess

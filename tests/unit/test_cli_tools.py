@@ -173,7 +173,7 @@ def test_plot_and_animate_from_csv(tmp_path):
 
 
 def test_arm_lengths_fitted_from_tip_positions():
-    """Tip positions from DESIGN.md's r_B = [q1 + L1 s2 + L2 s23, -(L1 c2 + L2 c23)] give back L1, L2."""
+    """Tip positions from docs/model.md's r_B = [q1 + L1 s2 + L2 s23, -(L1 c2 + L2 c23)] give back L1, L2."""
     from cartpend_bringup.animate import fit_link_lengths
     from cartpend_bringup.plotting import Run
 

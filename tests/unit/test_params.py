@@ -16,7 +16,7 @@ from cartpend_sim.model.params import ParameterError, PlantParams, load_ros_para
 
 import reference_model as ref
 
-# The handout's reference run (DESIGN.md): m_C = 200 kg, m_B = 2 kg, L1 = L2 = 1 m, Gz = 1 kg m^2,
+# The handout's reference run (docs/model.md): m_C = 200 kg, m_B = 2 kg, L1 = L2 = 1 m, Gz = 1 kg m^2,
 # G = 10 m/s^2, beta_C = 0, beta_A = beta_B = 10, k_A = k_B = 0; massless arms.
 HANDOUT = dict(cart_mass=200.0, bob_mass=2.0, link1_length=1.0, link2_length=1.0, bob_inertia=1.0,
                gravity=10.0, cart_friction=0.0, joint1_friction=10.0, joint2_friction=10.0,

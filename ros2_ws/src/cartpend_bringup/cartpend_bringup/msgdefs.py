@@ -1,6 +1,6 @@
 """Message types of the cartpend topics: names, Python classes, and the rosbags type store.
 
-``KNOWN_TOPICS`` is the topic contract (``../shared/DESIGN.md``) plus the status topics of our nodes; the
+``KNOWN_TOPICS`` is the topic contract (docs/driver-contract.md) plus the status topics of our nodes; the
 tools use it when a topic's type cannot be discovered from the graph.  ``typestore()`` is the rosbags
 ROS2_JAZZY type store with the cartpend_msgs types registered from their ``.msg`` text, so a bag written
 or read with it carries every custom type.  Pure Python: nothing here imports rclpy.

@@ -70,7 +70,7 @@ def load_preset(name: str, node_names=()):
         The ``plant.*`` parameters of the preset.
     flat : dict
         Every parameter of the preset as a flat dict with dotted names (``plant.cart_mass``,
-        ``force_limit``, ``rail_length``, ...; SI units as in DESIGN.md).
+        ``force_limit``, ``rail_length``, ...; SI units as in docs/model.md).
 
     Raises
     ------

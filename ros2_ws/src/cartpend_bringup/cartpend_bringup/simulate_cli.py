@@ -117,7 +117,7 @@ def build_parser() -> argparse.ArgumentParser:
             "handout's 10 s runs, with a margin of more than 1e4)."),
         epilog=(
             "Parameter files are ROS 2 parameter YAML (a '/**:' or 'simulator:' section with "
-            "'ros__parameters:'); they set plant.* (see DESIGN.md), initial_state, rail_length (m, end "
+            "'ros__parameters:'); they set plant.* (see docs/model.md), initial_state, rail_length (m, end "
             "stops at +-rail_length/2), force_limit (N, clips every force) and control_rate (Hz, with "
             "--controller; 'controller' section too). More accuracy for chaotic motion: --rtol 1e-12 "
             "--atol 1e-12 (errors 10-70x smaller for 1.5-2x the evaluations of the default); a quick look: --method RK45 "

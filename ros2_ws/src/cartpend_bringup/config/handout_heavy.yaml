@@ -1,5 +1,5 @@
 # Preset "handout_heavy": the handout's second run, the reference run with a heavy bob, m_B = 20 kg
-# (DESIGN.md, "The plant"); everything else as in handout.yaml:
+# (docs/model.md); everything else as in handout.yaml:
 #   m_C = 200 kg, m_B = 20 kg, L1 = L2 = 1 m, Gz = 1 kg m^2, G = 10 m/s^2, beta_C = 0,
 #   beta_A = beta_B = 10 N m s/rad, k_A = k_B = 0, massless arms; ode45 over t in [0, 10] s
 #   from [0, 0, pi/4, 0, 0, 0] (only the second arm's angle non-zero), f_x = 0.

@@ -1,6 +1,6 @@
 # Preset "lab": a realistic tabletop rig, a belt-driven cart on a 1 m rail carrying two aluminium arms
-# and a steel bob. The numbers are chosen for such a rig and justified one by one; they are fixed in
-# the project's brief (common.md), so that the controllers, the demo and the tests share them.
+# and a steel bob. The numbers are chosen for such a rig and justified one by one; they are fixed
+# here, so that the controllers, the demo and the tests share them.
 # One file configures the simulator node, the controller node and `cartpend simulate`
 # (standard ROS 2 parameter YAML; nested keys become dotted names: plant.cart_mass, ...).
 /**:

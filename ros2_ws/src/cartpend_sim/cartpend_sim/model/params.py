@@ -1,7 +1,7 @@
 """Plant parameters of the cart with a double pendulum.
 
-One immutable, validated parameter set, named as the ROS parameters of
-``../shared/DESIGN.md`` (``plant.<name>``).  The handout model is the case
+One immutable, validated parameter set, named as the ROS parameters
+(``plant.<name>``, docs/model.md).  The handout model is the case
 where the arms are massless (``link*_mass = link*_inertia = 0``); the arm
 terms generalise it without changing that case.
 
