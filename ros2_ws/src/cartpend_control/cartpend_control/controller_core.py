@@ -367,8 +367,11 @@ class ControllerCore:
             self.force = 0.0
             self.counts["stale_answers"] += 1
             return self._command(False)
-        if now - self.rx < self.dt or now - self._last_eval_rx < 0.9 * self.dt or self.need_reset:
-            return None          # a state arrived within the period, or this period was evaluated
+        # states slower than the control rate: fill each period between them; a faster stream: only a gap
+        # of two periods (a late state arrives soon and is evaluated on the grid)
+        gap = self.dt if self._period_est >= 0.9 * self.dt else 2.0 * self.dt
+        if now - self.rx < gap or now - self._last_eval_rx < 0.9 * self.dt or self.need_reset:
+            return None          # a state arrived recently, or this period was evaluated
         # no state crossed the grid for a period (states come slower than the control rate): act on the
         # latest state predicted over its age
         self._evaluate(self.t, self.x, now)
