@@ -124,7 +124,8 @@ class ReplanSwingup(Controller):
                                   low=8, high=400),
         "replan_max_iter": Param(100, "", "IPOPT iterations per re-plan try", kind="int", low=1),
         "rail_guard": Param(0.05, "m", "tracking or balancing with the cart closer than this to "
-                            "a rail end: re-plan (the hold brakes)", low=0.0),
+                            "a rail end, or too fast to stop 1 cm before it: re-plan (the hold "
+                            "brakes)", low=0.0),
         "effort_weight": Param(0.01, "s", "weight of int (u / force_limit)^2 dt in the "
                                "minimum-time objective", low=0.0),
         "max_time": Param(4.0, "s", "longest plan", low=0.1, low_open=True),
@@ -509,11 +510,14 @@ class ReplanSwingup(Controller):
                              "zero force until reset")
             return 0.0
         k = int(round((t - self._t0) / self.dt))
-        if self._mode in ("track", "balance") and math.isfinite(self.rail_half) and \
-                abs(x[0]) > self.rail_half - self.params["rail_guard"]:
-            return self._lost(k, x, f"cart {x[0]:+.3f} m within rail_guard "
-                              f"{self.params['rail_guard']:g} m of the rail end at t = "
-                              f"{t - self._t0:.3f} s")
+        if self._mode in ("track", "balance") and math.isfinite(self.rail_half):
+            room = self.rail_half - abs(x[0])
+            a = 0.6 * self.force_limit / self.plant.mass.M     # the hold's braking, as there
+            if room < self.params["rail_guard"] or \
+                    (x[0] * x[3] > 0.0 and x[3] * x[3] >= 2.0 * a * max(room - 0.01, 0.0)):
+                return self._lost(k, x, f"cart {x[0]:+.3f} m at {x[3]:+.2f} m/s: within "
+                                  f"rail_guard {self.params['rail_guard']:g} m of the rail end "
+                                  f"or unable to stop before it at t = {t - self._t0:.3f} s")
         if self._mode == "hold":
             u = self._hold(k, t, x)
             if u is not None:
