@@ -254,20 +254,28 @@ def _make_node_class():
                 f"{'on' if cfg.latency_compensation else 'off'} (+{cfg.latency_extra * 1e3:g} ms), estimator {estimator}")
 
         def apply_realtime_priority(self) -> bool:
-            """SCHED_FIFO at ``realtime_priority`` for the calling thread (the one that spins), with
-            SCHED_RESET_ON_FORK so that build and planner threads run at normal priority; False (and a
-            warning) where the OS refuses it."""
+            """SCHED_FIFO at ``realtime_priority`` for the threads of this process that exist now: the
+            one that spins and the middleware's (Fast DDS receives in threads of its own; a state that
+            waits in a normal-priority receive thread is as late as one that waits in the executor),
+            with SCHED_RESET_ON_FORK, so that threads started later (builds, planners) run at normal
+            priority.  False (and a warning) where the OS refuses it."""
             if not self.realtime_priority:
                 return False
             import os
             try:
-                os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK,
-                                      os.sched_param(self.realtime_priority))
+                param = os.sched_param(self.realtime_priority)
+                os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, param)
+                for tid in os.listdir("/proc/self/task"):
+                    try:
+                        os.sched_setscheduler(int(tid), os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, param)
+                    except ProcessLookupError:
+                        pass               # the thread ended meanwhile
             except (OSError, AttributeError) as exc:
                 self.get_logger().warn(f"realtime_priority {self.realtime_priority}: SCHED_FIFO not granted "
                                        f"({exc}); running with normal scheduling")
                 return False
-            self.get_logger().info(f"state path on SCHED_FIFO priority {self.realtime_priority}")
+            self.get_logger().info(f"state path and middleware threads on SCHED_FIFO priority "
+                                   f"{self.realtime_priority}")
             return True
 
         # the attributes tests and tools read
