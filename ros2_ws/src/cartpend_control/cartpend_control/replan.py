@@ -512,7 +512,9 @@ class ReplanSwingup(Controller):
         k = int(round((t - self._t0) / self.dt))
         if self._mode in ("track", "balance") and math.isfinite(self.rail_half):
             room = self.rail_half - abs(x[0])
-            a = 0.6 * self.force_limit / self.plant.mass.M     # the hold's braking, as there
+            # braking deceleration assumed: a plan decelerates the cart itself, at up to its force
+            # bound (0.9 F / M); the balancing LQR does not plan it (the hold's 0.6 F / M)
+            a = (0.9 if self._mode == "track" else 0.6) * self.force_limit / self.plant.mass.M
             if room < self.params["rail_guard"] or \
                     (x[0] * x[3] > 0.0 and x[3] * x[3] >= 2.0 * a * max(room - 0.01, 0.0)):
                 return self._lost(k, x, f"cart {x[0]:+.3f} m at {x[3]:+.2f} m/s: within "
