@@ -166,13 +166,14 @@ class Monitor:
     latest state (decoded only when asked), the controller phase."""
 
     def __init__(self, ns: str = ""):
-        from cartpend_msgs.msg import ControllerStatus, ForceCommand
+        from cartpend_msgs.msg import ControllerStatus, ForceCommand, SimulatorStatus
         from rclpy.serialization import deserialize_message
         from sensor_msgs.msg import JointState
 
         self._decode = deserialize_message
         self._types = {ns + "/joint_states": JointState, ns + "/force_command": ForceCommand,
-                       ns + "/controller/status": ControllerStatus}
+                       ns + "/controller/status": ControllerStatus, ns + "/simulator/status": SimulatorStatus}
+        self.commands_applied = 0   # simulator statuses in a row that report commands arriving
         self._raw: dict[str, bytes] = {}
         self.first_state = self.first_command = None
         self.switched_at = None     # stamp (s) of the latest state when the swing-up was selected
@@ -186,6 +187,10 @@ class Monitor:
             self.first_state = self._stamp(topic)
         elif topic.endswith("/force_command") and self.first_command is None:
             self.first_command = self._stamp(topic)
+        elif topic.endswith("/simulator/status") and self.first_command is not None:
+            st = self._decode(data, kind)
+            receiving = not st.watchdog_tripped and "no force_command yet" not in st.message
+            self.commands_applied = self.commands_applied + 1 if receiving else 0
 
     def _msg(self, suffix: str):
         for topic, data in self._raw.items():
@@ -378,8 +383,14 @@ def main(argv: list[str]) -> int:
         procs["controller"] = start(node_command("cartpend_control", "controller") + common +
                                     ["-p", f"controller:={HOLD}", "-p", f"preload:=[{controller}]"] + lockstep + rt,
                                     env, out / "controller.log")
-        spin_until(lambda: mon.first_command is not None and all(rec.matched(t) for t in RECORDED),
-                   args.startup_timeout, "waiting for the controller and the recorder's subscriptions")
+        # the recorder hearing the controller is not the simulator hearing it: discovery matches each pair of
+        # processes on its own, slowly on a loaded machine; a swing-up started before the simulator applies
+        # the commands starts out of phase (its first 30-110 ms at 0 N were seen). So wait until the
+        # simulator reports commands arriving (its watchdog not tripped) in two statuses in a row.
+        spin_until(lambda: mon.first_command is not None and all(rec.matched(t) for t in RECORDED)
+                   and mon.commands_applied >= 2,
+                   args.startup_timeout, "waiting for the controller, the simulator to apply its commands and "
+                   "the recorder's subscriptions")
         log(f"demo: controller up ({time.monotonic() - wall0:.1f} s), holding the cart with {HOLD}; "
             f"switching to {controller}")
         from cartpend_msgs.srv import SelectController

@@ -590,8 +590,20 @@ _WORKER: dict = {}
 
 
 def _worker_init() -> None:
+    import os
     import signal
+    import threading
+
     signal.signal(signal.SIGINT, signal.SIG_IGN)        # Ctrl-C is the node's; the pool ends with it
+    parent = os.getppid()
+
+    def orphaned():
+        # a node killed with SIGKILL cannot shut its pool down: end with it (seen: planner processes
+        # left running after their controller was killed)
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(0)
+    threading.Thread(target=orphaned, name="parent-watch", daemon=True).start()
 
 
 def _worker_solve(spec: tuple, x_start):
