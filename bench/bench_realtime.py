@@ -172,7 +172,7 @@ def _disturb(kind, procs, node, ex, obs, controller_cmd, ctrl_args, env, logs) -
 def closed_loop(controller_cmd: list[str], *, driver_seed: int | None, hogs: int, duration: float,
                 domain: int, controller: str = "trajopt_swingup", extra_ctrl: list[str] = (),
                 extra_sim: list[str] = (), position_only: bool = False, disturb: str | None = None,
-                disturb_at: float = 1.0) -> dict:
+                disturb_at: float = 1.0, rt_priority: int = 0) -> dict:
     """One realtime run; returns the row of figures.
 
     ``position_only``: the controller hears a relay of the states without velocities (remapped topic),
@@ -195,6 +195,9 @@ def closed_loop(controller_cmd: list[str], *, driver_seed: int | None, hogs: int
         sim_args += ["-p", f"sensor_noise_std:={NOISE_SIGMA!r}", "-p", "command_delay:=0.001",
                      "-p", f"noise_seed:={driver_seed}"]
     sim_args += list(extra_sim)
+    if rt_priority:
+        sim_args += ["-p", f"realtime_priority:={rt_priority}"]
+        extra_ctrl = [*extra_ctrl, "-p", f"realtime_priority:={rt_priority}"]
     ctrl_args = ["--ros-args", "--params-file", str(PRESET), "-p", f"controller:={controller}", *extra_ctrl]
     if position_only:
         ctrl_args += ["-r", "joint_states:=driver/joint_states"]
@@ -302,7 +305,8 @@ def _summarise(rows, keys):
 
 def run(runs: int | None = None, hogs=(0, 2), which=("baseline", "current"), driver=(False, True),
         duration: float | None = None, extras: bool = True, recovery_tries: int | None = None,
-        controller: str = "trajopt_swingup", recovery_controller: str = "replan_swingup") -> dict:
+        controller: str = "trajopt_swingup", recovery_controller: str = "replan_swingup",
+        rt_priority: int = 0) -> dict:
     """Rows: baseline vs current node (nominal plant and driver, idle and with hogs), then with the current
     node a position-only driver at 200 Hz, and the recovery tries (controller restart with SIGKILL
     mid-swing, simulator reset under a running controller) with two hogs."""
@@ -319,7 +323,7 @@ def run(runs: int | None = None, hogs=(0, 2), which=("baseline", "current"), dri
     def one(name, **kw):
         domain[0] = 150 + (domain[0] - 149) % 50
         try:
-            row = closed_loop(cmds[name], domain=domain[0], **kw)
+            row = closed_loop(cmds[name], domain=domain[0], rt_priority=rt_priority, **kw)
         except RuntimeError as exc:
             row = {"success": False, "error": str(exc)[-300:]}
         return row
@@ -351,6 +355,7 @@ def run(runs: int | None = None, hogs=(0, 2), which=("baseline", "current"), dri
     return {"summary": _summarise(rows, ("node", "plant", "hogs")),
             "extras": _summarise(extra_rows, ("case", "hogs")) if extra_rows else [],
             "runs": rows + extra_rows, "baseline": BASELINE, "duration_s": duration, "controller": controller,
+            "realtime_priority": rt_priority,
             "load_note": "load1 per run in 'runs'; the machine is shared, so compare rows of the same run"}
 
 
@@ -366,10 +371,12 @@ def main(argv=None) -> int:
     ap.add_argument("--tries", type=int, default=None, help="recovery tries per kind (default 10)")
     ap.add_argument("--controller", default="trajopt_swingup")
     ap.add_argument("--recovery-controller", default="replan_swingup")
+    ap.add_argument("--rt-priority", type=int, default=0,
+                    help="SCHED_FIFO priority for both nodes (realtime_priority; 0: normal scheduling)")
     a = ap.parse_args(argv)
     res = run(a.runs, tuple(int(h) for h in a.hogs.split(",")), tuple(a.which.split(",")),
               tuple(d == "yes" for d in a.driver.split(",")), a.duration, not a.no_extras, a.tries,
-              a.controller, a.recovery_controller)
+              a.controller, a.recovery_controller, a.rt_priority)
     sys.path.insert(0, str(HERE))
     from run_all import format_table
     print(format_table(res["summary"]))
