@@ -11,22 +11,9 @@ import numpy as np
 import pytest
 
 from _helpers import ros_context_discovery_off  # noqa: F401 (ros_context)
-from test_system import System, time_to_upright, upright_error
+from test_system import system, time_to_upright, upright_error  # noqa: F401 (system: the fixture)
 
 pytestmark = [pytest.mark.ros, pytest.mark.timeout(600)]   # lockstep: bounded by work, not time
-
-
-@pytest.fixture
-def system(ros_context):
-    built = []
-
-    def make(controller, x0, **kw):
-        s = System(ros_context, controller, x0, **kw)
-        built.append(s)
-        return s
-    yield make
-    for s in built:
-        s.close()
 
 
 def test_position_only_driver_at_200_hz_swings_up_and_balances(system):
