@@ -659,17 +659,30 @@ class TrajoptSwingup(Controller):
         self._energy_error = float(dyn.total_energy(self.plant, x)) - self._target_energy
         if self._phase == "fault":
             return 0.0
-        return self._feedback(int(round((t - self._t0) / self.dt)), x, t)
+        s = (t - self._t0) / self.dt
+        k = int(math.floor(s + 1e-9))
+        frac = s - k
+        if frac < 1e-6 or frac > 1.0 - 1e-6:         # on the control grid (offline, lockstep at the rate)
+            return self._feedback(int(round(s)), x, t)
+        return self._feedback(k, x, t, frac)
 
-    def _feedback(self, k: int, x: np.ndarray, t: float) -> float:
+    def _feedback(self, k: int, x: np.ndarray, t: float, frac: float = 0.0) -> float:
+        """TVLQR about the nominal at step k, or, for a time between steps k and k + 1 (a realtime state
+        stamped off the grid, or one predicted over a latency), about the nominal interpolated there:
+        compared with the nominal of the nearest step instead, the state is up to dt/2 out of time with
+        it, which the large swing-up gains turn into force chatter (+-4 N seen over topics)."""
         lim = self.params["max_deviation"]
         if self._phase == "swingup" and k < self.plan.n_steps:
             k = max(k, 0)
-            e = state_error(x, self.plan.x[k])
+            x_nom, u_nom = self.plan.x[k], self.plan.u[k]
+            if frac > 0.0 and k + 1 < self.plan.n_steps:
+                x_nom = x_nom + frac * (self.plan.x[k + 1] - x_nom)
+                u_nom = u_nom + frac * (self.plan.u[k + 1] - u_nom)
+            e = state_error(x, x_nom)
             if np.max(np.abs(e[1:3])) > lim:
                 return self._fault(f"tracking error {np.max(np.abs(e[1:3])):.3g} rad exceeds "
                                    f"max_deviation {lim:g} rad at t = {t - self._t0:.3f} s")
-            return float(self.plan.u[k] - (self.plan.K[k] @ e)[0])
+            return float(u_nom - (self.plan.K[k] @ e)[0])
         self._phase = "balance"
         e = state_error(x, self.x_final)
         if np.max(np.abs(e[1:3])) > lim:

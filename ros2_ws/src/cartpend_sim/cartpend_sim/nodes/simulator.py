@@ -876,6 +876,25 @@ def _init_holding_back_rcl_errors(args) -> None:
                     sys.stderr.flush()
 
 
+def _prioritise_threads(node) -> None:
+    """With ``realtime_priority``, SCHED_FIFO also for this process's other threads: the one that will spin
+    the executor (it takes the force commands) and the middleware's receive threads.  Beside two
+    CPU-bound processes a realtime demo lost its swing-up because the applied force froze for 60 ms
+    while new commands waited in normal-priority threads (the pacing thread alone was prioritised)."""
+    prio = int(node.core.config.realtime_priority) if node.core.config.mode == "realtime" else 0
+    if prio <= 0:
+        return
+    try:
+        param = os.sched_param(prio)
+        for tid in os.listdir("/proc/self/task"):
+            try:
+                os.sched_setscheduler(int(tid), os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, param)
+            except ProcessLookupError:
+                pass
+    except (OSError, AttributeError) as exc:
+        node.get_logger().warn(f"realtime_priority {prio}: SCHED_FIFO not granted to every thread ({exc})")
+
+
 def main(args=None) -> int:
     """Run the simulator until Ctrl-C or shutdown; invalid parameters give one line and exit code 2."""
     try:
@@ -888,6 +907,7 @@ def main(args=None) -> int:
         node = Simulator()               # first: the executor's threads inherit a realtime_priority
         executor = make_executor()
         executor.add_node(node)
+        _prioritise_threads(node)
         spin(executor)
     except (ConfigError, ParameterError, ValueError, OverflowError) as exc:
         print(f"[simulator] error: {exc}", file=sys.stderr)
