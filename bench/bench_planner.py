@@ -1,7 +1,9 @@
 """Figures of the minimum-time planner (mintime) and replan_swingup (issue 11 items 1, 2, 3, 5).
 
 Run through ``bench/run_all.py`` (``make bench``) or alone: ``python bench/bench_planner.py [TABLE ...]``
-(tables: t_min, nominal, random_states, monte_carlo, tradeoff, leaderboard; default all).
+(tables: t_min, nominal, random_states, monte_carlo, tradeoff, leaderboard; default all but
+monte_carlo and tradeoff, which take hours on the shared 2 cores: name them, or set
+CARTPEND_BENCH_PLANNER_FULL=1).
 Nothing here is a test.  Conventions of bench/bench_trajopt.py: RK4 at 1 kHz with the rail end stops,
 200 Hz control with the force held; Monte Carlo: every nonzero plant parameter within +-10 %, the
 measurement noise of bench_trajopt, one control period of delay, success = swing-up (both arms
@@ -174,7 +176,7 @@ def random_states(lab, runs: int = 30, seed: int = 11, t_final: float = 6.0) -> 
     return summary, rows
 
 
-def monte_carlo(lab, runs: int = 200, seed: int = 20251213, params=None, label="default") -> dict:
+def monte_carlo(lab, runs: int = 40, seed: int = 20251213, params=None, label="default") -> dict:
     c = ReplanSwingup(lab, dict(params or {}), dt=DT, force_limit=LAB_FORCE, rail_length=LAB_RAIL)
     rng = np.random.default_rng(seed)
     ts, on_rail, replans = [], [], []
@@ -247,7 +249,12 @@ def leaderboard(lab, t_min_s: float) -> list[dict]:
 
 
 def run(tables=None) -> dict:
-    tables = tables or ["t_min", "nominal", "random_states", "monte_carlo", "tradeoff", "leaderboard"]
+    # make bench runs the tables of a few minutes; the Monte Carlo (about 70 s per run at a load of
+    # 6-15 on the 2 cores: re-plans) and the trade-off only when named, or with
+    # CARTPEND_BENCH_PLANNER_FULL=1
+    full = ["t_min", "nominal", "random_states", "monte_carlo", "tradeoff", "leaderboard"]
+    tables = tables or (full if os.environ.get("CARTPEND_BENCH_PLANNER_FULL") == "1" else
+                        ["t_min", "nominal", "random_states", "leaderboard"])
     lab = lab_plant()
     out = {}
     with tempfile.TemporaryDirectory(prefix="cartpend_bench_") as cache:
