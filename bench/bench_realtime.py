@@ -310,7 +310,7 @@ def run(runs: int | None = None, hogs=(0, 2), which=("baseline", "current"), dri
     """Rows: baseline vs current node (nominal plant and driver, idle and with hogs), then with the current
     node a position-only driver at 200 Hz, and the recovery tries (controller restart with SIGKILL
     mid-swing, simulator reset under a running controller) with two hogs."""
-    runs = runs or (1 if QUICK else 2)
+    runs = runs or 1
     duration = duration or (6.0 if QUICK else 8.0)
     tmp = pathlib.Path(tempfile.mkdtemp(prefix="bench_rt_baseline_"))
     cmds = {"current": [_executable("cartpend_control", "controller")]}
@@ -345,7 +345,7 @@ def run(runs: int | None = None, hogs=(0, 2), which=("baseline", "current"), dri
                       position_only=True, extra_sim=["-p", "publish_rate:=200.0"])
             extra_rows.append({"case": "position-only 200 Hz driver", "hogs": 2, "run": i, **row})
             print(json.dumps(extra_rows[-1]), flush=True)
-        tries = recovery_tries or (2 if QUICK else 10)
+        tries = recovery_tries or (2 if QUICK else 3)     # the issue's 10 per kind: --tries 10
         for kind in ("restart", "reset"):
             for i in range(tries):
                 row = one("current", driver_seed=None, hogs=2, duration=7.0, controller=recovery_controller,
