@@ -51,7 +51,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_trajopt import (DT, LAB_FORCE, LAB_RAIL, NOISE_SIGMA, SUBSTEPS, closed_loop,  # noqa: E402
                            lab_plant, perturbed, swingup_time)
-from cartpend_sim.integrate.stepper import EndStops, rk4_step  # noqa: E402
 
 from cartpend_control import metrics  # noqa: E402
 from cartpend_control.mintime import MinTimePlanner  # noqa: E402
@@ -115,24 +114,9 @@ def t_min(lab, intervals: int = 60) -> list[dict]:
 
 def _loop(plant, ctrl, x0, t_final, *, noise=None, delay=0, rng=None):
     """Closed loop from x0 (bench_trajopt.closed_loop starts at rest only)."""
-    stops = EndStops.for_plant(plant, LAB_RAIL)
-    fast = FastPlant(plant, stops) if FastPlant is not None else None
-    K = int(round(t_final / DT))
-    x = np.array(x0, dtype=float)
-    xs, fs = np.empty((K + 1, 6)), np.empty(K)
-    xs[0] = x
-    ctrl.reset(0.0, x.copy())
-    queue = [0.0] * delay
-    h = DT / SUBSTEPS
-    for k in range(K):
-        meas = x if noise is None else x + rng.standard_normal(6) * noise
-        u = float(np.clip(ctrl(k * DT, meas), -LAB_FORCE, LAB_FORCE))
-        queue.append(u)
-        u = queue.pop(0)
-        for _ in range(SUBSTEPS):
-            x = fast.step(x, u, h) if fast is not None else rk4_step(plant, x, u, h, stops)
-        xs[k + 1], fs[k] = x, u
-    return xs, fs
+    from cartpend_bringup.evaluate_run import closed_loop as library_closed_loop
+    return library_closed_loop(plant, ctrl, t_final, dt=DT, substeps=SUBSTEPS, force_limit=LAB_FORCE,
+                               rail=LAB_RAIL, x0=x0, sigma=noise, delay=delay, rng=rng)
 
 
 def nominal(lab, t_min_s: float) -> list[dict]:

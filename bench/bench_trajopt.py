@@ -49,7 +49,6 @@ for _pkg in ("cartpend_sim", "cartpend_control", "cartpend_bringup"):
     if _src not in sys.path:
         sys.path.append(_src)
 
-from cartpend_sim.integrate.stepper import EndStops, rk4_step  # noqa: E402
 from cartpend_sim.model.kinematics import tip_position  # noqa: E402
 from cartpend_sim.model.params import PlantParams  # noqa: E402
 
@@ -97,24 +96,9 @@ def perturbed(p: PlantParams, rng: np.random.Generator, rel: float) -> PlantPara
 
 def closed_loop(plant, ctrl, t_final, *, force_limit, rail, noise=None, delay=0, rng=None):
     """One closed loop from hanging at rest; states (K+1, 6) and applied forces (K,) at k DT."""
-    stops = EndStops.for_plant(plant, rail) if rail is not None else None
-    fast = FastPlant(plant, stops) if FastPlant is not None else None
-    K = int(round(t_final / DT))
-    x = np.zeros(6)
-    xs, fs = np.empty((K + 1, 6)), np.empty(K)
-    xs[0] = x
-    ctrl.reset(0.0, x.copy())
-    queue = [0.0] * delay
-    h = DT / SUBSTEPS
-    for k in range(K):
-        meas = x if noise is None else x + rng.standard_normal(6) * noise
-        u = float(np.clip(ctrl(k * DT, meas), -force_limit, force_limit))
-        queue.append(u)
-        u = queue.pop(0)
-        for _ in range(SUBSTEPS):
-            x = fast.step(x, u, h) if fast is not None else rk4_step(plant, x, u, h, stops)
-        xs[k + 1], fs[k] = x, u
-    return xs, fs
+    from cartpend_bringup.evaluate_run import closed_loop as library_closed_loop
+    return library_closed_loop(plant, ctrl, t_final, dt=DT, substeps=SUBSTEPS, force_limit=force_limit,
+                               rail=rail, sigma=noise, delay=delay, rng=rng)
 
 
 def swingup_time(x, hold=2.0, tol=0.05) -> float:
