@@ -104,10 +104,6 @@ def _choice(name: str, value: Any, choices) -> str:
     return value
 
 
-def _stamp_seconds(stamp) -> float:
-    return stamp.sec + 1e-9 * stamp.nanosec
-
-
 def _make_node_class():
     """The node class, built lazily so that importing this module does not need rclpy."""
     from builtin_interfaces.msg import Time
@@ -211,7 +207,6 @@ def _make_node_class():
                              latency_compensation=get("latency_compensation"),
                              latency_extra=_number("latency_extra", get("latency_extra"), "s"),
                              estimator=estimator)
-            self.reset_on_jump = cfg.reset_on_jump
             self.core = ControllerCore(cfg, self._build(get("controller")), self.plant, est_params)
             preload = get("preload")
             if isinstance(preload, str):
@@ -223,7 +218,6 @@ def _make_node_class():
             self._pending = None           # (controller or None, error message) from the build thread
             self._building = None          # name being built
             self._build_lock = threading.Lock()
-            self._last_status = -math.inf
             self._reported = dict(rejected=0, errors=0, over_period=0, missed=0)
             self._build_error = ""
             self.add_on_set_parameters_callback(self._on_set_parameters)
