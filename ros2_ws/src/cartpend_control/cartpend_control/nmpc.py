@@ -66,7 +66,7 @@ from cartpend_sim.model.params import PlantParams
 from .base import Controller, Param, ParameterError
 from .tvlqr import state_error
 
-__all__ = ["NMPC", "SolveInfo"]
+__all__ = ["NMPC", "PROBLEM_PARAMS", "SolveInfo", "TrackingMPC", "rk4_flow"]
 
 _ACCEPTED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 #: s, the longest RK4 step of the prediction (the fastest upright mode of lab is 16.7 1/s:
@@ -83,45 +83,54 @@ class SolveInfo(NamedTuple):
     cost: float         # optimal objective value
 
 
-class NMPC(Controller):
-    """Nonlinear MPC along the ``trajopt_swingup`` nominal, then about upright (module doc).
+def rk4_flow(f, x, u, length: float):
+    """CasADi expression of the state after ``length`` s from x under the force u held, by RK4
+    steps of at most :data:`_RK4_STEP` (f: the model's ``state_derivative`` Function)."""
+    steps = max(1, int(math.ceil(length / _RK4_STEP - 1e-9)))
+    h = length / steps
+    for _ in range(steps):
+        k1 = f(x, u)
+        k2 = f(x + 0.5 * h * k1, u)
+        k3 = f(x + 0.5 * h * k2, u)
+        k4 = f(x + h * k3, u)
+        x = x + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return x
+
+
+#: the parameters of the problem, shared by ``nmpc`` (IPOPT) and ``nmpc_rti`` (real-time iteration)
+PROBLEM_PARAMS = {
+    "intervals": Param(10, "", "N, prediction intervals (the first is one control period)",
+                       kind="int", low=2, high=200),
+    "interval": Param(lambda p, dt: dt * max(1, round(0.025 / dt)), "s",
+                      "length of intervals 2..N, a multiple of the control period (default: "
+                      "the multiple nearest 25 ms)", low=0.0, low_open=True),
+    "rail_margin": Param(0.05, "m", "rail kept free at each end by the prediction", low=0.0),
+    "rail_penalty": Param(1.0e4, "1/m", "rho, exact L1 penalty on a predicted rail excess "
+                          "(cost units per m)", low=0.0, low_open=True),
+    "max_deviation": Param(1.0, "rad", "fault if an arm is further than this from the "
+                           "reference: 0 N until reset", low=0.0, low_open=True),
+    "max_failures": Param(5, "", "failed solves in a row after which the force is 0 "
+                          "(phase fault) until a solve succeeds", kind="int", low=1),
+    "latency": Param(0.0, "s", "time from a state's stamp to its force acting (the solve, "
+                     "transport): the problem starts from the state predicted that far ahead "
+                     "under the force already acting; 0 in lockstep; < the control period",
+                     low=0.0),
+}
+
+
+class TrackingMPC(Controller):
+    """What ``nmpc`` and ``nmpc_rti`` share: the reference (the ``trajopt_swingup`` nominal and its
+    TVLQR, then upright), the horizon's grid, the phases, the deviation fault and the latency
+    prediction.  Subclasses implement ``_solve(x0, xr, ur, P, j)`` (the force for this period).
 
     Attributes
     ----------
     reference : TrajoptSwingup   the nominal, its TVLQR (``reference.plan``) and its cache state
     lengths : (N,)               interval lengths, s (lengths[0] = dt)
-    last_solve : SolveInfo       of the last solve, with its wall time (None before the first)
     solver_failures : int        solves not accepted since construction
     prediction : (N + 1, 6)      the last predicted states
     plan : (N,)                  the last optimal forces, N
-
-    Raises
-    ------
-    TrajectoryOptimizationError
-        If the nominal cannot be solved (no fallback), as ``trajopt_swingup``.
     """
-
-    name = "nmpc"
-    PARAMS = {
-        "intervals": Param(10, "", "N, prediction intervals (the first is one control period)",
-                           kind="int", low=2, high=200),
-        "interval": Param(lambda p, dt: dt * max(1, round(0.025 / dt)), "s",
-                          "length of intervals 2..N, a multiple of the control period (default: "
-                          "the multiple nearest 25 ms)", low=0.0, low_open=True),
-        "rail_margin": Param(0.05, "m", "rail kept free at each end by the prediction", low=0.0),
-        "rail_penalty": Param(1.0e4, "1/m", "rho, exact L1 penalty on a predicted rail excess "
-                              "(cost units per m)", low=0.0, low_open=True),
-        "max_deviation": Param(1.0, "rad", "fault if an arm is further than this from the "
-                               "reference: 0 N until reset", low=0.0, low_open=True),
-        "max_iter": Param(50, "", "IPOPT iteration limit per solve", kind="int", low=1),
-        "tol": Param(1.0e-6, "", "IPOPT tolerance", low=0.0, low_open=True),
-        "max_failures": Param(5, "", "failed solves in a row after which the force is 0 "
-                              "(phase fault) until a solve succeeds", kind="int", low=1),
-        "latency": Param(0.0, "s", "time from a state's stamp to its force acting (the solve, "
-                         "transport): the problem starts from the state predicted that far ahead "
-                         "under the force already acting; 0 in lockstep; < the control period",
-                         low=0.0),
-    }
 
     def __init__(self, plant: PlantParams, params: Mapping[str, Any], *, dt: float,
                  force_limit: float, rail_length: float | None = None):
@@ -133,25 +142,25 @@ class NMPC(Controller):
         pr = self.params
         ratio = pr["interval"] / self.dt
         if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
-            raise ParameterError(f"nmpc.interval must be a multiple of the control period "
+            raise ParameterError(f"{self.name}.interval must be a multiple of the control period "
                                  f"{self.dt:g} s, got {pr['interval']:g} s")
         self._stride = int(round(ratio))
         if not pr["latency"] < self.dt:
             raise ParameterError(
-                f"nmpc.latency ({pr['latency']:g} s) must be < the control period {self.dt:g} s: "
-                "the prediction assumes that the force of the last period acts until t + latency; "
-                "lower control_rate")
+                f"{self.name}.latency ({pr['latency']:g} s) must be < the control period "
+                f"{self.dt:g} s: the prediction assumes that the force of the last period acts "
+                "until t + latency; lower control_rate")
         self.rail_half = math.inf
         if self.rail_length is not None:
             self.rail_half = 0.5 * self.rail_length - pr["rail_margin"]
             if not self.rail_half > 0:
-                raise ParameterError(f"nmpc.rail_margin ({pr['rail_margin']:g} m) must be < "
-                                     f"rail_length / 2 = {0.5 * self.rail_length:g} m")
+                raise ParameterError(f"{self.name}.rail_margin ({pr['rail_margin']:g} m) must be "
+                                     f"< rail_length / 2 = {0.5 * self.rail_length:g} m")
         self.reference = TrajoptSwingup(plant, params, dt=self.dt, force_limit=self.force_limit,
                                         rail_length=self.rail_length)
         ref = self.reference
-        Q = np.diag(ref.params["q"])
-        R = float(ref.params["r"])
+        self._Q = np.diag(ref.params["q"])
+        self._R = float(ref.params["r"])
         N = int(pr["intervals"])
         self._N = N
         self.lengths = np.r_[self.dt, np.full(N - 1, pr["interval"])]
@@ -163,27 +172,114 @@ class NMPC(Controller):
         pad = int(self._offsets[-1]) + 1
         self._x_ref = np.vstack([plan.x, np.repeat(plan.x[-1:], pad, axis=0)])
         self._u_ref = np.r_[plan.u, np.zeros(pad + 1)]
+        self._u_cum = np.r_[0.0, np.cumsum(self._u_ref)]
         self._P_ref = np.concatenate([plan.P, np.repeat(plan.P[-1:], pad, axis=0)])
         self._n_steps = n
         self._target_energy = float(dyn.total_energy(plant, plan.x[-1]))
+        self._f = casadi_model(plant)["state_derivative"]
+        self._latency_flow = None
+        if pr["latency"] > 0:
+            xs, us = ca.SX.sym("x", 6), ca.SX.sym("u")
+            self._latency_flow = ca.Function("latency_flow", [xs, us],
+                                             [rk4_flow(self._f, xs, us, pr["latency"])])
+        self.solver_failures = 0
 
-        f = casadi_model(plant)["state_derivative"]
+    # -- the interface -------------------------------------------------
+    def reset(self, t0: float, x0: np.ndarray) -> None:
+        self.reference.reset(t0, x0)
+        self._t0 = float(t0)
+        self._u_acting = 0.0
+        self._failures_in_row = 0
+        self.prediction = None
+        self.plan = None
+        self._saturated = False
+        self._phase = self.reference.status().phase
+        self._message = self.reference.status().message
+        self._balancing = self._phase == "balance"
+        self._latched = False
+        self._reset_solver()
+
+    def _reset_solver(self) -> None:
+        """Forget the warm start (subclasses)."""
+
+    def reference_at(self, j: int):
+        """(x*, u*, P) of the problem at reference step j: knot states (N + 1, 6), interval
+        forces (N,), terminal cost (6, 6); past the nominal's end, upright at rest."""
+        if self._balancing:
+            j = self._n_steps
+        j = min(max(int(j), 0), self._n_steps)
+        idx = j + self._offsets
+        xr = self._x_ref[idx]
+        ur = (self._u_cum[idx[1:]] - self._u_cum[idx[:-1]]) / np.diff(idx)
+        return xr, ur, self._P_ref[idx[-1]]
+
+    def _control(self, t: float, x: np.ndarray) -> float:
+        if self._t0 is None:
+            self.reset(t, x)
+        self._energy_error = float(dyn.total_energy(self.plant, x)) - self._target_energy
+        if self._latched:
+            self._u_acting = 0.0
+            return 0.0
+        latency = self.params["latency"]
+        if self._latency_flow is not None:
+            # the force computed now acts from t + latency: start from the state predicted there,
+            # under the force acting until then
+            x = np.asarray(self._latency_flow(x, self._u_acting), dtype=float).ravel()
+            if not np.all(np.isfinite(x)):
+                raise FloatingPointError(f"{self.name}: the latency prediction is not finite")
+        j = int(round((t + latency - self._t0) / self.dt))
+        if j >= self._n_steps:
+            self._balancing = True
+        xr, ur, P = self.reference_at(j)
+        e = state_error(x, xr[0])
+        lim = self.params["max_deviation"]
+        if np.max(np.abs(e[1:3])) > lim:
+            where = "upright" if self._balancing else "the reference"
+            self._phase, self._latched = "fault", True
+            self._message = (f"arm {np.max(np.abs(e[1:3])):.3g} rad from {where}, beyond "
+                             f"{self.name}.max_deviation = {lim:g} rad at t = "
+                             f"{t - self._t0:.3f} s; zero force until reset")
+            self._u_acting = 0.0
+            return 0.0
+        self._phase = "balance" if self._balancing else "swingup"
+        self._u_acting = self._solve(xr[0] + e, xr, ur, P, j)
+        return self._u_acting
+
+    def _solve(self, x0, xr, ur, P, j: int) -> float:
+        raise NotImplementedError
+
+
+class NMPC(TrackingMPC):
+    """Nonlinear MPC along the ``trajopt_swingup`` nominal, then about upright (module doc),
+    solved by IPOPT to convergence every period.
+
+    Attributes (besides :class:`TrackingMPC`'s)
+    ----------
+    last_solve : SolveInfo       of the last solve, with its wall time (None before the first)
+
+    Raises
+    ------
+    TrajectoryOptimizationError
+        If the nominal cannot be solved (no fallback), as ``trajopt_swingup``.
+    """
+
+    name = "nmpc"
+    PARAMS = {
+        **PROBLEM_PARAMS,
+        "max_iter": Param(50, "", "IPOPT iteration limit per solve", kind="int", low=1),
+        "tol": Param(1.0e-6, "", "IPOPT tolerance", low=0.0, low_open=True),
+    }
+
+    def __init__(self, plant: PlantParams, params: Mapping[str, Any], *, dt: float,
+                 force_limit: float, rail_length: float | None = None):
+        super().__init__(plant, params, dt=dt, force_limit=force_limit, rail_length=rail_length)
+        import casadi as ca
+
+        pr = self.params
+        N, Q, R = self._N, self._Q, self._R
         xs, us = ca.SX.sym("x", 6), ca.SX.sym("u")
-
-        def flow(length):
-            steps = max(1, int(math.ceil(length / _RK4_STEP - 1e-9)))
-            h = length / steps
-            x = xs
-            for _ in range(steps):
-                k1 = f(x, us)
-                k2 = f(x + 0.5 * h * k1, us)
-                k3 = f(x + 0.5 * h * k2, us)
-                k4 = f(x + h * k3, us)
-                x = x + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-            return ca.Function("flow", [xs, us], [x])
-
-        flows = {length: flow(length) for length in set(self.lengths.tolist())}
-        self._latency_flow = flow(pr["latency"]) if pr["latency"] > 0 else None
+        flows = {length: ca.Function("flow", [xs, us], [rk4_flow(self._f, xs, us, length)])
+                 for length in set(self.lengths.tolist())}
         X = ca.SX.sym("X", 6, N + 1)
         U = ca.SX.sym("U", N)
         S = ca.SX.sym("S", N)
@@ -224,68 +320,12 @@ class NMPC(Controller):
                 "ipopt.max_iter": int(pr["max_iter"]), "ipopt.tol": float(pr["tol"])}
         self._solver = ca.nlpsol("nmpc", "ipopt",
                                  {"x": w_all, "p": p_all, "f": J, "g": ca.vertcat(*g)}, opts)
-        self.solver_failures = 0
         self.reset(0.0, np.zeros(6))
         self._t0 = None          # until reset() is called, the first call resets at its own t and x
 
-    # -- the interface -------------------------------------------------
-    def reset(self, t0: float, x0: np.ndarray) -> None:
-        self.reference.reset(t0, x0)
-        self._t0 = float(t0)
+    def _reset_solver(self) -> None:
         self._w = None
-        self._u_acting = 0.0
-        self._failures_in_row = 0
         self.last_solve: SolveInfo | None = None
-        self.prediction = None
-        self.plan = None
-        self._saturated = False
-        self._phase = self.reference.status().phase
-        self._message = self.reference.status().message
-        self._balancing = self._phase == "balance"
-        self._latched = False
-
-    def reference_at(self, j: int):
-        """(x*, u*, P) of the problem at reference step j: knot states (N + 1, 6), interval
-        forces (N,), terminal cost (6, 6); past the nominal's end, upright at rest."""
-        if self._balancing:
-            j = self._n_steps
-        j = min(max(int(j), 0), self._n_steps)
-        idx = j + self._offsets
-        xr = self._x_ref[idx]
-        ur = np.array([self._u_ref[a:b].mean() for a, b in zip(idx[:-1], idx[1:])])
-        return xr, ur, self._P_ref[idx[-1]]
-
-    def _control(self, t: float, x: np.ndarray) -> float:
-        if self._t0 is None:
-            self.reset(t, x)
-        self._energy_error = float(dyn.total_energy(self.plant, x)) - self._target_energy
-        if self._latched:
-            self._u_acting = 0.0
-            return 0.0
-        latency = self.params["latency"]
-        if self._latency_flow is not None:
-            # the force computed now acts from t + latency: start from the state predicted there,
-            # under the force acting until then
-            x = np.asarray(self._latency_flow(x, self._u_acting), dtype=float).ravel()
-            if not np.all(np.isfinite(x)):
-                raise FloatingPointError("nmpc: the latency prediction is not finite")
-        j = int(round((t + latency - self._t0) / self.dt))
-        if j >= self._n_steps:
-            self._balancing = True
-        xr, ur, P = self.reference_at(j)
-        e = state_error(x, xr[0])
-        lim = self.params["max_deviation"]
-        if np.max(np.abs(e[1:3])) > lim:
-            where = "upright" if self._balancing else "the reference"
-            self._phase, self._latched = "fault", True
-            self._message = (f"arm {np.max(np.abs(e[1:3])):.3g} rad from {where}, beyond "
-                             f"nmpc.max_deviation = {lim:g} rad at t = {t - self._t0:.3f} s; "
-                             "zero force until reset")
-            self._u_acting = 0.0
-            return 0.0
-        self._phase = "balance" if self._balancing else "swingup"
-        self._u_acting = self._solve(xr[0] + e, xr, ur, P)
-        return self._u_acting
 
     # -- the optimisation ----------------------------------------------
     def _initial_guess(self, x0: np.ndarray, xr: np.ndarray, ur: np.ndarray) -> np.ndarray:
@@ -305,7 +345,7 @@ class NMPC(Controller):
         idx = np.clip(np.searchsorted(t_prev, t_new[:-1], side="right") - 1, 0, N - 1)
         return np.r_[X.ravel(order="F"), U_prev[idx], np.zeros(N)]
 
-    def _solve(self, x0, xr, ur, P) -> float:
+    def _solve(self, x0, xr, ur, P, j: int) -> float:
         N, nx = self._N, self._nx
         lbx, ubx = self._lbx.copy(), self._ubx.copy()
         lbx[:6] = ubx[:6] = x0
