@@ -61,7 +61,8 @@ def upright_errors(x):
 
 def test_registry_lists_every_controller_and_rejects_unknown_names():
     assert registry.CONTROLLERS == ("pid_cart", "lqr_hanging", "lqr_upright", "energy_swingup",
-                                    "trajopt_swingup", "tip_tracking", "nmpc", "replan_swingup")
+                                    "trajopt_swingup", "tip_tracking", "nmpc", "nmpc_rti",
+                                    "replan_swingup")
     with pytest.raises(ValueError) as err:
         registry.make_controller("lqr_sideways", {}, LAB, **KW)
     for name in registry.CONTROLLERS:

@@ -26,6 +26,7 @@ _CLASSES: dict[str, tuple[str, str]] = {
     "trajopt_swingup": ("cartpend_control.trajopt", "TrajoptSwingup"),
     "tip_tracking": ("cartpend_control.tip_tracking", "TipTracking"),
     "nmpc": ("cartpend_control.nmpc", "NMPC"),
+    "nmpc_rti": ("cartpend_control.nmpc_rti", "NMPCRTI"),
     "replan_swingup": ("cartpend_control.replan", "ReplanSwingup"),
 }
 

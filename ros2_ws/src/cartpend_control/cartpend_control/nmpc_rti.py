@@ -1,0 +1,393 @@
+r"""``nmpc_rti``: the ``nmpc`` problem solved by real-time iteration, well inside a 5 ms period.
+
+The optimal control problem is ``nmpc``'s (:mod:`cartpend_control.nmpc`, docs/nmpc.md): the same
+reference (the ``trajopt_swingup`` nominal and its TVLQR cost-to-go, then upright), the same N
+intervals (one control period, then ``interval``), the same RK4 prediction of the project model,
+weights, force bound and soft rail with its exact L1 penalty.  What differs is how it is solved:
+
+* **Real-time iteration** (Diehl, Bock, Schloeder 2005): one Gauss-Newton SQP step per control
+  period instead of IPOPT to convergence.  The linearisation point is the previous solution
+  shifted by one period; the problem moves by one period between calls, so one step per period
+  tracks the solution (the SQP contraction and the problem's drift in time are of the same order).
+* **Condensing** by hand: with the knot states eliminated through the linearised dynamics
+  ``dx_{k+1} = A_k dx_k + B_k du_k + d_k`` (d_k the shooting defects), the QP in the N force steps
+  (and N rail slacks) is dense and small: 2N variables, 2N rows.  The Gauss-Newton Hessian of the
+  least-squares cost is ``2 G' W G + 2 diag(w R)``, positive definite; the slacks carry the L1
+  penalty as a linear term (and a 1e-9 quadratic term so that every Hessian is regular).
+* **Preparation / feedback split**: everything that does not need the new state (the shift, the
+  N sensitivities ``(Phi_k, A_k, B_k)`` of the RK4 flow, the condensed Hessian, the gradient's and
+  the rail rows' affine dependence on ``dx_0 = x - xbar_0``) is computed right after a force is
+  returned, for the next period.  When the state arrives only ``g = g_0 + G_x dx_0``, the rail
+  rows' right-hand side, the dense QP and the expansion to the new knot states remain.
+* **Code generation**: the preparation (one CasADi MX Function over SX sensitivities) is generated
+  as C, compiled with the system C compiler (``cc``/``gcc``, -O2) once and loaded as a CasADi
+  ``external``; the shared object is cached (``CARTPEND_CACHE_DIR``/nmpc_rti, keyed by a SHA-256
+  of the generated source, so a changed plant or horizon compiles anew).  ``nmpc_rti.compiled:
+  false`` evaluates the same Function in CasADi's virtual machine (slower, no compiler needed).
+* **One call per phase**: both Functions are called through CasADi's zero-copy buffers bound to
+  numpy arrays (a few microseconds per call instead of tens of microseconds for argument
+  conversion).
+
+The QP solver (``nmpc_rti.qp_solver``) is one of CasADi's dense QP interfaces: ``qpoases``
+(default; active set, the right tool for a 20-variable dense QP), ``daqp``, ``qrqp``.
+
+Cold start (the first call after ``reset``, or after a fault): the guess is the reference with the
+measured state as its first knot, and up to ``initial_iterations`` SQP steps are taken at that state
+(until the step is below 1e-9).  A call at the same reference step as the previous call (a frozen
+state in a test, or a repeated stamp) re-linearises at the last solution without shifting: repeated
+calls at a frozen (t, x) are SQP iterations to the optimum of that one problem, IPOPT's solution.
+
+A QP that does not return a finite point within the bounds (1e-6) is a failed solve, handled as in
+``nmpc``: counted (``solver_failures``), the force is the shifted previous solution's (computed for
+this very period), and after ``max_failures`` failures in a row 0 N (phase ``fault``) and a cold
+start at the next success.  No rclpy.
+"""
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+import shutil
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, Mapping, NamedTuple
+
+import numpy as np
+
+from cartpend_sim.model.params import PlantParams
+
+from .base import Param, ParameterError
+from .nmpc import PROBLEM_PARAMS, TrackingMPC, rk4_flow
+
+__all__ = ["NMPCRTI", "RTIInfo", "QP_SOLVERS"]
+
+#: dense QP solvers of CasADi that this controller can use
+QP_SOLVERS = ("qpoases", "daqp", "qrqp")
+#: the regularising Hessian entry of a rail slack (cost units per m^2; the penalty is 1e4 per m)
+_SLACK_HESSIAN = 1e-9
+#: a QP solution further than this outside a bound or row is a failed solve
+_FEASIBILITY_TOL = 1e-6
+#: cold start: SQP steps end once the largest step (N, m, rad, m/s, rad/s) is below this
+_CONVERGED_STEP = 1e-9
+#: bump when the generated code changes for reasons the source hash does not see
+CODE_VERSION = "nmpc_rti/1"
+
+
+class RTIInfo(NamedTuple):
+    """What the last call did."""
+
+    ok: bool              # every QP of the call returned a finite point within the bounds
+    iterations: int       # SQP steps in the call (1 in steady state)
+    feedback_time: float  # wall time from the state to the force (the QP and its data), s
+    preparation_time: float  # wall time of the preparation for the next period, s
+    step: float           # largest change of a force / knot state in the last SQP step
+
+
+def _c_compiler() -> str | None:
+    for name in (os.environ.get("CC"), "cc", "gcc"):
+        if name and shutil.which(name):
+            return shutil.which(name)
+    return None
+
+
+def _compile(fn, label: str):
+    """``fn`` as C, compiled (-O2) and loaded as a CasADi ``external``; the shared object is
+    cached under ``cache_dir()/nmpc_rti`` by the SHA-256 of the source."""
+    import casadi as ca
+
+    from .trajopt import cache_dir
+
+    cc = _c_compiler()
+    if cc is None:
+        raise ParameterError(f"{label}.compiled: true needs a C compiler (cc or gcc on PATH, or "
+                             f"$CC); set {label}.compiled: false to evaluate in CasADi's virtual "
+                             "machine (slower)")
+    cg = ca.CodeGenerator(fn.name(), {"with_header": False})
+    cg.add(fn)
+    source = cg.dump()
+    key = hashlib.sha256((CODE_VERSION + "\n" + source).encode()).hexdigest()[:24]
+    folder = cache_dir() / "nmpc_rti"
+    so = folder / f"{fn.name()}_{key}.so"
+    if not so.exists():
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=folder) as tmp:
+            c_file = Path(tmp) / f"{fn.name()}.c"
+            c_file.write_text(source)
+            out = Path(tmp) / "out.so"
+            proc = subprocess.run([cc, "-O2", "-fPIC", "-shared", "-o", str(out), str(c_file), "-lm"],
+                                  capture_output=True, text=True)
+            if proc.returncode != 0:
+                raise ParameterError(f"{label}.compiled: the C compiler {cc} failed on the generated "
+                                     f"code: {proc.stderr.strip()[:300]}; set {label}.compiled: false")
+            os.replace(out, so)
+    return ca.external(fn.name(), str(so))
+
+
+class _Buffered:
+    """A CasADi Function called through its zero-copy buffer on numpy arrays (one per argument and
+    result, column-major), so that a call costs microseconds."""
+
+    def __init__(self, fn, args: list[np.ndarray], results: list[np.ndarray]):
+        self.fn = fn
+        self.buffer, self.call = fn.buffer()
+        for i, a in enumerate(args):
+            assert a.flags["F_CONTIGUOUS"] and a.size == fn.nnz_in(i), (fn.name(), i)
+            self.buffer.set_arg(i, memoryview(a.reshape(-1, order="F")))
+        for i, r in enumerate(results):
+            assert r.flags["F_CONTIGUOUS"] and r.size == fn.nnz_out(i), (fn.name(), i)
+            self.buffer.set_res(i, memoryview(r.reshape(-1, order="F")))
+        self._keep = (args, results)
+
+
+class NMPCRTI(TrackingMPC):
+    """``nmpc``'s problem by real-time iteration (module doc): one Gauss-Newton SQP step per
+    period on the condensed QP, preparation (compiled C) and feedback split.
+
+    Attributes (besides :class:`cartpend_control.nmpc.TrackingMPC`'s)
+    ----------
+    last_solve : RTIInfo     of the last call (None before the first)
+    compiled : bool          the preparation runs as compiled C (else CasADi's virtual machine)
+    """
+
+    name = "nmpc_rti"
+    PARAMS = {
+        **PROBLEM_PARAMS,
+        "qp_solver": Param("qpoases", "", "dense QP solver of the condensed problem",
+                           kind="str", choices=QP_SOLVERS),
+        "compiled": Param(True, "", "generate C code of the preparation and compile it with the C "
+                          "compiler (cached); false: CasADi's virtual machine", kind="bool"),
+        "iterations": Param(1, "", "SQP steps per period (1: real-time iteration)",
+                            kind="int", low=1, high=100),
+        "initial_iterations": Param(30, "", "most SQP steps at a cold start (the first call, "
+                                    "after a fault), at the measured state", kind="int", low=1,
+                                    high=1000),
+    }
+
+    def __init__(self, plant: PlantParams, params: Mapping[str, Any], *, dt: float,
+                 force_limit: float, rail_length: float | None = None):
+        super().__init__(plant, params, dt=dt, force_limit=force_limit, rail_length=rail_length)
+        pr = self.params
+        self.compiled = bool(pr["compiled"])
+        prepare, feedback = self._build()
+        if self.compiled:
+            prepare = _compile(prepare, self.name)
+        N, nz = self._N, self._nz
+        F = lambda *shape: np.zeros(shape, order="F")       # noqa: E731
+        # the solution (feedback's result, the preparation's argument) and the linearisation point
+        self._X, self._U = F(6, N + 1), F(N)
+        self._Xb, self._Ub = F(6, N + 1), F(N)
+        # the reference of the prepared step, and the shift flag
+        self._Xr, self._Ur, self._P, self._shift = F(6, N + 1), F(N), F(6, 6), F(1)
+        # the condensed QP's data
+        self._qp = [F(nz, nz), F(nz), F(nz, 6), F(N, N), F(N, 6), F(N), F(6 * N, N), F(6 * N, 6),
+                    F(6 * N)]
+        self._x0, self._ok, self._step = F(6), F(1), F(1)
+        self._prepare = _Buffered(prepare, [self._X, self._U, self._Xr, self._Ur, self._P,
+                                            self._shift], [self._Xb, self._Ub] + self._qp)
+        self._feedback = _Buffered(feedback, [self._x0, self._Xb, self._Ub] + self._qp,
+                                   [self._X, self._U, self._ok, self._step])
+        self.reset(0.0, np.zeros(6))
+        self._t0 = None          # until reset() is called, the first call resets at its own t and x
+
+    # -- the two Functions -----------------------------------------------
+    def _build(self):
+        import casadi as ca
+
+        N, dt, f = self._N, self.dt, self._f
+        rail = math.isfinite(self.rail_half)
+        nz = 2 * N if rail else N
+        self._nz = nz
+        xs, us = ca.SX.sym("x", 6), ca.SX.sym("u")
+
+        def sensitivities(length):
+            xn = rk4_flow(f, xs, us, length)
+            return ca.Function("sens", [xs, us], [xn, ca.jacobian(xn, xs), ca.jacobian(xn, us)])
+
+        flow_dt = ca.Function("flow_dt", [xs, us], [rk4_flow(f, xs, us, dt)])
+        sens_first = sensitivities(dt)
+        sens_rest = sensitivities(float(self.lengths[1]))
+
+        # --- preparation: shift (optional), linearise, condense
+        X = ca.MX.sym("X", 6, N + 1)
+        U = ca.MX.sym("U", N)
+        Xr = ca.MX.sym("Xr", 6, N + 1)
+        Ur = ca.MX.sym("Ur", N)
+        P = ca.MX.sym("P", 6, 6)
+        shift = ca.MX.sym("shift")
+        # shifted by one period: knot k (k >= 1) lies dt into the old interval k (intervals 2..N are
+        # at least dt long), the last knot dt past the old horizon; the first knot is the old
+        # prediction one period ahead (replaced by the measured state in the feedback)
+        Xs = flow_dt.map(N + 1)(X, ca.horzcat(U.T, U[N - 1]))
+        if self._stride == 1:
+            Us = ca.vertcat(U[1:], U[N - 1])
+        else:
+            Us = ca.vertcat(U[1], U[1:])
+        Xb = ca.if_else(shift, Xs, X)
+        Ub = ca.if_else(shift, Us, U)
+        s0 = sens_first(Xb[:, 0], Ub[0])
+        sm = sens_rest.map(N - 1)(Xb[:, 1:N], Ub[1:].T)
+        A = [s0[1]] + ca.horzsplit(sm[1], 6)
+        B = [s0[2]] + ca.horzsplit(sm[2], 1)
+        D = ca.horzcat(s0[0], sm[0]) - Xb[:, 1:]            # shooting defects
+        # dx_k = Phi_k dx_0 + G_k du + c_k  (k = 1..N)
+        Phi, G, c = ca.MX.eye(6), ca.MX(6, N), ca.MX(6, 1)
+        Phis, Gs, cs = [], [], []
+        for k in range(N):
+            Phi = A[k] @ Phi
+            G = A[k] @ G + ca.horzcat(ca.MX(6, k), B[k], ca.MX(6, N - k - 1))
+            c = A[k] @ c + D[:, k]
+            Phis.append(Phi)
+            Gs.append(G)
+            cs.append(c)
+        Gall, Phall, call = ca.vertcat(*Gs), ca.vertcat(*Phis), ca.vertcat(*cs)
+        w = self.lengths / dt
+        W = ca.diagcat(*[ca.MX(ca.DM(w[k] * self._Q)) for k in range(1, N)], P)
+        E = ca.vec(Xb[:, 1:] - Xr[:, 1:]) + call              # knot errors at du = 0, dx_0 = 0
+        WG = W @ Gall
+        wR = ca.DM(w * self._R)
+        Hu = 2.0 * (Gall.T @ WG + ca.diag(wR))
+        gu = 2.0 * (WG.T @ E + wR * (Ub - Ur))
+        Gxu = 2.0 * (WG.T @ Phall)
+        rows = list(range(0, 6 * N, 6))                      # q1 of knots 1..N
+        G1, R1, qc0 = Gall[rows, :], Phall[rows, :], call[rows] + Xb[0, 1:].T
+        if rail:
+            H = ca.diagcat(Hu, ca.MX(ca.DM.eye(N) * _SLACK_HESSIAN))
+            g0 = ca.vertcat(gu, ca.DM.ones(N) * self.params["rail_penalty"])
+            Gx = ca.vertcat(Gxu, ca.MX(N, 6))
+        else:
+            H, g0, Gx = Hu, gu, Gxu
+        prepare = ca.Function(
+            "nmpc_rti_prepare", [X, U, Xr, Ur, P, shift],
+            [ca.densify(v) for v in (Xb, Ub, H, g0, Gx, G1, R1, qc0, Gall, Phall, call)],
+            ["X", "U", "Xr", "Ur", "P", "shift"],
+            ["Xb", "Ub", "H", "g0", "Gx", "G1", "R1", "qc0", "Gall", "Phall", "call"])
+
+        # --- feedback: the QP at the new state, and the new solution
+        x0 = ca.MX.sym("x0", 6)
+        Xb_ = ca.MX.sym("Xb", 6, N + 1)
+        Ub_ = ca.MX.sym("Ub", N)
+        H_, g0_, Gx_ = ca.MX.sym("H", nz, nz), ca.MX.sym("g0", nz), ca.MX.sym("Gx", nz, 6)
+        G1_, R1_, qc0_ = ca.MX.sym("G1", N, N), ca.MX.sym("R1", N, 6), ca.MX.sym("qc0", N)
+        Gall_, Phall_ = ca.MX.sym("Gall", 6 * N, N), ca.MX.sym("Phall", 6 * N, 6)
+        call_ = ca.MX.sym("call", 6 * N)
+        dx0 = x0 - Xb_[:, 0]
+        g = g0_ + Gx_ @ dx0
+        Fl = self.force_limit
+        lbu, ubu = -Fl - Ub_, Fl - Ub_
+        if rail:
+            qc = qc0_ + R1_ @ dx0
+            eye = ca.DM.eye(N)
+            Amat = ca.vertcat(ca.horzcat(G1_, -eye), ca.horzcat(G1_, eye))
+            lbz = ca.vertcat(lbu, ca.DM.zeros(N))
+            ubz = ca.vertcat(ubu, ca.DM.ones(N) * ca.inf)
+            rh = self.rail_half
+            lba = ca.vertcat(ca.DM.ones(N) * -ca.inf, -rh - qc)
+            uba = ca.vertcat(rh - qc, ca.DM.ones(N) * ca.inf)
+        else:
+            Amat = ca.MX(0, nz)
+            lbz, ubz, lba, uba = lbu, ubu, ca.MX(0, 1), ca.MX(0, 1)
+        qp = {"h": ca.Sparsity.dense(nz, nz), "a": ca.Sparsity.dense(Amat.shape[0], nz)}
+        solver = self.params["qp_solver"]
+        opts: dict[str, Any] = {"error_on_fail": False}
+        if solver == "qpoases":
+            opts.update({"printLevel": "none", "sparse": False, "nWSR": 20 * nz})
+        elif solver == "qrqp":
+            opts.update({"print_iter": False, "print_header": False, "print_info": False,
+                         "max_iter": 20 * nz})
+        self._qpsol = ca.conic("nmpc_rti_qp", solver, qp, opts)
+        z = self._qpsol(h=H_, g=g, a=ca.densify(Amat), lbx=lbz, ubx=ubz, lba=lba, uba=uba)["x"]
+        du = z[:N]
+        dX = Phall_ @ dx0 + Gall_ @ du + call_
+        Xn = Xb_ + ca.horzcat(dx0, ca.reshape(dX, 6, N))
+        Un = Ub_ + du
+        viol = ca.mmax(ca.vertcat(lbz - z, z - ubz))
+        if rail:
+            Az = Amat @ z
+            viol = ca.fmax(viol, ca.mmax(ca.vertcat(Az - uba, lba - Az)))
+        finite = ca.mmin(ca.fabs(z) < 1e20)                   # false for NaN and inf
+        ok = ca.logic_and(finite, viol <= _FEASIBILITY_TOL)
+        step = ca.fmax(ca.norm_inf(du), ca.norm_inf(dX))
+        feedback = ca.Function(
+            "nmpc_rti_feedback",
+            [x0, Xb_, Ub_, H_, g0_, Gx_, G1_, R1_, qc0_, Gall_, Phall_, call_],
+            [Xn, Un, ok, step])
+        return prepare, feedback
+
+    # -- the iteration -----------------------------------------------------
+    def _reset_solver(self) -> None:
+        self._warm = False
+        self._j_prep = None
+        self.last_solve: RTIInfo | None = None
+
+    def _prepare_at(self, j: int, shift: bool) -> None:
+        xr, ur, P = self.reference_at(j)
+        self._Xr[...] = xr.T
+        self._Ur[...] = ur
+        self._P[...] = P
+        self._shift[0] = 1.0 if shift else 0.0
+        self._prepare.call()
+        self._j_prep = j
+
+    def _solve(self, x0, xr, ur, P, j: int) -> float:
+        started = time.perf_counter()
+        if not self._warm:
+            # cold start: the reference with the measured state first, SQP steps at this state
+            X = xr.T.copy()
+            X[:, 0] = x0
+            self._X[...] = X
+            self._U[...] = np.clip(ur, -self.force_limit, self.force_limit)
+            self._prepare_at(j, shift=False)
+            steps = int(self.params["initial_iterations"])
+        else:
+            if self._j_prep != j:
+                # not the step prepared for (the same step again, or a jump): linearise the last
+                # solution at this step, unshifted
+                self._prepare_at(j, shift=False)
+            steps = int(self.params["iterations"])
+        self._x0[...] = x0
+        ok, done, step = True, 0, math.nan
+        for it in range(steps):
+            if it > 0:
+                self._prepare_at(j, shift=False)
+            self._feedback.call()
+            done += 1
+            step = float(self._step[0])
+            if not self._ok[0]:
+                ok = False
+                break
+            if not self._warm and step < _CONVERGED_STEP:
+                break
+        fed = time.perf_counter()
+        if ok:
+            u = float(self._U[0])
+            self._warm = True
+            self._failures_in_row = 0
+            self._message = ""
+        else:
+            self.solver_failures += 1
+            self._failures_in_row += 1
+            solver = self.params["qp_solver"]
+            if not self._warm or self._failures_in_row >= self.params["max_failures"]:
+                self._phase = "fault"
+                self._message = (f"QP ({solver}) failed ({self._failures_in_row} failed solve(s) "
+                                 f"in a row, {self.name}.max_failures = "
+                                 f"{self.params['max_failures']}): 0 N")
+                self._reset_solver()
+                self.last_solve = RTIInfo(False, done, fed - started, 0.0, step)
+                return 0.0
+            self._message = (f"QP ({solver}) failed: the previous solution's force for this "
+                             f"period ({self._failures_in_row} failed solve(s) in a row)")
+            # the shifted previous solution stands as this period's solution
+            self._X[...] = self._Xb
+            self._X[:, 0] = x0
+            self._U[...] = self._Ub
+            u = float(self._Ub[0])
+        self.prediction = self._X.T.copy()
+        self.plan = self._U.copy()
+        # preparation for the next period: the solution shifted by one period, at step j + 1
+        self._prepare_at(j + 1, shift=True)
+        done_at = time.perf_counter()
+        self.last_solve = RTIInfo(ok, done, fed - started, done_at - fed, step)
+        return u

@@ -1,0 +1,260 @@
+"""nmpc_rti: nmpc's problem by real-time iteration (one Gauss-Newton SQP step per period).
+
+References independent of the code under test: IPOPT on the same problem (``nmpc``, the exact
+Hessian, tol 1e-10) for the RTI's fixed point; the TVLQR of the nominal (a separate Riccati design,
+tests/unit/test_trajopt.py checks it) for the feedback near the nominal; scipy DOP853 for the
+prediction; the project's simulator (RK4 at 1 kHz with the end stops, ZOH) for the closed loop.
+Timing is not asserted here (bench/bench_nmpc.py measures it).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+casadi = pytest.importorskip("casadi")
+
+from cartpend_sim.integrate.simulate import simulate  # noqa: E402
+from cartpend_sim.integrate.stepper import EndStops  # noqa: E402
+from cartpend_sim.model import dynamics as dyn  # noqa: E402
+from cartpend_sim.model.params import ParameterError, PlantParams  # noqa: E402
+
+from cartpend_control import nmpc_rti as rti_module  # noqa: E402
+from cartpend_control import registry  # noqa: E402
+from cartpend_control.nmpc import NMPC  # noqa: E402
+from cartpend_control.nmpc_rti import NMPCRTI  # noqa: E402
+from cartpend_control.tvlqr import state_error  # noqa: E402
+from _support.swingup_criterion import swingup_time  # noqa: E402
+
+LAB = PlantParams(
+    cart_mass=1.2, link1_length=0.30, link1_mass=0.10, link1_com=0.15, link1_inertia=7.5e-4,
+    link2_length=0.25, link2_mass=0.08, link2_com=0.125, link2_inertia=4.1667e-4, bob_mass=0.10,
+    bob_inertia=9.0e-6, gravity=9.81, cart_friction=4.0, joint1_friction=2.0e-4,
+    joint2_friction=2.0e-4)
+RAIL, FORCE, DT = 1.0, 40.0, 0.005
+KW = dict(dt=DT, force_limit=FORCE, rail_length=RAIL)
+UPRIGHT = np.array([0.0, math.pi, 0.0, 0.0, 0.0, 0.0])
+
+
+@pytest.fixture(scope="module")
+def rti():
+    return NMPCRTI(LAB, {}, **KW)
+
+
+@pytest.fixture(scope="module")
+def ipopt():
+    return NMPC(LAB, {"nmpc.tol": 1e-10}, **KW)
+
+
+def _frozen(c, t, x, calls):
+    """`calls` calls at the same (t, x): SQP iterations on one problem (reset at x: near upright
+    that is the balance)."""
+    c.reset(0.0, x)
+    for _ in range(calls):
+        u = c(t, x)
+    return u
+
+
+def test_registered():
+    assert "nmpc_rti" in registry.CONTROLLERS
+    c = registry.make_controller("nmpc_rti", {"nmpc_rti.compiled": False}, LAB, **KW)
+    assert isinstance(c, NMPCRTI) and c.status().controller == "nmpc_rti"
+
+
+@pytest.mark.parametrize("step, e", [
+    (60, [0.01, 0.05, -0.05, 0.0, 0.2, -0.2]),
+    (200, [-0.02, -0.1, 0.08, 0.1, -0.5, 0.3]),
+    (330, [0.0, 0.03, -0.02, 0.0, 0.1, 0.0]),
+])
+def test_fixed_point_is_the_ipopt_solution(rti, ipopt, step, e):
+    # iterated at a frozen state, the Gauss-Newton SQP converges to the optimum of nmpc's problem
+    # (at a minimum with a zero-residual-free cost GN and Newton share the fixed point: the KKT
+    # conditions do not involve the Hessian)
+    x = rti.reference.plan.x[step] + np.array(e)
+    u = _frozen(rti, step * DT, x, 25)
+    assert rti.last_solve.ok and rti.last_solve.step < 1e-9
+    ipopt.reset(0.0, x)
+    u_ip = ipopt(step * DT, x)
+    assert ipopt.last_solve.status == "Solve_Succeeded"
+    assert u == pytest.approx(u_ip, abs=1e-6)
+    assert np.max(np.abs(rti.plan - ipopt.plan)) < 1e-6
+    assert np.max(np.abs(rti.prediction - ipopt.prediction)) < 1e-7
+
+
+def test_fixed_point_with_the_rail_active_is_the_ipopt_solution():
+    # balancing 0.38 m off centre with 0.1 m of margin: the predicted cart runs into the usable
+    # rail (0.40 m), the slacks and the L1 penalty are active
+    kw = {"rail_margin": 0.1}
+    c = NMPCRTI(LAB, {f"nmpc_rti.{k}": v for k, v in kw.items()}, **KW)
+    ip = NMPC(LAB, {**{f"nmpc.{k}": v for k, v in kw.items()}, "nmpc.tol": 1e-10}, **KW)
+    x = UPRIGHT + [0.38, 0.03, -0.02, 0.3, 0.0, 0.0]
+    u = _frozen(c, 0.0, x, 30)
+    assert c.status().phase == "balance"
+    ip.reset(0.0, x)
+    u_ip = ip(0.0, x)
+    assert ip.last_solve.status == "Solve_Succeeded"
+    assert np.max(ip.prediction[1:, 0]) > 0.4 - 1e-6          # the rail binds
+    assert u == pytest.approx(u_ip, abs=1e-5)
+    assert np.max(np.abs(c.prediction - ip.prediction)) < 1e-6
+
+
+@pytest.mark.parametrize("solver", ["daqp", "qrqp"])
+def test_every_qp_solver_reaches_the_same_solution(rti, solver):
+    c = NMPCRTI(LAB, {"nmpc_rti.qp_solver": solver}, **KW)
+    x = rti.reference.plan.x[150] + [0.02, 0.1, -0.1, 0.0, 0.3, 0.0]
+    u = _frozen(c, 150 * DT, x, 25)
+    assert u == pytest.approx(_frozen(rti, 150 * DT, x, 25), abs=1e-6)
+
+
+@pytest.mark.parametrize("step", [60, 200, 330])
+def test_one_rti_step_near_the_nominal_gives_the_tvlqr_feedback(step):
+    # intervals of one period: the condensed QP's feedback law is the TVLQR's.  One real-time step
+    # from the solution prepared at the previous period (the shifted, converged solution along the
+    # nominal): the central difference (u(x* + e) - u(x* - e)) / 2 against -K_j e
+    c = NMPCRTI(LAB, {"nmpc_rti.interval": DT, "nmpc_rti.intervals": 12,
+                      "nmpc_rti.compiled": False}, **KW)
+    plan = c.reference.plan
+    rng = np.random.default_rng(step)
+    for _ in range(2):
+        e = rng.normal(scale=[1e-3, 1e-3, 1e-3, 1e-2, 1e-2, 1e-2])
+        u = []
+        for sign in (1.0, -1.0):
+            c.reset(0.0, np.zeros(6))
+            c((step - 1) * DT, plan.x[step - 1])            # cold start: converged, then prepared
+            u.append(c(step * DT, plan.x[step] + sign * e))
+            assert c.last_solve.iterations == 1 and c.status().phase == "swingup"
+        du = 0.5 * (u[0] - u[1])
+        ke = plan.K[step][0] * e
+        assert abs(du + ke.sum()) <= 5e-3 * np.abs(ke).sum(), (du, -ke.sum())
+
+
+def test_small_deviation_from_upright_gives_the_upright_lqr_force():
+    c = NMPCRTI(LAB, {"nmpc_rti.interval": DT, "nmpc_rti.intervals": 12,
+                      "nmpc_rti.compiled": False}, **KW)
+    K = c.reference.plan.K_final
+    for e in ([1e-3, 2e-3, -1e-3, 0.0, 1e-2, 0.0], [0.0, -1e-3, 1e-3, 1e-3, 0.0, -1e-2]):
+        e = np.array(e)
+        c.reset(0.0, UPRIGHT)
+        assert c.status().phase == "balance"
+        c(0.0, UPRIGHT)
+        u = c(DT, UPRIGHT + e)                 # one real-time step from the prepared upright
+        u_lqr = float(-(K @ e)[0])
+        assert abs(u - u_lqr) <= 1e-3 * abs(u_lqr) + 1e-6
+
+
+def test_compiled_and_virtual_machine_agree(rti):
+    vm = NMPCRTI(LAB, {"nmpc_rti.compiled": False}, **KW)
+    assert rti.compiled and not vm.compiled
+    plan = rti.reference.plan
+    for c in (rti, vm):
+        c.reset(0.0, np.zeros(6))
+    for k in range(40, 46):
+        x = plan.x[k] + [0.0, 0.02, 0.0, 0.0, 0.1, 0.0]
+        assert rti(k * DT, x) == pytest.approx(vm(k * DT, x), abs=1e-9)
+
+
+def test_prediction_is_the_model_under_the_planned_forces(rti):
+    x = rti.reference.plan.x[100] + [0.01, 0.05, -0.05, 0.0, 0.2, -0.2]
+    _frozen(rti, 100 * DT, x, 25)
+    pred, plan = rti.prediction, rti.plan
+    assert np.all(np.abs(plan) <= FORCE + 1e-9)
+    xk = x.copy()
+    for k, (length, u) in enumerate(zip(rti.lengths, plan)):
+        sol = solve_ivp(lambda t, y: dyn.state_derivative(LAB, y, u), (0.0, length), xk,
+                        method="DOP853", rtol=1e-11, atol=1e-11)
+        assert np.max(np.abs(sol.y[:, -1] - pred[k + 1])) < 1e-4 * (k + 1)
+        xk = pred[k + 1]
+
+
+def test_closed_loop_swings_up_on_lab_with_one_step_per_period(rti):
+    T = rti.reference.solution.duration
+    steps = []
+
+    def ctrl(t, x):
+        u = rti(t, x)
+        steps.append(rti.last_solve.iterations)
+        return u
+
+    rti.reset(0.0, np.zeros(6))
+    tr = simulate(LAB, np.zeros(6), T + 2.2, dt_out=DT, controller=ctrl, control_period=DT,
+                  force_limit=FORCE, method="rk4", dt=1e-3, end_stops=EndStops.for_plant(LAB, RAIL))
+    assert swingup_time(tr.t, tr.x) <= 2.5
+    assert np.max(np.abs(tr.x[:, 0])) < RAIL / 2
+    assert np.max(np.abs(tr.force)) <= FORCE
+    assert rti.status().phase == "balance" and rti.solver_failures == 0
+    assert steps[0] > 1 and set(steps[1:]) == {1}       # a cold start, then one SQP step a period
+
+
+def test_rail_is_a_constraint_where_the_upright_lqr_overruns_it():
+    c = NMPCRTI(LAB, {"nmpc_rti.rail_margin": 0.1}, **KW)
+    K = c.reference.plan.K_final
+
+    def lqr(t, x):
+        return float(-(K @ state_error(x, UPRIGHT))[0])
+
+    x0 = UPRIGHT + [0.38, 0.0, 0.0, 0.0, 0.0, 0.0]
+    kw = dict(dt_out=DT, control_period=DT, force_limit=FORCE, method="rk4", dt=1e-3)
+    ref = simulate(LAB, x0, 3.0, controller=lqr, **kw)
+    tr = simulate(LAB, x0, 3.0, controller=c, **kw)
+    assert np.max(ref.x[:, 0]) > 0.4 + 0.01
+    assert np.max(tr.x[:, 0]) < 0.4 + 2e-3
+    assert c.status().phase == "balance" and c.solver_failures == 0
+    assert np.max(np.abs(state_error(tr.x[-1], UPRIGHT))) < 0.01
+
+
+def test_a_failed_qp_uses_the_previous_solution_then_faults(rti):
+    plan = rti.reference.plan
+    rti.reset(0.0, np.zeros(6))
+    rti(100 * DT, plan.x[100])
+    previous = rti.plan.copy()
+    real = rti._feedback.call
+
+    def failing():
+        real()
+        rti._ok[0] = 0.0                    # as a QP that returns no feasible point
+
+    rti._feedback.call = failing
+    try:
+        u = rti(101 * DT, plan.x[101])
+        assert u == pytest.approx(previous[1])  # the previous plan's force for this period
+        assert "previous solution" in rti.status().message and rti.status().phase == "swingup"
+        for k in range(2, rti.params["max_failures"] + 1):
+            u = rti((100 + k) * DT, plan.x[100 + k])
+        assert u == 0.0 and rti.status().phase == "fault" and "QP" in rti.status().message
+        assert rti.solver_failures == rti.params["max_failures"]
+    finally:
+        rti._feedback.call = real
+    u = rti(106 * DT, plan.x[106])            # a cold start that succeeds: control resumes
+    assert rti.status().phase == "swingup" and u != 0.0 and rti.last_solve.iterations > 1
+    rti.solver_failures = 0
+
+
+def test_deviation_fault_is_latched_until_reset(rti):
+    rti.reset(0.0, np.zeros(6))
+    x = rti.reference.plan.x[50] + [0.0, 1.5, 0.0, 0.0, 0.0, 0.0]
+    assert rti(50 * DT, x) == 0.0
+    assert rti.status().phase == "fault" and "nmpc_rti.max_deviation" in rti.status().message
+    assert rti(51 * DT, rti.reference.plan.x[51]) == 0.0
+    rti.reset(0.0, np.zeros(6))
+    assert rti.status().phase == "swingup"
+
+
+@pytest.mark.parametrize("params, words", [
+    ({"nmpc_rti.qp_solver": "gurobi"}, "one of qpoases, daqp, qrqp"),
+    ({"nmpc_rti.interval": 0.007}, "multiple of the control period"),
+    ({"nmpc_rti.iterations": 0}, ">= 1"),
+    ({"nmpc_rti.compiled": "yes"}, "bool"),
+    ({"nmpc_rti.latency": DT}, "must be < the control period"),
+    ({"nmpc_rti.tol": 1e-6}, "valid names"),
+])
+def test_invalid_parameters_are_rejected(params, words):
+    with pytest.raises(ParameterError, match=words):
+        NMPCRTI(LAB, params, **KW)
+
+
+def test_no_c_compiler_is_a_clear_error(monkeypatch):
+    monkeypatch.setattr(rti_module, "_c_compiler", lambda: None)
+    with pytest.raises(ParameterError, match="nmpc_rti.compiled: true needs a C compiler"):
+        NMPCRTI(LAB, {}, **KW)
