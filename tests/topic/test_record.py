@@ -17,7 +17,7 @@ import time
 
 import pytest
 
-from _helpers import executable, probe_context, spin_until  # noqa: F401 (probe_context)
+from _support.topic import executable, spin_until
 
 # the timeouts only bound a failure: a loaded machine starts a recorder process slowly
 pytestmark = [pytest.mark.ros, pytest.mark.multiproc, pytest.mark.timeout(300)]
@@ -226,7 +226,7 @@ def test_killed_recorder_leaves_no_half_bag(tmp_path, multiproc_env):
 
 def test_sigkill_then_recover_loses_at_most_the_last_second(tmp_path, multiproc_env, probe_context):
     """SIGKILL mid-recording, then `cartpend record --recover DIR.partial`: the recovered bag is complete
-    (metadata.yaml, readable by an independent reader) and holds the counts 0, 1, 2, ... without a gap, at
+    (metadata.yaml, readable by an independent reader) and holds consecutive counts without a gap, at
     least up to every message published one second before the kill."""
     bag = tmp_path / "killed"
     partial = tmp_path / "killed.partial"
@@ -264,9 +264,14 @@ def test_sigkill_then_recover_loses_at_most_the_last_second(tmp_path, multiproc_
     msgs, types = read_independently(bag)
     assert types == {f"{NS}/force_command": "cartpend_msgs/msg/ForceCommand"}
     forces = [m.force for m in msgs[f"{NS}/force_command"]]
-    assert forces == [float(k) for k in range(len(forces))], "not the counts 0, 1, 2, ... without a gap"
-    assert published_1s_before <= len(forces) <= published_at_kill, \
-        f"recovered {len(forces)}; published {published_1s_before} until 1 s before the kill, {published_at_kill} in all"
+    # the first counts may precede the recorder's match of the source (discovery matches the two sides one
+    # by one: the source can see the recorder before the recorder sees the source); from the first recorded
+    # count on, nothing is missing
+    first = int(forces[0])
+    assert forces == [float(k) for k in range(first, first + len(forces))], "a gap in the recovered counts"
+    assert published_1s_before <= first + len(forces) <= published_at_kill, \
+        f"recovered up to count {first + len(forces) - 1}; published {published_1s_before} until 1 s before " \
+        f"the kill, {published_at_kill} in all"
     # the recovered bag is a complete bag: `cartpend record --recover` refuses to overwrite it
     again = subprocess.run([cartpend(), "record", "--recover", str(partial)], env=multiproc_env,
                            capture_output=True, text=True, timeout=60)

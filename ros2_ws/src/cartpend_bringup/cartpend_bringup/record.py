@@ -15,17 +15,23 @@ reindex``) reads the complete records of such a file and writes a complete bag `
 Messages are taken from the middleware already serialised (raw subscriptions), so the bag holds the exact
 CDR bytes that were on the wire; the message definitions of cartpend_msgs are registered from their
 ``.msg`` text (see :mod:`cartpend_bringup.msgdefs`).  Time stamps in the bag are the receive times (system
-clock, ns), as ros2 bag records them.
+clock, ns), as ros2 bag records them.  A thread of the recorder's own takes the messages (no executor in
+between, all that is queued at each wake-up) into reliable subscriptions with deep queues, and checks the
+publishers' sequence numbers: what did not reach the bag is counted per topic (:class:`SequenceGaps`),
+printed at the end and stored in the bag's metadata.yaml (:func:`bag_loss`).
 """
 from __future__ import annotations
 
 import argparse
+import collections
+import json
 import math
 import os
 import pathlib
 import shutil
 import signal
 import sys
+import threading
 import time
 
 from cartpend_bringup import msgdefs
@@ -34,6 +40,12 @@ from cartpend_bringup import msgdefs
 FLUSH_PERIOD = 0.5
 #: messages a subscription queues while the recorder is busy (a 3 kHz topic: 3 s of a starved process)
 SUBSCRIPTION_DEPTH = 10000
+#: s the taking thread waits for messages before it looks at new subscriptions, a stop and the flush
+TAKE_WAIT = 0.05
+#: s between hand-offs of written messages to ``on_message`` (in the node's executor)
+HANDOFF_PERIOD = 0.02
+#: s at most that close() keeps taking messages that are still arriving
+FINAL_DRAIN = 5.0
 
 
 def _partial(path: pathlib.Path) -> pathlib.Path:
@@ -69,13 +81,104 @@ def _bag_qos(qos):
                QosDurability(int(qos.durability)), zero, zero, QosLiveliness.AUTOMATIC, zero, False)
 
 
+class SequenceGaps:
+    """What one topic lost, from the sequence numbers its publishers put on every message.
+
+    DDS numbers the messages of each publisher (data writer) 1, 2, 3, ... and rmw hands that number to the
+    subscriber with each message (``publication_sequence_number`` of the message info), with the time the
+    publisher wrote it (``source_timestamp``).  A message the subscription never got (overwritten in the
+    publisher's keep-last history before it was delivered, dropped from a full subscription queue, lost on
+    a best-effort link) leaves a gap in the numbers.
+
+    rclpy does not say which publisher a message came from, so the numbers are split into streams: a
+    number continues the stream with the smallest gap before it (its last number below, its last write
+    time not later), unless the subscription is matched with a publisher not seen yet (fewer streams than
+    matched publishers) and the gap is more than ``SLACK``: then it starts a new stream, as does a number
+    that no stream can continue (a new or restarted publisher).  With one publisher on the topic the count
+    is exact; with several it is exact when their numbers are far apart (a flood thousands ahead of a
+    slower publisher), and a lower bound when they overlap (a gap may be taken for another publisher's
+    numbers).  Messages published before the subscription matched a publisher (a stream whose first
+    number is above 1) are not lost, they were never sent to this subscriber: counted apart, as
+    ``before_first``.  Messages without a number (an rmw that gives none) are counted as ``untracked``.
+    """
+
+    SLACK = 10
+
+    def __init__(self):
+        self._streams: list[list] = []   # [first seq, first stamp, last seq, last stamp] of each stream
+        self.received = 0
+        self.lost = 0
+        self.untracked = 0
+
+    def _plausible(self, st, seq, publishers) -> bool:
+        return seq - st[2] - 1 <= self.SLACK or publishers is None or self.streams >= publishers
+
+    def add(self, seq, stamp=None, publishers=None) -> int:
+        """Account for one received message with sequence number ``seq`` (written at ``stamp``, ns, if
+        known; ``publishers``: how many the subscription is matched with now, if known); returns the gap
+        before it."""
+        self.received += 1
+        if not seq:                     # None, or 0: numbers are not available
+            self.untracked += 1
+            return 0
+        candidates = sorted((st for st in self._streams
+                             if st[2] < seq and (stamp is None or st[3] is None or st[3] <= stamp)),
+                            key=lambda st: seq - st[2])
+        for st in candidates:
+            if self._plausible(st, seq, publishers):
+                gap = seq - st[2] - 1
+                self.lost += gap
+                st[2], st[3] = seq, stamp
+                return gap
+        self._streams.append([seq, stamp, seq, stamp])
+        return 0
+
+    @property
+    def streams(self) -> int:
+        return len(self._streams)
+
+    @property
+    def first(self) -> list[int]:
+        return [st[0] for st in self._streams]
+
+    @property
+    def last(self) -> list[int]:
+        return [st[2] for st in self._streams]
+
+    @property
+    def before_first(self) -> int:
+        return sum(st[0] - 1 for st in self._streams)
+
+    def as_dict(self) -> dict:
+        """received, lost, publishers (streams), before_first, untracked, and the first and last sequence
+        number of each stream (a stream's last number is what that publisher had published by then)."""
+        return {"received": self.received, "lost": self.lost, "publishers": self.streams,
+                "before_first": self.before_first, "untracked": self.untracked,
+                "first": self.first, "last": self.last}
+
+
+def _never_called(_data) -> None:     # subscriptions taken by the recorder's thread, never by an executor
+    raise AssertionError("a recorder subscription was spun by an executor")
+
+
 class BagRecorder:
     """Record topics seen by ``node`` into an MCAP rosbag2 bag at ``out_dir``.
+
+    The subscriptions belong to a node of the recorder's own (``<node name>_recorder``, in the same context
+    and namespace, in no executor) and a thread of the recorder's own takes their messages as they come:
+    the serialised CDR bytes and the message info, many messages per wake-up, with no executor in between,
+    written straight into the bag.  So the recorder keeps up with a flood, whatever ``node``'s executor is
+    busy with.  Each subscription is reliable when every publisher is (see :func:`_qos_for`) with a queue of
+    ``SUBSCRIPTION_DEPTH`` messages, and every message's publisher sequence number is checked
+    (:class:`SequenceGaps`): what the recorder lost is counted per topic (:meth:`loss`), printed by
+    ``cartpend record`` at the end and stored in the bag's ``metadata.yaml`` (``custom_data``,
+    key ``cartpend.record.loss``, JSON).  A ``node`` that is not an rclpy Node (a test's stand-in) gets the
+    subscriptions itself, with callbacks that write each message (no sequence numbers then).
 
     Parameters
     ----------
     node : rclpy.node.Node
-        The node whose subscriptions receive the messages (spin it as usual).
+        The node that discovers the topics and runs the recorder's timers (spin it as usual).
     out_dir : path
         The bag directory; must not exist.  Written as ``<out_dir>.partial`` until :meth:`close`.
     topics : list of str or None
@@ -87,7 +190,7 @@ class BagRecorder:
         Where to report subscriptions and skipped topics.
     on_message : callable(topic, bytes) or None
         Called with every message written (serialised CDR), e.g. to watch progress without a second
-        subscription.
+        subscription; called in ``node``'s executor (by a timer every ``HANDOFF_PERIOD`` s), in order.
     presubscribe : bool
         With ``topics=None``: subscribe to the cartpend topics (``msgdefs.KNOWN_TOPICS``) at once, before
         anyone publishes them, so that a run started after the recorder is recorded from its first message.
@@ -98,6 +201,8 @@ class BagRecorder:
     Attributes
     ----------
     counts : dict topic -> number of messages written
+    gaps : dict topic -> :class:`SequenceGaps`
+    error : the exception that stopped the recorder's thread (a write failed, e.g. a full disk), or None
     """
 
     def __init__(self, node, out_dir, topics=None, *, discover_period: float = 0.5, log=None,
@@ -119,6 +224,7 @@ class BagRecorder:
         self.log = log or (lambda text: print(text, file=sys.stderr))
         self.on_message = on_message
         self.typestore = msgdefs.typestore()
+        self._lock = threading.RLock()        # the writer, counts and subscriptions
         self._writer = Writer(self.partial, version=9, storage_plugin=StoragePlugin.MCAP)
         self._writer.open()
         self._storage = self._writer.storage
@@ -131,10 +237,16 @@ class BagRecorder:
         self._last_flush = time.monotonic()
         self.flushes = 0
         self._closed = False
+        self.error = None
         self.counts: dict[str, int] = {}
+        self.gaps: dict[str, SequenceGaps] = {}
         self._subs: dict[str, object] = {}
         self._conns: dict[str, object] = {}
         self._skipped: set[str] = set()
+        self._version = 0                    # bumped with every new subscription (the thread's wait set)
+        self._handoff = collections.deque()  # (topic, data) for on_message, from the thread to the executor
+        self._stop = threading.Event()
+        self._sub_node = self._own_node(node)
         self.wanted = None if topics is None else [
             msgdefs.absolute_topic(t, node.get_namespace()) for t in topics]
         ns = node.get_namespace()
@@ -147,10 +259,26 @@ class BagRecorder:
             if known:
                 self._subscribe(topic, known)
         self.discover()
-        self._timer = node.create_timer(discover_period, self.discover,
-                                        clock=Clock(clock_type=ClockType.STEADY_TIME))
-        self._flush_timer = node.create_timer(self.flush_period / 2, self._flush_if_due,
-                                              clock=Clock(clock_type=ClockType.STEADY_TIME))
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._timers = [node.create_timer(discover_period, self.discover, clock=steady),
+                        node.create_timer(self.flush_period / 2, self._flush_if_due, clock=steady)]
+        if on_message is not None and self._sub_node is not None:
+            self._timers.append(node.create_timer(HANDOFF_PERIOD, self._hand_off, clock=steady))
+        self._thread = None
+        if self._sub_node is not None:
+            self._thread = threading.Thread(target=self._take_loop, name="cartpend-record", daemon=True)
+            self._thread.start()
+
+    @staticmethod
+    def _own_node(node):
+        try:
+            from rclpy.node import Node
+        except ImportError:
+            return None
+        if not isinstance(node, Node):
+            return None
+        return Node(f"{node.get_name()}_recorder", namespace=node.get_namespace(), context=node.context,
+                    start_parameter_services=False, enable_rosout=False)
 
     # ---- bounded loss -------------------------------------------------------------------
     def flush(self) -> None:
@@ -158,14 +286,15 @@ class BagRecorder:
 
         After this every message written so far survives a kill of the process.
         """
-        if self._closed:
-            return
-        storage = self._storage
-        if storage.chunk.bio.tell():
-            storage.close_chunk()
-        storage.bio.flush()
-        self._last_flush = time.monotonic()
-        self.flushes += 1
+        with self._lock:
+            if self._closed:
+                return
+            storage = self._storage
+            if storage.chunk.bio.tell():
+                storage.close_chunk()
+            storage.bio.flush()
+            self._last_flush = time.monotonic()
+            self.flushes += 1
 
     def _flush_if_due(self) -> None:
         if not self._closed and time.monotonic() - self._last_flush >= self.flush_period:
@@ -196,22 +325,96 @@ class BagRecorder:
             self.log(f"record: not recording {topic}: {exc}")
             return
         qos = _qos_for(self.node, topic)
-        conn = self._writer.add_connection(topic, type_name, typestore=self.typestore,
-                                           offered_qos_profiles=[_bag_qos(qos)])
-        self._conns[topic] = conn
-        self.counts[topic] = 0
+        with self._lock:
+            conn = self._writer.add_connection(topic, type_name, typestore=self.typestore,
+                                               offered_qos_profiles=[_bag_qos(qos)])
+            self._conns[topic] = conn
+            self.counts[topic] = 0
+            self.gaps[topic] = SequenceGaps()
+            if self._sub_node is not None:
+                self._subs[topic] = self._sub_node.create_subscription(cls, topic, _never_called, qos, raw=True)
+            else:
+                self._subs[topic] = self.node.create_subscription(
+                    cls, topic, lambda data, topic=topic, conn=conn: self._write(topic, conn, data, None),
+                    qos, raw=True)
+            self._version += 1
 
-        def write(data: bytes, topic=topic, conn=conn) -> None:
+    def _write(self, topic: str, conn, data: bytes, seq, stamp=None, publishers=None) -> None:
+        with self._lock:
             if self._closed:
                 return
             self._writer.write(conn, time.time_ns(), data)
             self.counts[topic] += 1
+            self.gaps[topic].add(seq, stamp, publishers)
             if time.monotonic() - self._last_flush >= self.flush_period:   # also under a flood
                 self.flush()
-            if self.on_message is not None:
+        if self.on_message is not None:
+            if self._sub_node is None:
                 self.on_message(topic, data)
+            else:
+                self._handoff.append((topic, data))
 
-        self._subs[topic] = self.node.create_subscription(cls, topic, write, qos, raw=True)
+    def _hand_off(self) -> None:
+        while self._handoff:
+            self.on_message(*self._handoff.popleft())
+
+    # ---- the thread that takes the messages ---------------------------------------------
+    def _take_loop(self) -> None:
+        """Wait on every subscription, take all that is queued (raw bytes + sequence numbers), write it."""
+        from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+
+        context = self._sub_node.context
+        version, entries, wait_set = -1, [], None
+        stop_by = None
+        try:
+            while True:
+                stopping = self._stop.is_set()
+                if stopping and stop_by is None:
+                    stop_by = time.monotonic() + FINAL_DRAIN
+                with self._lock:
+                    if self._version != version:
+                        version = self._version
+                        entries = [(t, s, self._conns[t]) for t, s in self._subs.items()]
+                        wait_set = _rclpy.WaitSet(len(entries), 0, 0, 0, 0, 0, context.handle) if entries else None
+                if wait_set is None:
+                    if stopping:
+                        return
+                    self._stop.wait(TAKE_WAIT)
+                    continue
+                wait_set.clear_entities()
+                for _t, sub, _c in entries:
+                    wait_set.add_subscription(sub.handle)
+                wait_set.wait(0 if stopping else int(TAKE_WAIT * 1e9))
+                ready = set(wait_set.get_ready_entities("subscription"))
+                taken = 0
+                for topic, sub, conn in entries:
+                    if stopping or sub.handle.pointer in ready:
+                        taken += self._drain(topic, sub, conn)
+                self._flush_if_due()
+                if stopping and (taken == 0 or time.monotonic() > stop_by):   # all that was queued is written
+                    return
+        except Exception as exc:   # a write failed (a full disk, ...): reported by cartpend record
+            self.error = exc
+            self.log(f"record: recording stopped: {type(exc).__name__}: {exc}")
+
+    def _drain(self, topic: str, sub, conn, limit: int = 2000) -> int:
+        n = 0
+        publishers = None
+        with sub.handle:
+            while n < limit:
+                got = sub.handle.take_message(sub.msg_type, True)
+                if got is None:
+                    break
+                data, info = got
+                if info:
+                    if publishers is None:
+                        publishers = sub.get_publisher_count()
+                    self._write(topic, conn, data, info.get("publication_sequence_number"),
+                                info.get("source_timestamp") or None, publishers)
+                else:
+                    self._write(topic, conn, data, None)
+                n += 1
+        return n
 
     def matched(self, topic: str) -> int:
         """Number of publishers the subscription to ``topic`` is matched with (0 if not subscribed)."""
@@ -226,25 +429,60 @@ class BagRecorder:
     def total(self) -> int:
         return sum(self.counts.values())
 
+    def loss(self) -> dict:
+        """{topic: SequenceGaps.as_dict()}: received, lost, publishers, before_first, untracked, first, last."""
+        with self._lock:
+            return {t: g.as_dict() for t, g in sorted(self.gaps.items())}
+
+    def lost(self) -> int:
+        """Messages lost on all topics (sequence gaps)."""
+        with self._lock:
+            return sum(g.lost for g in self.gaps.values())
+
     # ---- closing ------------------------------------------------------------------------
     def close(self) -> pathlib.Path:
-        """Stop recording, close the bag and move it to its final directory; returns that path."""
+        """Take what is queued, stop recording, close the bag and move it to its final directory; returns
+        that path."""
         if self._closed:
             return self.path
-        self._closed = True
-        for timer in (self._timer, self._flush_timer):
+        for timer in self._timers:
             try:
                 self.node.destroy_timer(timer)
             except Exception:
                 pass
-        for sub in self._subs.values():
-            try:
-                self.node.destroy_subscription(sub)
-            except Exception:
-                pass
-        self._writer.close()
+        if self._thread is not None:
+            self._stop.set()
+            self._thread.join()
+        if self.on_message is not None and self._sub_node is not None:
+            self._hand_off()
+        with self._lock:
+            self._closed = True
+            owner = self._sub_node if self._sub_node is not None else self.node
+            for sub in self._subs.values():
+                try:
+                    owner.destroy_subscription(sub)
+                except Exception:
+                    pass
+            if self._sub_node is not None:
+                try:
+                    self._sub_node.destroy_node()
+                except Exception:
+                    pass
+            self._writer.set_custom_data("cartpend.record.loss", json.dumps(
+                {t: g.as_dict() for t, g in sorted(self.gaps.items())}, sort_keys=True))
+            self._writer.close()
         os.replace(self.partial, self.path)
         return self.path
+
+
+def bag_loss(path) -> dict:
+    """The loss report :class:`BagRecorder` stored in a bag's metadata.yaml ({} if there is none)."""
+    import yaml
+
+    meta = yaml.safe_load((pathlib.Path(path) / "metadata.yaml").read_text())
+    custom = (meta.get("rosbag2_bagfile_information") or {}).get("custom_data") or {}
+    text = custom.get("cartpend.record.loss")
+    return json.loads(text) if text else {}
 
 
 # ---- recovery of a killed recording ---------------------------------------------------------------
@@ -510,23 +748,31 @@ def main(argv: list[str]) -> int:
             now = time.monotonic()
             if args.duration is not None and now - start >= args.duration:
                 stop["why"] = "duration"
+            if rec.error is not None:
+                stop["why"] = "error"
             if not args.quiet and now - last_report >= 2.0:
                 last_report = now
-                print(f"  {now - start:6.1f} s: {rec.total()} messages on {len(rec.topics)} topics",
-                      file=sys.stderr)
-        # take what is already queued in the middleware before closing
-        for _ in range(200):
-            before = rec.total()
-            executor.spin_once(timeout_sec=0.01)
-            if rec.total() == before:
-                break
-        path = rec.close()
+                print(f"  {now - start:6.1f} s: {rec.total()} messages on {len(rec.topics)} topics"
+                      f"{f', {rec.lost()} lost' if rec.lost() else ''}", file=sys.stderr)
+        path = rec.close()      # takes what is already queued in the middleware first
         executor.shutdown(timeout_sec=1.0)
+        loss = rec.loss()
+        lost = sum(v["lost"] for v in loss.values())
         if not args.quiet:
             print(f"cartpend record: stopped ({stop['why']}); {rec.total()} messages on "
                   f"{len(rec.topics)} topics written to {path}", file=sys.stderr)
             for topic in rec.topics:
-                print(f"  {topic}: {rec.counts[topic]}", file=sys.stderr)
+                row = loss[topic]
+                print(f"  {topic}: {rec.counts[topic]}, lost {row['lost']} (sequence gaps; "
+                      f"{row['publishers']} publisher(s))", file=sys.stderr)
+        if lost:
+            print(f"cartpend record: warning: {lost} messages were lost before they reached the bag (gaps in "
+                  "the publishers' sequence numbers: " + ", ".join(f"{t} {v['lost']}" for t, v in loss.items()
+                                                                 if v["lost"]) + ")", file=sys.stderr)
+        if rec.error is not None:
+            print(f"cartpend record: error: recording stopped early: {type(rec.error).__name__}: {rec.error}",
+                  file=sys.stderr)
+            return 1
         return 0
     finally:
         node.destroy_node()
