@@ -7,25 +7,29 @@ and a parameter storm; no crash, bounded memory, a complete bag.
 
 Processes (the installed executables, lab preset, a namespace of this run's own, LOCALHOST discovery, the
 caller's ROS_DOMAIN_ID or one derived from the pid, never 0): ``simulator`` (realtime), ``controller``
-(``lqr_hanging``), ``cartpend record`` of the namespace's topics.  This process adds
+(``lqr_hanging``), ``cartpend record`` of the namespace's topics, and
 
-* a **command flood**: ``force_command`` at ``FLOOD_HZ`` (random forces, 1 in 10 NaN, +-inf or 1e308), each
-  marked ``header.frame_id = "flood"`` and counted by its publisher (a history deep enough that a slow
-  reader does not lose them at the writer);
-* a **parameter storm**: ``STORM_HZ`` random runtime parameter changes through the ``set_parameters``
-  services of both nodes, valid ones and invalid ones (NaN, inf, 1e308, negative, wrong types, unknown
-  names); every answer is counted (accepted / refused) and a refusal must give a reason;
-* a **probe** subscribing to the nodes' topics (reliable, deep), as the independent count of what the
-  nodes published; when the simulator reports a halt (a non-finite state after an absurd plant value it
-  accepted) the soak restores the preset's plant values and resets it, at most once a second, as an
-  operator would.
+* a **command flood**, a process of its own (``--flood-child``): ``force_command`` at ``FLOOD_HZ`` (random
+  forces, 1 in 10 NaN, +-inf or 1e308), each marked ``header.frame_id = "flood"`` and counted by its
+  publisher (a history deep enough that a slow reader does not lose them at the writer; before it exits
+  it waits until every reader has acknowledged every message);
+* a **parameter storm** from this process: ``STORM_HZ`` random runtime parameter changes through the
+  ``set_parameters`` services of both nodes, valid ones and invalid ones (NaN, inf, 1e308, negative, wrong
+  types, unknown names); every answer is counted (accepted / refused) and a refusal must give a reason;
+* a **probe** in this process taking the nodes' topics (reliable, deep, raw, in a thread of its own): the
+  header stamps, and the publishers' sequence numbers, which count what each node published; when the
+  simulator reports a halt (a non-finite state after an absurd plant value it accepted) the soak restores
+  the preset's plant values and resets it, at most once a second, as an operator would.
 
 Pass: both nodes and the recorder alive until the end and exiting 0 on SIGINT, no traceback and no
 ``[FATAL]`` in their output; no invalid value accepted and every refusal with a reason; RSS
 growth (VmRSS from /proc, median of the last three samples minus the median of the first three after the
 warm-up, a fifth of the run but at least 20 s) under 5 MB for each process; the bag complete (readable,
-metadata.yaml) with exactly the flood messages the publisher counted, and for every node topic the same
-messages as the probe over the time both were subscribed (joint_states compared stamp by stamp).
+metadata.yaml) with exactly the flood messages the publisher counted, and for every node topic every
+message published from the recorder's first one on (the writer's last sequence number, seen by the probe
+and the recorder, minus those published before discovery matched the recorder with it), the recorder
+reporting no loss (no gap in the sequence numbers, ``cartpend.record.loss`` in metadata.yaml), and every
+message the probe saw (header stamps) in the bag.
 
 Returns the usual ``run() -> dict`` of bench/run_all.py: ``processes`` (RSS rows), ``topics`` (count rows),
 ``storm`` and ``checks``.  ``python bench/bench_soak.py`` prints the tables and writes
@@ -46,7 +50,6 @@ from collections import Counter
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 
 HERE = pathlib.Path(__file__).resolve().parent
@@ -87,6 +90,137 @@ def _cpu_s(pid: int) -> float:
 
 def _stamp_ns(header) -> int:
     return header.stamp.sec * 1_000_000_000 + header.stamp.nanosec
+
+
+def _cdr_stamp_ns(data: bytes) -> int:
+    """header.stamp (ns) of a serialised message that starts with a std_msgs/Header (little-endian CDR)."""
+    if data[1] != 1:
+        raise ValueError("not little-endian CDR")
+    return int.from_bytes(data[4:8], "little", signed=True) * 1_000_000_000 + int.from_bytes(data[8:12], "little")
+
+
+def _cdr_frame_id(data: bytes) -> str:
+    """header.frame_id of a serialised message that starts with a std_msgs/Header (little-endian CDR)."""
+    n = int.from_bytes(data[12:16], "little")
+    return bytes(data[16:16 + max(0, n - 1)]).decode("utf-8", "replace")
+
+
+def _unused(_data) -> None:
+    raise AssertionError("a probe subscription was spun by an executor")
+
+
+class _TakeThread:
+    """Takes every message of ``subs`` ({topic: raw subscription of a node in no executor}) in a thread of
+    its own, all that is queued at each wake-up, and calls ``on_msg(bytes, message_info, topic)``: far less
+    work per message than an executor callback, so the probe keeps up on a loaded machine."""
+
+    def __init__(self, context, subs: dict, on_msg):
+        import threading
+
+        self._context, self._subs, self._on_msg = context, subs, on_msg
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="soak-probe", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+
+        wait_set = _rclpy.WaitSet(len(self._subs), 0, 0, 0, 0, 0, self._context.handle)
+        while not self._stop.is_set():
+            wait_set.clear_entities()
+            for sub in self._subs.values():
+                wait_set.add_subscription(sub.handle)
+            wait_set.wait(50_000_000)
+            ready = set(wait_set.get_ready_entities("subscription"))
+            for topic, sub in self._subs.items():
+                if sub.handle.pointer not in ready:
+                    continue
+                with sub.handle:
+                    while (got := sub.handle.take_message(sub.msg_type, True)) is not None:
+                        self._on_msg(got[0], got[1], topic)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=10.0)
+
+
+# ---- the command flood, a process of its own ---------------------------------------------------------
+def _flood_child(ns: str, seed: int) -> int:
+    """Publish ForceCommand on ``ns``/force_command at FLOOD_HZ until SIGINT/SIGTERM; print ``ready`` once
+    the recorder and the simulator are matched, and at the end one JSON line: sent, nonfinite, all_acked.
+
+    The publisher's history holds 20000 messages (7 s at 3 kHz): a reliable writer keeps each until every
+    matched reader has acknowledged it, so a starved recorder loses nothing here; before exiting it waits
+    until everything is acknowledged (``wait_for_all_acked``)."""
+    import rclpy
+    import rclpy.node
+    from cartpend_msgs.msg import ForceCommand
+    from rclpy.duration import Duration
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from rclpy.signals import SignalHandlerOptions
+
+    stop = {"now": False}
+
+    def on_signal(_signum, _frame):
+        stop["now"] = True
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+    node = rclpy.node.Node("soak_flood", namespace=ns)
+    pub = node.create_publisher(ForceCommand, "force_command",
+                                QoSProfile(depth=20000, history=HistoryPolicy.KEEP_LAST,
+                                           reliability=ReliabilityPolicy.RELIABLE))
+    end = time.monotonic() + 120.0
+    while pub.get_subscription_count() < 2 and time.monotonic() < end and not stop["now"]:
+        time.sleep(0.02)
+    if pub.get_subscription_count() < 2:
+        print(f"the flood publisher matched {pub.get_subscription_count()} of 2 subscriptions", flush=True)
+        return 1
+    time.sleep(1.0)                 # discovery matches each side on its own: let the readers match us too
+    print("ready", flush=True)
+    rng = random.Random(seed)
+    sent = nonfinite = 0
+    period = 1.0 / FLOOD_HZ
+    next_t = time.monotonic()
+    msg = ForceCommand()
+    msg.header.frame_id = "flood"
+    while not stop["now"]:
+        if rng.random() < 0.1:
+            msg.force = rng.choice([math.nan, math.inf, -math.inf, 1e308])
+            nonfinite += 1
+        else:
+            msg.force = rng.gauss(0.0, 30.0)
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(sent, 1_000_000_000)
+        pub.publish(msg)
+        sent += 1
+        next_t += period
+        delay = next_t - time.monotonic()
+        if delay > 0.0005:
+            time.sleep(delay)
+        elif delay < -0.1:              # far behind (a busy machine): do not burst to catch up
+            next_t = time.monotonic()
+    acked = pub.wait_for_all_acked(Duration(seconds=60))
+    print(json.dumps({"sent": sent, "nonfinite": nonfinite, "all_acked": bool(acked)}), flush=True)
+    node.destroy_node()
+    rclpy.try_shutdown()
+    return 0
+
+
+def _stop_flood(proc) -> dict:
+    """SIGINT to the flood process; its counts (``sent`` -1 if it gave none) and exit code."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+    try:
+        out, _ = proc.communicate(timeout=120)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate(timeout=10)
+    result = {"sent": -1, "nonfinite": -1, "all_acked": None}
+    for line in (out or "").splitlines():
+        if line.startswith("{"):
+            result.update(json.loads(line))
+    result["exit"] = proc.returncode
+    return result
 
 
 # ---- the parameter storm ---------------------------------------------------------------------------
@@ -138,7 +272,7 @@ def soak(seconds: float = 60.0, seed: int = 12, out_dir: pathlib.Path | None = N
     import rclpy
     import rclpy.context
     import rclpy.node
-    from cartpend_msgs.msg import ControllerStatus, ForceCommand, SimulatorStatus
+    from cartpend_msgs.msg import ControllerStatus, SimulatorStatus
     from cartpend_msgs.srv import Reset
     from geometry_msgs.msg import PointStamped
     from rcl_interfaces.srv import SetParameters
@@ -148,7 +282,9 @@ def soak(seconds: float = 60.0, seed: int = 12, out_dir: pathlib.Path | None = N
 
     from cartpend_bringup import presets
     from cartpend_bringup.cli import _node_executable
-    from cartpend_bringup.record import read_bag
+    from rclpy.serialization import deserialize_message
+
+    from cartpend_bringup.record import SequenceGaps, bag_loss
 
     rng = random.Random(seed)
     ns = f"/soak_{os.getpid()}"
@@ -156,24 +292,28 @@ def soak(seconds: float = 60.0, seed: int = 12, out_dir: pathlib.Path | None = N
     tmp = pathlib.Path(tempfile.mkdtemp(prefix="cartpend_soak_")) if out_dir is None else out_dir
     bag = tmp / "bag"
     env = dict(os.environ, PYTHONUNBUFFERED="1", FASTDDS_BUILTIN_TRANSPORTS="UDPv4")
-    logs = {name: open(tmp / f"{name}.log", "w+") for name in ("simulator", "controller", "recorder")}
+    logs = {name: open(tmp / f"{name}.log", "w+") for name in ("simulator", "controller", "recorder", "flood")}
 
     ctx = rclpy.context.Context()
     rclpy.init(context=ctx, domain_id=domain)
     node = rclpy.node.Node("soak_probe", context=ctx, namespace=ns)
     deep = QoSProfile(depth=20000, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE)
+    # the probe: raw messages (the stamp read from the CDR bytes, nothing decoded but the simulator's
+    # status) with the publisher's sequence numbers, which count what each node published
     seen = {t: [] for t in NODE_TOPICS}
+    probe_gaps = {t: SequenceGaps() for t in NODE_TOPICS}
     halted = {"now": False}
     kinds = {"joint_states": JointState, "tip_position": PointStamped, "simulator/status": SimulatorStatus,
              "controller/status": ControllerStatus}
 
-    def on_msg(m, t):
-        seen[t].append(_stamp_ns(m.header))
+    def on_msg(data, info, t):
+        seen[t].append(_cdr_stamp_ns(data))
+        probe_gaps[t].add(info.get("publication_sequence_number"), info.get("source_timestamp") or None, 1)
         if t == "simulator/status":
-            halted["now"] = bool(m.halted)
-    for t, k in kinds.items():
-        node.create_subscription(k, t, lambda m, t=t: on_msg(m, t), deep)
-    flood_pub = node.create_publisher(ForceCommand, "force_command", deep)
+            halted["now"] = bool(deserialize_message(data, SimulatorStatus).halted)
+    probe_node = rclpy.node.Node("soak_probe_topics", context=ctx, namespace=ns)   # in no executor
+    probe = _TakeThread(ctx, {t: probe_node.create_subscription(k, t, _unused, deep, raw=True)
+                              for t, k in kinds.items()}, on_msg)
     clients = {n: node.create_client(SetParameters, f"{ns}/{n}/set_parameters") for n in ("simulator", "controller")}
     reset_client = node.create_client(Reset, f"{ns}/simulator/reset")
     executor = SingleThreadedExecutor(context=ctx)
@@ -191,9 +331,10 @@ def soak(seconds: float = 60.0, seed: int = 12, out_dir: pathlib.Path | None = N
             executor.spin_once(timeout_sec=0.02)
         return pred()
 
-    # the recorder subscribes to the named topics at once: wait until it is matched with the flood
-    if not spin_until(lambda: flood_pub.get_subscription_count() >= 1, 60.0):
-        raise RuntimeError("the recorder did not subscribe to force_command")
+    # the recorder subscribes to the named topics at once: wait until it is in the graph with them
+    if not spin_until(lambda: sum(1 for _n, _ns in node.get_node_names_and_namespaces()
+                                  if _n.startswith("cartpend_record_") and _n.endswith("_recorder")) >= 1, 60.0):
+        raise RuntimeError("the recorder did not start")
     common = ["--ros-args", "--params-file", lab, "-r", f"__ns:={ns}"]
     procs["simulator"] = subprocess.Popen([_node_executable("cartpend_sim", "simulator"), *common],
                                           env=env, stdout=logs["simulator"], stderr=subprocess.STDOUT,
@@ -205,33 +346,13 @@ def soak(seconds: float = 60.0, seed: int = 12, out_dir: pathlib.Path | None = N
                                                                            for c in clients.values()), 120.0):
         raise RuntimeError(f"the nodes did not start: {[(t, len(v)) for t, v in seen.items()]}")
 
-    # flood thread: its own context-free loop, publishing through the probe node's publisher (thread safe)
-    stop = threading.Event()
-    flood = {"sent": 0, "nonfinite": 0}
-
-    def flood_loop():
-        frng = random.Random(seed + 1)
-        period = 1.0 / FLOOD_HZ
-        next_t = time.monotonic()
-        while not stop.is_set():
-            r = frng.random()
-            if r < 0.1:
-                f = frng.choice([math.nan, math.inf, -math.inf, 1e308])
-                flood["nonfinite"] += 1
-            else:
-                f = frng.gauss(0.0, 30.0)
-            msg = ForceCommand(force=f)
-            msg.header.frame_id = "flood"
-            msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(flood["sent"], 1_000_000_000)
-            flood_pub.publish(msg)
-            flood["sent"] += 1
-            next_t += period
-            delay = next_t - time.monotonic()
-            if delay > 0.0005:
-                time.sleep(delay)
-            elif delay < -0.1:              # far behind (a busy machine): do not burst to catch up
-                next_t = time.monotonic()
-
+    # the flood: a process of its own (this one's Python thread would compete with the probe and the storm)
+    procs["flood"] = subprocess.Popen([sys.executable, str(pathlib.Path(__file__).resolve()), "--flood-child", ns,
+                                       "--seed", str(seed + 1)], env=env, stdout=subprocess.PIPE,
+                                      stderr=logs["flood"], text=True, start_new_session=True)
+    ready = procs["flood"].stdout.readline().strip()
+    if ready != "ready":
+        raise RuntimeError(f"the flood process did not start: {ready!r}")
     storm = {"sent": 0, "accepted": 0, "refused": 0, "refused_without_reason": 0, "unanswered": 0,
              "invalid_accepted": 0, "halts_reset": 0}
     reset_pending = None
@@ -244,8 +365,6 @@ def soak(seconds: float = 60.0, seed: int = 12, out_dir: pathlib.Path | None = N
     t0 = time.monotonic()
     warmup = max(20.0, seconds / 5.0)
     next_storm, next_sample = t0, t0
-    flood_thread = threading.Thread(target=flood_loop, daemon=True)
-    flood_thread.start()
     died = {}
     try:
         while time.monotonic() - t0 < seconds:
@@ -294,15 +413,14 @@ def soak(seconds: float = 60.0, seed: int = 12, out_dir: pathlib.Path | None = N
             if died:
                 break
     finally:
-        stop.set()
-        flood_thread.join(timeout=5.0)
-    elapsed = time.monotonic() - t0
-    cpu = {name: _cpu_s(p.pid) for name, p in procs.items()}
+        elapsed = time.monotonic() - t0
+        cpu = {name: _cpu_s(p.pid) for name, p in procs.items()}
+        flood = _stop_flood(procs["flood"])
+    codes = {"flood": flood["exit"]}
     load = os.getloadavg()[0]
     # answers still due (a request arriving during a node's shutdown is another test: not this soak's)
     spin_until(lambda: all(f.done() for f, *_ in pending), 10.0)
     # the flood is over: the nodes stop first, the probe drains, then the recorder closes the bag
-    codes = {}
     for name in ("controller", "simulator"):
         p = procs[name]
         if p.poll() is None:
@@ -324,7 +442,9 @@ def soak(seconds: float = 60.0, seed: int = 12, out_dir: pathlib.Path | None = N
     except subprocess.TimeoutExpired:
         procs["recorder"].kill()
         codes["recorder"] = "killed after 120 s"
+    probe.stop()
     executor.shutdown(timeout_sec=1.0)
+    probe_node.destroy_node()
     node.destroy_node()
     ctx.try_shutdown()
     outputs = {}
@@ -337,42 +457,60 @@ def soak(seconds: float = 60.0, seed: int = 12, out_dir: pathlib.Path | None = N
     # ---- the bag against the counts -------------------------------------------------------------------
     bag_stamps = {t: [] for t in NODE_TOPICS}
     bag_flood = bag_other_fc = 0
-    bag_ok, bag_error = True, ""
+    bag_ok, bag_error, rec_loss = True, "", {}
     try:
-        for topic, _t, msg in read_bag(bag):
-            short = topic[len(ns) + 1:]
-            if short == "force_command":
-                if msg.header.frame_id == "flood":
-                    bag_flood += 1
-                else:
-                    bag_other_fc += 1
-            elif short in bag_stamps:
-                bag_stamps[short].append(_stamp_ns(msg.header))
+        from rosbags.rosbag2 import Reader
+        with Reader(bag) as reader:          # raw: the stamps and frame_id read from the CDR bytes
+            for conn, _t, data in reader.messages():
+                short = conn.topic[len(ns) + 1:]
+                if short == "force_command":
+                    if _cdr_frame_id(data) == "flood":
+                        bag_flood += 1
+                    else:
+                        bag_other_fc += 1
+                elif short in bag_stamps:
+                    bag_stamps[short].append(_cdr_stamp_ns(data))
         bag_ok = (bag / "metadata.yaml").is_file()
+        rec_loss = {t[len(ns) + 1:]: v for t, v in bag_loss(bag).items()}
     except Exception as exc:  # a bag that cannot be read is a failed soak, reported as such
         bag_ok, bag_error = False, f"{type(exc).__name__}: {exc}"
-    topic_rows = [{"topic": "force_command (flood)", "published": flood["sent"], "probe": "", "bag": bag_flood,
-                   "missing_in_bag": flood["sent"] - bag_flood, "extra_in_bag": ""}]
-    topics_equal = bag_flood == flood["sent"]
+    fc_loss = rec_loss.get("force_command", {})
+    topic_rows = [{"topic": "force_command (flood)", "published": flood["sent"], "before_match": 0,
+                   "bag": bag_flood, "missing_in_bag": flood["sent"] - bag_flood,
+                   "recorder_lost": fc_loss.get("lost", ""), "probe": "", "probe_lost": "", "probe_not_in_bag": ""}]
+    topics_equal = bag_flood == flood["sent"] and flood.get("all_acked") is True
     for t in NODE_TOPICS:
-        # both subscribed before the nodes started and stayed until they stopped: the same messages
-        # (compared as multisets of header stamps: a simulator reset repeats stamps)
+        # published: the writer's last sequence number (the probe's view); the recorder was subscribed
+        # before the nodes started, but discovery matches it with each writer some messages after that
+        # writer's first (before_match, from the recorder's first sequence number); every later message
+        # must be in the bag.  The probe's messages (multisets of header stamps: a reset repeats stamps)
+        # must all be in the bag too.
+        loss = rec_loss.get(t, {})
+        published = max(probe_gaps[t].last + loss.get("last", []), default=0)
+        before = loss.get("before_first", 0)
+        missing = published - before - len(bag_stamps[t])
         probe, got = Counter(seen[t]), Counter(bag_stamps[t])
-        missing, extra = sum((probe - got).values()), sum((got - probe).values())
-        topics_equal &= missing == 0 and extra == 0 and bool(seen[t])
-        topic_rows.append({"topic": t, "published": "", "probe": len(seen[t]), "bag": len(bag_stamps[t]),
-                           "missing_in_bag": missing, "extra_in_bag": extra})
-    topic_rows.append({"topic": "force_command (controller)", "published": "", "probe": "", "bag": bag_other_fc,
-                       "missing_in_bag": "", "extra_in_bag": ""})
+        not_in_bag = sum((probe - got).values())
+        topics_equal &= (missing == 0 and loss.get("lost") == 0 and not_in_bag == 0 and published > 0
+                         and probe_gaps[t].streams == 1)
+        topic_rows.append({"topic": t, "published": published, "before_match": before, "bag": len(bag_stamps[t]),
+                           "missing_in_bag": missing, "recorder_lost": loss.get("lost", ""), "probe": len(seen[t]),
+                           "probe_lost": probe_gaps[t].lost, "probe_not_in_bag": not_in_bag})
+    topic_rows.append({"topic": "force_command (controller)", "published": "", "before_match": "",
+                       "bag": bag_other_fc, "missing_in_bag": "", "recorder_lost": "", "probe": "", "probe_lost": "",
+                       "probe_not_in_bag": ""})
 
     proc_rows, rss_ok = [], True
     for name, samples in rss.items():
+        if name == "flood":            # the load generator, not a process under test
+            continue
         after = [mb for t, mb in samples if t >= warmup and math.isfinite(mb)]
         growth = statistics.median(after[-3:]) - statistics.median(after[:3]) if len(after) >= 6 else math.nan
         ok = math.isfinite(growth) and growth < RSS_LIMIT_MB
         rss_ok &= ok
         proc_rows.append({"process": name, "rss_start_MB": round(samples[0][1], 1) if samples else math.nan,
-                          "rss_after_warmup_MB": round(statistics.median(after[:3]), 2) if len(after) >= 3 else math.nan,
+                          "rss_after_warmup_MB": (round(statistics.median(after[:3]), 2) if len(after) >= 3
+                                                  else math.nan),
                           "rss_end_MB": round(statistics.median(after[-3:]), 2) if len(after) >= 3 else math.nan,
                           "growth_MB": round(growth, 3), "cpu_percent": round(100 * cpu[name] / elapsed, 1),
                           "exit": codes.get(name),
@@ -429,7 +567,10 @@ def main(argv=None) -> int:
     parser.add_argument("--keep", type=pathlib.Path, metavar="DIR",
                         help="keep the bag and the process logs in DIR (must not exist)")
     parser.add_argument("--output", type=pathlib.Path, default=HERE / "results" / "soak.json")
+    parser.add_argument("--flood-child", metavar="NS", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.flood_child:
+        return _flood_child(args.flood_child, args.seed)
     if not (math.isfinite(args.minutes) and 0.25 <= args.minutes <= 24 * 60):
         parser.error(f"--minutes must be in [0.25, 1440], got {args.minutes}")
     if args.keep is not None:
