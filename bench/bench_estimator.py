@@ -40,7 +40,7 @@ from statistics import median
 import numpy as np
 
 _HERE = Path(__file__).resolve().parent
-_TESTS = _HERE.parent / "tests" / "unit"
+_TESTS = _HERE.parent / "tests"       # the tests' _support package
 for _p in (_HERE, _TESTS):
     if str(_p) not in sys.path:
         sys.path.insert(0, str(_p))
@@ -247,7 +247,7 @@ def _closed_loop(pt, mode, seed):
 
 
 def _swingup() -> list[dict]:
-    from swingup_criterion import swingup_time
+    from _support.swingup_criterion import swingup_time
 
     rows = []
     for pname, pt in _plants().items():
@@ -277,7 +277,7 @@ SEEDS = 10
 
 def _seeds() -> list[dict]:
     """Success over SEEDS noise seeds per plant: estimator against finite differences."""
-    from swingup_criterion import swingup_time
+    from _support.swingup_criterion import swingup_time
 
     rows = []
     for pname, pt in _plants().items():

@@ -10,7 +10,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from _helpers import ros_context_discovery_off  # noqa: F401 (ros_context)
 from test_system import system, time_to_upright, upright_error  # noqa: F401 (system: the fixture)
 
 pytestmark = [pytest.mark.ros, pytest.mark.timeout(600)]   # lockstep: bounded by work, not time

@@ -15,7 +15,7 @@ import math
 import numpy as np
 import pytest
 
-from _helpers import lab_flat, parameter_overrides, ros_context_discovery_off  # noqa: F401 (ros_context)
+from _support.topic import lab_flat, parameter_overrides
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 

@@ -19,7 +19,7 @@ import threading
 
 import pytest
 
-from _helpers import executable, lab_flat, probe_context, spin_until  # noqa: F401 (probe_context)
+from _support.topic import executable, lab_flat, spin_until
 
 pytestmark = [pytest.mark.ros, pytest.mark.multiproc]
 

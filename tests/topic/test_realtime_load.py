@@ -17,7 +17,7 @@ import time
 import numpy as np
 import pytest
 
-from _helpers import executable, lab_flat, probe_context  # noqa: F401 (probe_context fixture)
+from _support.topic import executable, lab_flat
 
 pytestmark = [pytest.mark.ros, pytest.mark.multiproc, pytest.mark.slow, pytest.mark.timeout(900)]
 

@@ -3,24 +3,19 @@
 A probe node plays the controller: it answers every joint_states message with a ForceCommand stamped
 with the state's stamp (the lockstep protocol), from a policy the test chooses.  Nothing sleeps: the
 executor is spun until a predicate holds, bounded.  Physics is checked against the independent
-symbolic model (tests/unit/reference_model.py) and the kinematics formula of docs/model.md.
+symbolic model (tests/_support/reference_model.py) and the kinematics formula of docs/model.md.
 """
 from __future__ import annotations
 
 import math
-import sys
 import xml.etree.ElementTree as ET
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from cartpend_bringup.presets import load_preset
+
 pytestmark = pytest.mark.ros
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "unit"))
-
-from cartpend_bringup.presets import load_preset  # noqa: E402
-from _helpers import ros_context_discovery_off  # noqa: E402,F401  (fixture "ros_context": discovery OFF)
 
 # the lab rig's plant.* parameters (config/lab.yaml), so the arms move visibly within a few hundred periods
 LAB = {k: v for k, v in load_preset("lab")[1].items() if k.startswith("plant.")}
@@ -147,7 +142,7 @@ def latest_diag(probe, name):
 
 # ============================================================================================ contract
 def test_contract_names_units_stamps_effort_tip_and_clock(rig):
-    import reference_model as ref
+    from _support import reference_model as ref
     from cartpend_sim.model.params import PlantParams
     from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 
@@ -553,7 +548,7 @@ def _closed_loop_run(rtc, kind):
 
 
 def test_two_lockstep_runs_with_the_same_inputs_are_bit_identical(ros_context):
-    from conftest import open_ros_context
+    from _support.ros import open_ros_context
 
     first = _closed_loop_run(ros_context, "single")
     with open_ros_context(discovery="OFF") as other:

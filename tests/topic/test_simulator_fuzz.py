@@ -23,7 +23,6 @@ import math
 import numpy as np
 import pytest
 
-from _helpers import ros_context_discovery_off  # noqa: F401  (fixture "ros_context", discovery OFF)
 
 pytestmark = pytest.mark.ros
 
@@ -105,10 +104,11 @@ def test_fuzzed_parameters_commands_and_services_never_crash_publish_non_finite_
     from cartpend_sim.model.params import PlantParams
     from cartpend_sim.nodes.simulator import Simulator
     from cartpend_sim.sim_core import SimConfig
-    from conftest import spin_until
+    from _support.ros import spin_until
+    from _support.topic import lab_flat
 
     rtc = ros_context
-    lab = {k: v for k, v in __import__("_helpers").lab_flat().items() if k.startswith("plant.")}
+    lab = {k: v for k, v in lab_flat().items() if k.startswith("plant.")}
     sane = [Parameter(k, value=v) for k, v in lab.items()] + [
         Parameter("force_limit", value=40.0), Parameter("rail_length", value=1.0),
         Parameter("command_timeout", value=60.0), Parameter("end_stops", value=True),

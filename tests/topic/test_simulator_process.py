@@ -68,7 +68,7 @@ def test_lockstep_across_two_processes_and_a_clean_exit_on_sigint(multiproc_env,
     from cartpend_msgs.msg import ForceCommand
     from sensor_msgs.msg import JointState
 
-    from conftest import spin_until
+    from _support.ros import spin_until
 
     sim = subprocess.Popen([_simulator_exe(), "--ros-args", "-p", "mode:=lockstep", "-p", "command_timeout:=2.0",
                             "-p", "force_limit:=3.0", "-p", f"max_realtime_factor:={max_rtf}"], env=multiproc_env, stdout=subprocess.PIPE,

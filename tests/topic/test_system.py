@@ -17,7 +17,7 @@ import math
 import numpy as np
 import pytest
 
-from _helpers import lab_flat, parameter_overrides, ros_context_discovery_off  # noqa: F401 (ros_context)
+from _support.topic import lab_flat, parameter_overrides
 
 pytestmark = [pytest.mark.ros, pytest.mark.timeout(600)]   # lockstep: bounded by work, not time
 
@@ -365,7 +365,6 @@ def test_controller_restarted_mid_swing_swings_up_again(system):
     s.spin_wall(0.3)                                           # the plant free-runs at 0 N meanwhile
     t_restart = s.t_last()
     flat = dict(s.flat, controller="replan_swingup", control_rate=200.0, use_sim_time=True)
-    from _helpers import parameter_overrides
     s.ctrl = node_class()(context=s.rtc.context, parameter_overrides=parameter_overrides(flat))
     s.executor.add_node(s.ctrl)
     s.run_until(t_restart + 6.0)

@@ -87,7 +87,7 @@ def test_in_process_contexts_are_unreachable_from_other_processes(ros_context, t
     import subprocess
     import sys
 
-    from conftest import open_ros_context
+    from _support.ros import open_ros_context
 
     assert os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "OFF"
     domain = ros_context.domain_id
@@ -139,14 +139,14 @@ def test_reserved_domain_ids_are_distinct_nonzero_and_locked_against_other_proce
     import subprocess
     import sys
 
-    import conftest
+    from _support import isolation
 
-    held = [conftest.reserve_domain_id(check_graph=False) for _ in range(30)]
+    held = [isolation.reserve_domain_id(check_graph=False) for _ in range(30)]
     ids = [r.domain_id for r in held]
     try:
-        assert len(set(ids)) == 30 and 0 not in ids and conftest._CALLER_DOMAIN not in ids
+        assert len(set(ids)) == 30 and 0 not in ids and isolation._CALLER_DOMAIN not in ids
         assert all(1 <= d <= 232 for d in ids)
-        probe = [sys.executable, "-c", _TRY_LOCKS, str(conftest.LOCK_DIR), *map(str, ids)]
+        probe = [sys.executable, "-c", _TRY_LOCKS, str(isolation.LOCK_DIR), *map(str, ids)]
         assert subprocess.run(probe, capture_output=True, text=True, timeout=60).stdout.split() == []
     finally:
         for r in held:

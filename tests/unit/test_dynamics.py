@@ -16,7 +16,7 @@ from cartpend_sim.model import dynamics as dyn
 from cartpend_sim.model import kinematics as kin
 from cartpend_sim.model.params import PlantParams
 
-import reference_model as ref
+from _support import reference_model as ref
 
 HANDOUT = PlantParams()
 HEAVY = PlantParams(bob_mass=20.0)

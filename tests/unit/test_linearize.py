@@ -14,7 +14,7 @@ from cartpend_sim.model import dynamics as dyn
 from cartpend_sim.model.linearize import HANGING, UPRIGHT, equilibria, is_equilibrium, linearize
 from cartpend_sim.model.params import PlantParams
 
-import reference_model as ref
+from _support import reference_model as ref
 
 HANDOUT = PlantParams()
 HEAVY = PlantParams(bob_mass=20.0)

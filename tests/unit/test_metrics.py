@@ -8,7 +8,7 @@ import pytest
 
 from cartpend_control import metrics as M
 
-from swingup_criterion import swingup_time as reference_swingup_time
+from _support.swingup_criterion import swingup_time as reference_swingup_time
 
 DT = 0.005
 

@@ -24,7 +24,7 @@ from cartpend_sim.model.params import ParameterError, PlantParams  # noqa: E402
 from cartpend_control import registry  # noqa: E402
 from cartpend_control.nmpc import NMPC  # noqa: E402
 from cartpend_control.tvlqr import state_error  # noqa: E402
-from swingup_criterion import swingup_time  # noqa: E402
+from _support.swingup_criterion import swingup_time  # noqa: E402
 
 LAB = PlantParams(
     cart_mass=1.2, link1_length=0.30, link1_mass=0.10, link1_com=0.15, link1_inertia=7.5e-4,

@@ -14,7 +14,7 @@ import pytest
 
 from cartpend_sim.model.params import ParameterError, PlantParams, load_ros_params
 
-import reference_model as ref
+from _support import reference_model as ref
 
 # The handout's reference run (docs/model.md): m_C = 200 kg, m_B = 2 kg, L1 = L2 = 1 m, Gz = 1 kg m^2,
 # G = 10 m/s^2, beta_C = 0, beta_A = beta_B = 10, k_A = k_B = 0; massless arms.

@@ -29,7 +29,7 @@ from cartpend_control import registry  # noqa: E402
 from cartpend_control.mintime import MinTimePlanner, solve_min_time, upright_ends  # noqa: E402
 from cartpend_control.replan import ReplanSwingup  # noqa: E402
 from cartpend_control.trajopt import TrajectoryOptimizationError  # noqa: E402
-from swingup_criterion import swingup_time  # noqa: E402
+from _support.swingup_criterion import swingup_time  # noqa: E402
 
 LAB = PlantParams(
     cart_mass=1.2, link1_length=0.30, link1_mass=0.10, link1_com=0.15, link1_inertia=7.5e-4,

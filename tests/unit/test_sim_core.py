@@ -21,7 +21,7 @@ from cartpend_sim.sim_core import (WATCHDOG_OK, WATCHDOG_TRIPPED, WATCHDOG_WAITI
                                    LockstepPacer, RealtimeSchedule, SimConfig, SimCore, sleep_until_ns)
 from cartpend_sim.urdf import robot_description
 
-import reference_model as ref
+from _support import reference_model as ref
 
 # The lab preset (config/lab.yaml): a tabletop rig.
 LAB = load_preset("lab")[0]

@@ -22,7 +22,7 @@ from cartpend_control.base import wrap_angle
 from cartpend_control.design import estimate_roa_level, pendulum_energy, sample_ellipsoid, upright_energy
 from cartpend_control.registry import make_controller
 from cartpend_control.swingup import EnergySwingup
-from swingup_criterion import swingup_time  # noqa: E402
+from _support.swingup_criterion import swingup_time  # noqa: E402
 
 LAB = load_preset("lab")[0]
 RAIL, FLIM, DT = 1.0, 40.0, 0.005

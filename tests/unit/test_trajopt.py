@@ -26,7 +26,7 @@ from cartpend_control import trajopt  # noqa: E402
 from cartpend_control.trajopt import (  # noqa: E402
     TrajectoryOptimizationError, TrajoptSwingup, casadi_model, solve_count, solve_swingup)
 from cartpend_control.tvlqr import dlqr, state_error, tvlqr, zoh_discretize  # noqa: E402
-from swingup_criterion import swingup_time  # noqa: E402
+from _support.swingup_criterion import swingup_time  # noqa: E402
 
 LAB = PlantParams(
     cart_mass=1.2, link1_length=0.30, link1_mass=0.10, link1_com=0.15, link1_inertia=7.5e-4,

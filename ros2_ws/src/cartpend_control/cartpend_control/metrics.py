@@ -16,7 +16,7 @@ the benchmarks):
 Integrals are the left Riemann sums of the sampled signals, ``sum_k g(x_k, f_k) dt``: exact for the
 force terms under the zero-order hold, and the same rule as the benchmarks' ``energy_used_J``.
 
-Swing-up criterion (the project's, tests/unit/swingup_criterion.py): the swing-up time is the first
+Swing-up criterion (the project's, tests/_support/swingup_criterion.py): the swing-up time is the first
 sample time from which ``|wrap(q2 - pi)|`` and ``|wrap(q3)|`` stay below ``tol`` (0.05 rad) for
 ``hold`` (2 s) (inf if never). The leaderboards' own criterion is a height threshold on the bob that
 must hold to the end; :func:`run_metrics` reports both ways of ending upright: ``upright_at_end``
