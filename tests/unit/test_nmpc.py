@@ -173,7 +173,7 @@ def test_deviation_fault_is_latched_until_reset(ctrl):
 @pytest.mark.parametrize("params, words", [
     ({"nmpc.interval": 0.007}, "multiple of the control period"),
     ({"nmpc.rail_margin": 0.6}, "rail_margin"),
-    ({"nmpc.intervals": 1}, ">= 2"),
+    ({"nmpc.intervals": 1}, "nmpc.intervals must be an integer.*2"),
     ({"nmpc.tol": 0.0}, "> 0"),
     ({"nmpc.horizon": 1.0}, "valid names"),
     ({"nmpc.latency": DT}, "must be < the control period"),

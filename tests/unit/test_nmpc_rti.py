@@ -242,10 +242,10 @@ def test_deviation_fault_is_latched_until_reset(rti):
 
 
 @pytest.mark.parametrize("params, words", [
-    ({"nmpc_rti.qp_solver": "gurobi"}, "one of qpoases, daqp, qrqp"),
+    ({"nmpc_rti.qp_solver": "gurobi"}, "nmpc_rti.qp_solver must be one of qpoases.*daqp.*qrqp"),
     ({"nmpc_rti.interval": 0.007}, "multiple of the control period"),
-    ({"nmpc_rti.iterations": 0}, ">= 1"),
-    ({"nmpc_rti.compiled": "yes"}, "bool"),
+    ({"nmpc_rti.iterations": 0}, "nmpc_rti.iterations must be an integer.*1"),
+    ({"nmpc_rti.compiled": "yes"}, "nmpc_rti.compiled must be"),
     ({"nmpc_rti.latency": DT}, "must be < the control period"),
     ({"nmpc_rti.tol": 1e-6}, "valid names"),
 ])
@@ -258,3 +258,34 @@ def test_no_c_compiler_is_a_clear_error(monkeypatch):
     monkeypatch.setattr(rti_module, "_c_compiler", lambda: None)
     with pytest.raises(ParameterError, match="nmpc_rti.compiled: true needs a C compiler"):
         NMPCRTI(LAB, {}, **KW)
+
+
+def test_states_off_the_control_grid_give_no_force_chatter(rti):
+    # the realtime node calls at the state's stamp plus a varying latency, so (t - t0) / dt is not
+    # an integer: the reference is taken at that time (interpolated) and the prepared QP corrected
+    # for it.  With the nearest step's reference instead, a state up to dt / 2 out of time with the
+    # reference is a tracking error the swing-up gains turn into +-5 N of chatter.  Compared here:
+    # the successive force changes of the same swing-up called on the grid and 0..4 ms off it
+    # (the state predicted to the call time by the plant itself)
+    from cartpend_sim.integrate.stepper import rk4_step
+
+    stops = EndStops.for_plant(LAB, RAIL)
+    rng = np.random.default_rng(7)
+
+    def run(jitter):
+        x, us = np.zeros(6), [0.0]
+        rti.reset(0.0, x.copy())
+        for k in range(400):
+            h = rng.uniform(0.0, 0.004) if jitter else 0.0
+            xp = x.copy()
+            for _ in range(4):
+                xp = rk4_step(LAB, xp, us[-1], h / 4, stops)
+            us.append(rti(k * DT + h, xp))
+            for _ in range(5):
+                x = rk4_step(LAB, x, us[-1], DT / 5, stops)
+        return np.std(np.diff(us[2:])), x
+
+    smooth, _ = run(False)
+    jittered, x_end = run(True)
+    assert rti.status().phase == "swingup" and rti.solver_failures == 0
+    assert jittered < 1.3 * smooth, (jittered, smooth)

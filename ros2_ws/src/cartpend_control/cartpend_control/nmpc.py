@@ -121,7 +121,7 @@ PROBLEM_PARAMS = {
 class TrackingMPC(Controller):
     """What ``nmpc`` and ``nmpc_rti`` share: the reference (the ``trajopt_swingup`` nominal and its
     TVLQR, then upright), the horizon's grid, the phases, the deviation fault and the latency
-    prediction.  Subclasses implement ``_solve(x0, xr, ur, P, j)`` (the force for this period).
+    prediction.  Subclasses implement ``_solve(x0, xr, ur, P, s)`` (the force for this period).
 
     Attributes
     ----------
@@ -166,6 +166,7 @@ class TrackingMPC(Controller):
         self.lengths = np.r_[self.dt, np.full(N - 1, pr["interval"])]
         #: reference step of each knot, relative to the current step
         self._offsets = np.r_[0, 1 + self._stride * np.arange(N)]
+        self._spans = np.diff(self._offsets).astype(float)
         # the reference (with one period of padding past the end: upright, zero force, P_final)
         plan = ref.plan
         n = plan.n_steps
@@ -202,16 +203,24 @@ class TrackingMPC(Controller):
     def _reset_solver(self) -> None:
         """Forget the warm start (subclasses)."""
 
-    def reference_at(self, j: int):
-        """(x*, u*, P) of the problem at reference step j: knot states (N + 1, 6), interval
-        forces (N,), terminal cost (6, 6); past the nominal's end, upright at rest."""
+    def reference_at(self, j: int, frac: float = 0.0):
+        """(x*, u*, P) of the problem at reference step j (+ frac of a step, 0 <= frac < 1: a state
+        off the control grid): knot states (N + 1, 6), interval forces (N,), terminal cost (6, 6),
+        linear in time between the steps; past the nominal's end, upright at rest."""
         if self._balancing:
-            j = self._n_steps
+            j, frac = self._n_steps, 0.0
         j = min(max(int(j), 0), self._n_steps)
         idx = j + self._offsets
         xr = self._x_ref[idx]
-        ur = (self._u_cum[idx[1:]] - self._u_cum[idx[:-1]]) / np.diff(idx)
-        return xr, ur, self._P_ref[idx[-1]]
+        ur = (self._u_cum[idx[1:]] - self._u_cum[idx[:-1]]) / self._spans
+        P = self._P_ref[idx[-1]]
+        if frac > 0.0 and j < self._n_steps:
+            # compared with the nearest step's reference, a state up to dt / 2 out of time with it
+            # is a tracking error that the swing-up's large gains turn into force chatter
+            xr = xr + frac * (self._x_ref[idx + 1] - xr)
+            ur = ur + frac * ((self._u_cum[idx[1:] + 1] - self._u_cum[idx[:-1] + 1]) / self._spans - ur)
+            P = P + frac * (self._P_ref[idx[-1] + 1] - P)
+        return xr, ur, P
 
     def _control(self, t: float, x: np.ndarray) -> float:
         if self._t0 is None:
@@ -227,10 +236,15 @@ class TrackingMPC(Controller):
             x = np.asarray(self._latency_flow(x, self._u_acting), dtype=float).ravel()
             if not np.all(np.isfinite(x)):
                 raise FloatingPointError(f"{self.name}: the latency prediction is not finite")
-        j = int(round((t + latency - self._t0) / self.dt))
+        s = (t + latency - self._t0) / self.dt           # time in control periods
+        j = int(math.floor(s + 1e-9))
+        frac = s - j
+        if frac < 1e-6 or frac > 1.0 - 1e-6:             # on the grid (offline, lockstep)
+            j, frac = int(round(s)), 0.0
+            s = float(j)
         if j >= self._n_steps:
             self._balancing = True
-        xr, ur, P = self.reference_at(j)
+        xr, ur, P = self.reference_at(j, frac)
         e = state_error(x, xr[0])
         lim = self.params["max_deviation"]
         if np.max(np.abs(e[1:3])) > lim:
@@ -242,10 +256,13 @@ class TrackingMPC(Controller):
             self._u_acting = 0.0
             return 0.0
         self._phase = "balance" if self._balancing else "swingup"
-        self._u_acting = self._solve(xr[0] + e, xr, ur, P, j)
+        self._u_acting = self._solve(xr[0] + e, xr, ur, P, s)
         return self._u_acting
 
-    def _solve(self, x0, xr, ur, P, j: int) -> float:
+    def _solve(self, x0, xr, ur, P, s: float) -> float:
+        """The force for this period from x0 (unwrapped to the reference), the reference
+        (``reference_at``) and the time s in control periods since reset (an integer on the
+        grid)."""
         raise NotImplementedError
 
 
@@ -345,7 +362,7 @@ class NMPC(TrackingMPC):
         idx = np.clip(np.searchsorted(t_prev, t_new[:-1], side="right") - 1, 0, N - 1)
         return np.r_[X.ravel(order="F"), U_prev[idx], np.zeros(N)]
 
-    def _solve(self, x0, xr, ur, P, j: int) -> float:
+    def _solve(self, x0, xr, ur, P, s: float) -> float:
         N, nx = self._N, self._nx
         lbx, ubx = self._lbx.copy(), self._ubx.copy()
         lbx[:6] = ubx[:6] = x0

@@ -182,12 +182,13 @@ class NMPCRTI(TrackingMPC):
         self._Xr, self._Ur, self._P, self._shift = F(6, N + 1), F(N), F(6, 6), F(1)
         # the condensed QP's data
         self._qp = [F(nz, nz), F(nz), F(nz, 6), F(N, N), F(N, 6), F(N), F(6 * N, N), F(6 * N, 6),
-                    F(6 * N)]
+                    F(6 * N), F(nz, 6 * N)]
         self._x0, self._ok, self._step = F(6), F(1), F(1)
+        self._dXr, self._dUr = F(6, N), F(N)
         self._prepare = _Buffered(prepare, [self._X, self._U, self._Xr, self._Ur, self._P,
                                             self._shift], [self._Xb, self._Ub] + self._qp)
-        self._feedback = _Buffered(feedback, [self._x0, self._Xb, self._Ub] + self._qp,
-                                   [self._X, self._U, self._ok, self._step])
+        self._feedback = _Buffered(feedback, [self._x0, self._Xb, self._Ub] + self._qp
+                                   + [self._dXr, self._dUr], [self._X, self._U, self._ok, self._step])
         self.reset(0.0, np.zeros(6))
         self._t0 = None          # until reset() is called, the first call resets at its own t and x
 
@@ -252,17 +253,19 @@ class NMPCRTI(TrackingMPC):
         Gxu = 2.0 * (WG.T @ Phall)
         rows = list(range(0, 6 * N, 6))                      # q1 of knots 1..N
         G1, R1, qc0 = Gall[rows, :], Phall[rows, :], call[rows] + Xb[0, 1:].T
+        Gtu = 2.0 * WG.T                                      # d g / d vec(Xr[:, 1:]) = -Gt
         if rail:
             H = ca.diagcat(Hu, ca.MX(ca.DM.eye(N) * _SLACK_HESSIAN))
             g0 = ca.vertcat(gu, ca.DM.ones(N) * self.params["rail_penalty"])
             Gx = ca.vertcat(Gxu, ca.MX(N, 6))
+            Gt = ca.vertcat(Gtu, ca.MX(N, 6 * N))
         else:
-            H, g0, Gx = Hu, gu, Gxu
+            H, g0, Gx, Gt = Hu, gu, Gxu, Gtu
         prepare = ca.Function(
             "nmpc_rti_prepare", [X, U, Xr, Ur, P, shift],
-            [ca.densify(v) for v in (Xb, Ub, H, g0, Gx, G1, R1, qc0, Gall, Phall, call)],
+            [ca.densify(v) for v in (Xb, Ub, H, g0, Gx, G1, R1, qc0, Gall, Phall, call, Gt)],
             ["X", "U", "Xr", "Ur", "P", "shift"],
-            ["Xb", "Ub", "H", "g0", "Gx", "G1", "R1", "qc0", "Gall", "Phall", "call"])
+            ["Xb", "Ub", "H", "g0", "Gx", "G1", "R1", "qc0", "Gall", "Phall", "call", "Gt"])
 
         # --- feedback: the QP at the new state, and the new solution
         x0 = ca.MX.sym("x0", 6)
@@ -272,8 +275,12 @@ class NMPCRTI(TrackingMPC):
         G1_, R1_, qc0_ = ca.MX.sym("G1", N, N), ca.MX.sym("R1", N, 6), ca.MX.sym("qc0", N)
         Gall_, Phall_ = ca.MX.sym("Gall", 6 * N, N), ca.MX.sym("Phall", 6 * N, 6)
         call_ = ca.MX.sym("call", 6 * N)
+        Gt_ = ca.MX.sym("Gt", nz, 6 * N)
+        dXr, dUr = ca.MX.sym("dXr", 6 * N), ca.MX.sym("dUr", N)   # reference now - prepared
         dx0 = x0 - Xb_[:, 0]
-        g = g0_ + Gx_ @ dx0
+        g = g0_ + Gx_ @ dx0 - Gt_ @ dXr
+        g_u = -2.0 * wR * dUr
+        g = g - (ca.vertcat(g_u, ca.MX(N, 1)) if rail else g_u)
         Fl = self.force_limit
         lbu, ubu = -Fl - Ub_, Fl - Ub_
         if rail:
@@ -311,46 +318,64 @@ class NMPCRTI(TrackingMPC):
         step = ca.fmax(ca.norm_inf(du), ca.norm_inf(dX))
         feedback = ca.Function(
             "nmpc_rti_feedback",
-            [x0, Xb_, Ub_, H_, g0_, Gx_, G1_, R1_, qc0_, Gall_, Phall_, call_],
+            [x0, Xb_, Ub_, H_, g0_, Gx_, G1_, R1_, qc0_, Gall_, Phall_, call_, Gt_, dXr, dUr],
             [Xn, Un, ok, step])
         return prepare, feedback
 
     # -- the iteration -----------------------------------------------------
     def _reset_solver(self) -> None:
         self._warm = False
-        self._j_prep = None
+        self._s_prep = self._s_sol = None
         self.last_solve: RTIInfo | None = None
 
-    def _prepare_at(self, j: int, shift: bool) -> None:
-        xr, ur, P = self.reference_at(j)
+    def _prepare_at(self, s: float, shift: bool) -> None:
+        j = int(math.floor(s + 1e-9))
+        frac = s - j if s - j > 1e-6 else 0.0
+        xr, ur, P = self.reference_at(j, frac)
         self._Xr[...] = xr.T
         self._Ur[...] = ur
         self._P[...] = P
         self._shift[0] = 1.0 if shift else 0.0
         self._prepare.call()
-        self._j_prep = j
+        self._s_prep = s
 
-    def _solve(self, x0, xr, ur, P, j: int) -> float:
+    def _solve(self, x0, xr, ur, P, s: float) -> float:
         started = time.perf_counter()
+        m = int(round(s - self._s_sol)) if self._warm else 0
+        if self._warm and m > int(self._offsets[-1]):
+            self._warm = False           # further than the horizon since the last solution
         if not self._warm:
             # cold start: the reference with the measured state first, SQP steps at this state
             X = xr.T.copy()
             X[:, 0] = x0
             self._X[...] = X
             self._U[...] = np.clip(ur, -self.force_limit, self.force_limit)
-            self._prepare_at(j, shift=False)
+            self._prepare_at(s, shift=False)
             steps = int(self.params["initial_iterations"])
         else:
-            if self._j_prep != j:
-                # not the step prepared for (the same step again, or a jump): linearise the last
-                # solution at this step, unshifted
-                self._prepare_at(j, shift=False)
+            if m <= 0:
+                # the same step again (or an earlier one): linearise the last solution, unshifted
+                self._prepare_at(s, shift=False)
+            else:
+                # m periods since the last solution (the node's call times jitter about its grid):
+                # the preparation shifted it by one, shift it by the others
+                for _ in range(m - 1):
+                    self._X[...] = self._Xb
+                    self._U[...] = self._Ub
+                    self._prepare_at(s, shift=True)
             steps = int(self.params["iterations"])
+        # the reference now against the prepared one (nonzero off the grid: a realtime state's
+        # time jitters about the control grid): a correction of the gradient, exact in the QP but
+        # for the terminal weight, which stays the prepared one
+        self._dXr[...] = xr[1:].T - self._Xr[:, 1:]
+        self._dUr[...] = ur - self._Ur
         self._x0[...] = x0
         ok, done, step = True, 0, math.nan
         for it in range(steps):
             if it > 0:
-                self._prepare_at(j, shift=False)
+                self._prepare_at(s, shift=False)
+                self._dXr[...] = 0.0
+                self._dUr[...] = 0.0
             self._feedback.call()
             done += 1
             step = float(self._step[0])
@@ -387,7 +412,8 @@ class NMPCRTI(TrackingMPC):
         self.prediction = self._X.T.copy()
         self.plan = self._U.copy()
         # preparation for the next period: the solution shifted by one period, at step j + 1
-        self._prepare_at(j + 1, shift=True)
+        self._s_sol = s
+        self._prepare_at(s + 1.0, shift=True)
         done_at = time.perf_counter()
         self.last_solve = RTIInfo(ok, done, fed - started, done_at - fed, step)
         return u
