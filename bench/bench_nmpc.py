@@ -3,8 +3,8 @@
 Run through ``bench/run_all.py nmpc`` (part of ``make bench``; about 15 min on 2 cores, the Monte
 Carlo is 200 runs of a 9 ms solve per 5 ms period) or alone: ``python bench/bench_nmpc.py [--runs N]
 [--workers W] [--seed S] [--monte-carlo-only]`` (after ``. ./env.sh``).  Nothing here is a test.
-The conventions and the Monte Carlo draws are those of bench/bench_trajopt.py (RK4 at 1 kHz with the rail end stops, control
-every 5 ms, force held; +-10 % in every nonzero plant parameter, measurement noise, one period of
+The conventions and the Monte Carlo draws are those of bench/bench_trajopt.py (RK4 at 1 kHz with the rail
+end stops, control every 5 ms, force held; +-10 % in every nonzero plant parameter, measurement noise, one period of
 delay, seed 20251213): run i here meets the same plant and the same noise as run i there.
 
 Tables

@@ -160,6 +160,11 @@ def random_states(lab, runs: int = 30, seed: int = 11, t_final: float = 6.0) -> 
     return summary, rows
 
 
+#: s, length of a full-controller Monte Carlo run (cartpend evaluate's default): the 2.5 s criterion
+#: plus the 2 s hold of the swing-up time fit in it
+MC_T_FINAL = 4.6
+
+
 def monte_carlo(lab, runs: int = 40, seed: int = 20251213, params=None, label="default") -> dict:
     c = ReplanSwingup(lab, dict(params or {}), dt=DT, force_limit=LAB_FORCE, rail_length=LAB_RAIL)
     rng = np.random.default_rng(seed)
@@ -167,7 +172,8 @@ def monte_carlo(lab, runs: int = 40, seed: int = 20251213, params=None, label="d
     for _ in range(runs):
         p = perturbed(lab, rng, 0.10)
         c.plans.clear()
-        x, f = closed_loop(p, c, c.rest_solution.duration + 3.0, force_limit=LAB_FORCE, rail=LAB_RAIL,
+        # 4.6 s as cartpend evaluate: a swing-up by 2.5 s (after a re-plan) and its 2 s hold fit in
+        x, f = closed_loop(p, c, MC_T_FINAL, force_limit=LAB_FORCE, rail=LAB_RAIL,
                            noise=NOISE_SIGMA, delay=1, rng=rng)
         ts.append(swingup_time(x))
         on_rail.append(np.max(np.abs(x[:, 0])) < LAB_RAIL / 2)
@@ -184,42 +190,153 @@ def monte_carlo(lab, runs: int = 40, seed: int = 20251213, params=None, label="d
             "runs_with_replans": int(np.sum(np.array(replans) > 0))}
 
 
-def tradeoff(lab, fractions=(0.6, 0.7, 0.8, 0.9), runs: int = 60, png: Path | None = None) -> list:
+class RestPlanTracker:
+    """The tracking law of replan_swingup's ``track`` mode alone, on its rest plan, with no re-plan:
+    u = u*_k - K_k (x - x*_k) along the plan (TVLQR), then the upright LQR of the plan's end.  What the
+    trade-off measures: how well the plan is tracked near the force limit (a run that loses the plan
+    stays lost), at the cost of a plain loop (no IPOPT), so that 200 runs per point are affordable."""
+
+    name = "rest_plan_tvlqr"
+
+    def __init__(self, ctrl: ReplanSwingup):
+        self.plan, self.dt, self.limit = ctrl.rest_plan, ctrl.dt, ctrl.force_limit
+
+    def reset(self, t0, x0):
+        self._t0 = float(t0)
+
+    def __call__(self, t, x):
+        from cartpend_control.tvlqr import state_error
+        j = int(round((t - self._t0) / self.dt))
+        if j < self.plan.n_steps:
+            u = self.plan.u[j] - (self.plan.K[j] @ state_error(x, self.plan.x[j]))[0]
+        else:
+            u = -(self.plan.K_final @ state_error(x, self.plan.x[-1]))[0]
+        return float(min(max(u, -self.limit), self.limit))
+
+
+def tracking_mc(lab, ctrl, runs: int, seed: int = 20251213) -> dict:
+    """Monte Carlo of the tracking law alone (RestPlanTracker), the draws of monte_carlo()."""
+    tr = RestPlanTracker(ctrl)
+    rng = np.random.default_rng(seed)
+    ts, on_rail = [], []
+    for _ in range(runs):
+        p = perturbed(lab, rng, 0.10)
+        x, f = closed_loop(p, tr, ctrl.rest_solution.duration + 3.0, force_limit=LAB_FORCE, rail=LAB_RAIL,
+                           noise=NOISE_SIGMA, delay=1, rng=rng)
+        ts.append(swingup_time(x))
+        on_rail.append(np.max(np.abs(x[:, 0])) < LAB_RAIL / 2)
+    ts, on_rail = np.array(ts), np.array(on_rail)
+    ok = (ts <= 2.5) & on_rail
+    fin = ts[np.isfinite(ts)]
+    lo, hi = metrics.wilson_interval(int(ok.sum()), runs)
+    return {"runs": runs, "success_rate": float(ok.mean()), "wilson95": f"[{lo:.3f}, {hi:.3f}]",
+            "swingup_median_s": float(np.median(fin)) if fin.size else math.nan}
+
+
+#: (label, replan_swingup parameters) of the trade-off's points; "trajopt_swingup" is the reference:
+#: that controller itself (fixed 2 s, minimum effort, the same TVLQR law) in the same loop
+TRADEOFF_POINTS = [(f"force_fraction {ff:g}", {"replan_swingup.force_fraction": ff})
+                   for ff in (1.0, 0.9, 0.8, 0.7, 0.6, 0.5, 0.45, 0.4)] + [
+    ("force_fraction 0.8, cart_end free", {"replan_swingup.cart_end": "free"}),
+    ("trajopt_swingup", None),
+    ("force_fraction 0.8, rail_margin 0.2", {"replan_swingup.rail_margin": 0.2}),
+    ("force_fraction 0.5, cart_end free", {"replan_swingup.force_fraction": 0.5,
+                                           "replan_swingup.cart_end": "free"})]
+
+
+def tradeoff_point(lab, label, params, runs: int, t_min_s: float) -> dict:
+    """One point of the trade-off: the rest plan (T, end, force bound), the nominal swing-up of the
+    controller, and the Monte Carlo success of its tracking law alone (tracking_mc); for
+    ``trajopt_swingup`` the controller itself in the Monte Carlo loop."""
+    if params is None:
+        c = make_controller(label, {}, lab, dt=DT, force_limit=LAB_FORCE, rail_length=LAB_RAIL)
+        T = c.plan.duration
+        x, f = closed_loop(lab, c, T + 3.0, force_limit=LAB_FORCE, rail=LAB_RAIL)
+        nom = swingup_time(x)
+        rng = np.random.default_rng(20251213)
+        ts, ok = [], []
+        for _ in range(runs):
+            p = perturbed(lab, rng, 0.10)
+            x, f = closed_loop(p, c, T + 3.0, force_limit=LAB_FORCE, rail=LAB_RAIL, noise=NOISE_SIGMA,
+                               delay=1, rng=rng)
+            ts.append(swingup_time(x))
+            ok.append(ts[-1] <= 2.5 and np.max(np.abs(x[:, 0])) < LAB_RAIL / 2)
+        ts = np.array(ts)
+        lo, hi = metrics.wilson_interval(int(np.sum(ok)), runs)
+        fin = ts[np.isfinite(ts)]
+        mc = {"runs": runs, "success_rate": float(np.mean(ok)), "wilson95": f"[{lo:.3f}, {hi:.3f}]",
+              "swingup_median_s": float(np.median(fin)) if fin.size else math.nan}
+        end, bound = "[3.142 0.]", float(c.params["force_fraction"]) * LAB_FORCE \
+            if "force_fraction" in c.params else math.nan
+    else:
+        try:
+            c = ReplanSwingup(lab, dict(params), dt=DT, force_limit=LAB_FORCE, rail_length=LAB_RAIL)
+        except TrajectoryOptimizationError as exc:
+            return {"point": label, "plan_T_s": math.nan, "error": str(exc)[:160]}
+        rep = c.rest_solution.settings["report"]
+        T, end, bound = c.rest_solution.duration, str(np.round(rep["end"], 3)), rep["force_bound"]
+        x, f = closed_loop(lab, c, T + 3.0, force_limit=LAB_FORCE, rail=LAB_RAIL)
+        nom = swingup_time(x)
+        mc = tracking_mc(lab, c, runs)
+    return {"point": label, "plan_T_s": T, "plan_end": end, "force_bound_N": bound,
+            "nominal_swingup_s": nom, "ratio_to_T_min": nom / t_min_s, "mc_runs": mc["runs"],
+            "mc_success": mc["success_rate"], "mc_wilson95": mc["wilson95"],
+            "mc_swingup_median_s": mc["swingup_median_s"]}
+
+
+def plot_tradeoff(rows, png: Path) -> None:
+    """Monte Carlo success (Wilson 95 % bars) against the nominal swing-up time."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(6.6, 4.4))
+    pts = [r for r in rows if math.isfinite(r.get("nominal_swingup_s", math.nan))]
+    line = sorted((r for r in pts if r["point"].startswith("force_fraction")
+                   and "," not in r["point"]), key=lambda r: r["nominal_swingup_s"])
+    for r in pts:
+        lo, hi = (float(v) for v in r["mc_wilson95"].strip("[]").split(","))
+        y = 100 * r["mc_success"]
+        ref = r["point"] == "trajopt_swingup"
+        ax.errorbar(r["nominal_swingup_s"], y, yerr=[[y - 100 * lo], [100 * hi - y]],
+                    fmt="*" if ref else "o", ms=9 if ref else 5, capsize=3,
+                    color="0.4" if ref else ("C1" if "," in r["point"] else "C0"))
+        ax.annotate(r["point"].replace("force_fraction ", "ff ").replace("trajopt_swingup",
+                    "trajopt_swingup (2 s, min. effort)"), (r["nominal_swingup_s"], y),
+                    textcoords="offset points", xytext=(5, 4), fontsize=7)
+    ax.plot([r["nominal_swingup_s"] for r in line], [100 * r["mc_success"] for r in line], "-",
+            color="C0", lw=0.8)
+    ax.axhline(95, color="C3", ls="--", lw=0.8, label="target: 95 % success")
+    ax.axvline(0.85, color="C2", ls="--", lw=0.8, label="target: nominal <= 0.85 s")
+    ax.set_xlabel("nominal swing-up time (s), lab, from hanging at rest")
+    ax.set_ylabel(f"Monte Carlo success (%), {pts[0]['mc_runs']} runs, Wilson 95 %")
+    ax.set_title("replan_swingup rest plans tracked by TVLQR (no re-plan): headroom trade-off",
+                 fontsize=9)
+    ax.legend(fontsize=7, loc="center left")
+    fig.tight_layout()
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+
+
+def tradeoff(lab, points=None, runs: int = 200, png: Path | None = None, t_min_s: float = 0.6793) -> list:
+    """Every point of TRADEOFF_POINTS (tradeoff_point), and the PNG (plot_tradeoff)."""
     rows = []
-    for ff in fractions:
-        row = monte_carlo(lab, runs=runs, params={"replan_swingup.force_fraction": ff},
-                          label=f"force_fraction {ff:g}")
-        c = ReplanSwingup(lab, {"replan_swingup.force_fraction": ff}, dt=DT, force_limit=LAB_FORCE,
-                          rail_length=LAB_RAIL)
-        x, f = closed_loop(lab, c, c.rest_solution.duration + 3.0, force_limit=LAB_FORCE, rail=LAB_RAIL)
-        row["nominal_swingup_s"] = swingup_time(x)
-        rows.append(row)
+    for label, params in (points or TRADEOFF_POINTS):
+        rows.append(tradeoff_point(lab, label, params, runs, t_min_s))
+        print(rows[-1], flush=True)
     if png is not None:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-        fig, ax = plt.subplots(figsize=(6, 4))
-        for r in rows:
-            ax.errorbar(r["swingup_median_s"], 100 * r["success_rate"], fmt="o", color="C0")
-            ax.annotate(f"{r['force_fraction']:g} x 40 N", (r["swingup_median_s"], 100 * r["success_rate"]),
-                        textcoords="offset points", xytext=(6, 4), fontsize=8)
-        ax.plot([r["swingup_median_s"] for r in rows], [100 * r["success_rate"] for r in rows], "-", color="C0")
-        ax.axhline(95, color="C3", ls="--", lw=0.8, label="target 95 %")
-        ax.axvline(1.0, color="C2", ls="--", lw=0.8, label="target median 1.0 s")
-        ax.set_xlabel("median swing-up time (s), Monte Carlo")
-        ax.set_ylabel(f"success (%), {rows[0]['runs']} runs each")
-        ax.set_title("replan_swingup on lab: force headroom trade-off")
-        ax.legend(fontsize=8)
-        fig.tight_layout()
-        fig.savefig(png, dpi=110)
-        plt.close(fig)
+        plot_tradeoff(rows, png)
     return rows
 
 
 def leaderboard(lab, t_min_s: float) -> list[dict]:
     rows = []
-    for name in ("energy_swingup", "trajopt_swingup", "nmpc", "replan_swingup"):
-        c = make_controller(name, {}, lab, dt=DT, force_limit=LAB_FORCE, rail_length=LAB_RAIL)
+    from cartpend_control.registry import ControllerUnavailableError
+    for name in ("energy_swingup", "trajopt_swingup", "nmpc", "nmpc_rti", "replan_swingup"):
+        try:
+            c = make_controller(name, {}, lab, dt=DT, force_limit=LAB_FORCE, rail_length=LAB_RAIL)
+        except (ControllerUnavailableError, ValueError) as exc:     # not registered or not built
+            rows.append({"controller": name, "success": f"unavailable: {str(exc)[:60]}"})
+            continue
         t_final = 8.0 if name == "energy_swingup" else 5.0
         x, f = closed_loop(lab, c, t_final, force_limit=LAB_FORCE, rail=LAB_RAIL)
         m = metrics.run_metrics(x, f, DT, force_limit=LAB_FORCE, rail_length=LAB_RAIL, criterion="final")
@@ -256,7 +373,7 @@ def run(tables=None) -> dict:
             if "monte_carlo" in tables:
                 out["monte_carlo"] = [monte_carlo(lab)]
             if "tradeoff" in tables:
-                out["tradeoff"] = tradeoff(lab, png=_ROOT / "docs" / "planner_tradeoff.png")
+                out["tradeoff"] = tradeoff(lab, png=_ROOT / "docs" / "planner_tradeoff.png", t_min_s=t_min_s)
             if "leaderboard" in tables:
                 out["leaderboard"] = leaderboard(lab, t_min_s)
         finally:

@@ -219,7 +219,8 @@ def closed_loop(controller_cmd: list[str], *, driver_seed: int | None, hogs: int
     logs = tempfile.mkdtemp(prefix="bench_rt_")
     try:
         for _ in range(hogs):
-            hog_procs.append(subprocess.Popen([sys.executable, "-S", "-c", "while True: pass"], stderr=subprocess.DEVNULL))
+            hog_procs.append(subprocess.Popen([sys.executable, "-S", "-c", "while True: pass"],
+                                              stderr=subprocess.DEVNULL))
         procs["sim"] = subprocess.Popen([_executable("cartpend_sim", "simulator"), *sim_args], env=env,
                                         stdout=open(f"{logs}/sim.log", "w"), stderr=subprocess.STDOUT)
         end = time.monotonic() + 60

@@ -57,7 +57,7 @@ def _derive():
     rotors = [(I1, q2.diff(t)), (I2, (q2 + q3).diff(t)), (Gz, (q2 + q3).diff(t))]
 
     T = sum(m * r.diff(t).dot(r.diff(t)) for m, r in points.values()) / 2 \
-        + sum(I * w**2 for I, w in rotors) / 2
+        + sum(inertia * w**2 for inertia, w in rotors) / 2
     Vg = G * sum(m * r[1] for m, r in points.values())
     Vs = (kA * q2**2 + kB * q3**2) / 2
     Lag = T - Vg - Vs

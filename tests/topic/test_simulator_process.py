@@ -8,7 +8,6 @@ from __future__ import annotations
 import shutil
 import signal
 import subprocess
-import time
 
 import pytest
 
@@ -71,8 +70,8 @@ def test_lockstep_across_two_processes_and_a_clean_exit_on_sigint(multiproc_env,
     from _support.ros import spin_until
 
     sim = subprocess.Popen([_simulator_exe(), "--ros-args", "-p", "mode:=lockstep", "-p", "command_timeout:=2.0",
-                            "-p", "force_limit:=3.0", "-p", f"max_realtime_factor:={max_rtf}"], env=multiproc_env, stdout=subprocess.PIPE,
-                           stderr=subprocess.STDOUT, text=True)
+                            "-p", "force_limit:=3.0", "-p", f"max_realtime_factor:={max_rtf}"], env=multiproc_env,
+                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     ctx = rclpy.context.Context()
     rclpy.init(context=ctx, domain_id=int(multiproc_env["ROS_DOMAIN_ID"]))
     node = rclpy.create_node("probe", context=ctx)

@@ -167,7 +167,8 @@ def test_force_spec_and_end_stops_from_the_lab_file(tmp_path, capsys):
     (["--max-rows", "2.5"], ["--max-rows", "whole number"]),
     (["--max-steps", "inf"], ["--max-steps", "whole number"]),
     # bounded work: refused before integrating, naming the limit and how to raise it
-    (["--t-final", "1e300", "--dt-out", "1e299"], ["2.37e+301 integration steps", "DOP853 with steps of at most 0.0422 s",
+    (["--t-final", "1e300", "--dt-out", "1e299"], ["2.37e+301 integration steps",
+                                                   "DOP853 with steps of at most 0.0422 s",
                                                    "--max-steps 2000000", "raise --max-steps"]),
     (["--t-final", "100", "--max-steps", "1000"], ["2.37e+03 integration steps", "--max-steps 1000"]),
     (["--t-final", "1e9", "--dt-out", "1e8", "--method", "RK45"], ["RK45, stable for steps up to about 0.1 s",

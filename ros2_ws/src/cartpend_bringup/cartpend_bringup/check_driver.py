@@ -234,7 +234,8 @@ class DriverChecker:
         self.report("effort", good, f"commanded {self.test_force:g} N: effort[0] = {self.test_force:g} N within "
                                     f"{self.tol:g} N after {lat * 1e3:.1f} ms and over the next {len(e)} states"
                     if good else f"commanded {self.test_force:g} N: effort[0] in "
-                                 f"[{np.min(e) if len(e) else math.nan:.6g}, {np.max(e) if len(e) else math.nan:.6g}] N, "
+                                 f"[{np.min(e) if len(e) else math.nan:.6g}, "
+                                 f"{np.max(e) if len(e) else math.nan:.6g}] N, "
                                  f"settled after {lat:.3f} s (allowed {latency_bound:.3f} s)")
 
         # -- 3: the force limit, both signs

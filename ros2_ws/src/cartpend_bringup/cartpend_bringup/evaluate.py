@@ -28,7 +28,7 @@ import os
 import pathlib
 import sys
 import time
-from typing import Any, Iterable
+from typing import Any
 
 import numpy as np
 

@@ -49,7 +49,8 @@ def preset_path(name: str) -> pathlib.Path:
     names = available_presets()
     if name not in names:
         raise ValueError(
-            f"unknown preset {name!r}: valid presets are {', '.join(names) or '(none found in ' + str(config_dir()) + ')'}"
+            f"unknown preset {name!r}: valid presets are "
+            f"{', '.join(names) or '(none found in ' + str(config_dir()) + ')'}"
         )
     return config_dir() / f"{name}.yaml"
 

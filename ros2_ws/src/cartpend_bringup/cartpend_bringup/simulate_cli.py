@@ -120,7 +120,8 @@ def build_parser() -> argparse.ArgumentParser:
             "'ros__parameters:'); they set plant.* (see docs/model.md), initial_state, rail_length (m, end "
             "stops at +-rail_length/2), force_limit (N, clips every force) and control_rate (Hz, with "
             "--controller; 'controller' section too). More accuracy for chaotic motion: --rtol 1e-12 "
-            "--atol 1e-12 (errors 10-70x smaller for 1.5-2x the evaluations of the default); a quick look: --method RK45 "
+            "--atol 1e-12 (errors 10-70x smaller for 1.5-2x the evaluations of the default); a quick look: "
+            "--method RK45 "
             "(scipy's rtol 1e-3, atol 1e-6, the handout's ode45) or --method rk4 --dt 1e-3."),
     )
     parser.add_argument("--params-file", metavar="FILE",

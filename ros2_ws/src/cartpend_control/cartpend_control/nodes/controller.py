@@ -245,7 +245,8 @@ def _make_node_class():
                 f"controller '{self.ctrl.name}' at {self.control_rate:g} Hz, force limit {self.force_limit:g} N, "
                 f"{'lockstep' if self.lockstep else 'realtime'}, state timeout {self.state_timeout:g} s, "
                 f"joint_states {self.state_qos} keep-last-1, latency compensation "
-                f"{'on' if cfg.latency_compensation else 'off'} (+{cfg.latency_extra * 1e3:g} ms), estimator {estimator}")
+                f"{'on' if cfg.latency_compensation else 'off'} (+{cfg.latency_extra * 1e3:g} ms), "
+                f"estimator {estimator}")
 
         def apply_realtime_priority(self) -> bool:
             """SCHED_FIFO at ``realtime_priority`` for the threads of this process that exist now: the
@@ -536,7 +537,8 @@ def _make_node_class():
             elif core.x is None:
                 st.message = "waiting for joint_states"
             elif new["rejected"]:
-                st.message = f"{new['rejected']} malformed joint_states rejected since the last report: {core.last_reject}"
+                st.message = (f"{new['rejected']} malformed joint_states rejected since the last report: "
+                              f"{core.last_reject}")
             elif new["over_period"]:
                 st.message = (f"{new['over_period']} evaluation(s) of {core.ctrl.name} took longer than the control "
                               f"period since the last report (longest {eval_max * 1e3:.1f} ms > {self.dt * 1e3:g} ms): "

@@ -36,8 +36,8 @@ class EndStops:
         F = -sign(q1) max(0, k d + c d')        (N)
 
     so it never pulls the cart into the wall (Hunt and Crossley style
-    clamping).  ``force(x, side)`` evaluates the law in a fixed contact phase.  ``for_plant`` picks k and c from the total mass M so that the
-    contact rings at ``frequency_hz`` with ``damping_ratio``: k = M w^2,
+    clamping).  ``force(x, side)`` evaluates the law in a fixed contact phase.  ``for_plant`` picks k
+    and c from the total mass M so that the contact rings at ``frequency_hz`` with ``damping_ratio``: k = M w^2,
     c = 2 zeta sqrt(k M).  The defaults (50 Hz, 0.7) keep the penetration at
     about 3 mm per m/s of impact speed and are resolved by RK4 at 1 kHz
     (w h = 0.31).

@@ -823,7 +823,8 @@ class Simulator(Node):
             self._publish_state()
         response.success = True
         response.sim_time = core.time
-        response.message = f"advanced {n} control period(s) of {1.0 / core.config.publish_rate:g} s to t = {core.time:.6g} s"
+        response.message = (f"advanced {n} control period(s) of {1.0 / core.config.publish_rate:g} s "
+                            f"to t = {core.time:.6g} s")
         return response
 
 
