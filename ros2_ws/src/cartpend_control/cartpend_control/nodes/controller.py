@@ -225,14 +225,14 @@ def _make_node_class():
             self.pub_force = self.create_publisher(ForceCommand, "force_command", 10)
             self.pub_effort = (self.create_publisher(Float64MultiArray, effort_topic, 10)
                                if effort_topic else None)
-            self.pub_status = self.create_publisher(ControllerStatus, "controller/status", 10)
+            self.pub_status = self.create_publisher(ControllerStatus, "~/status", 10)
             self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
             best_effort = state_qos == "best_effort" or (state_qos == "auto" and not self.lockstep)
             qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                              reliability=ReliabilityPolicy.BEST_EFFORT if best_effort else ReliabilityPolicy.RELIABLE)
             self.state_qos = "best_effort" if best_effort else "reliable"
             self.create_subscription(JointState, "joint_states", self._on_state, qos)
-            self.create_service(SelectController, "controller/select", self._on_select)
+            self.create_service(SelectController, "~/select", self._on_select)
             self._steady = Clock(clock_type=ClockType.STEADY_TIME)
             if not self.lockstep:
                 self.create_timer(self.dt, self._on_deadline)

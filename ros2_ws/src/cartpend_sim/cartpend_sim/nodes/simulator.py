@@ -161,12 +161,12 @@ class Simulator(Node):
         self._pub_tip = self.create_publisher(PointStamped, "tip_position", qos)
         self._pub_clock = self.create_publisher(ClockMsg, "/clock", qos) if self._lockstep else None
         self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", qos)
-        self._pub_status = self.create_publisher(SimulatorStatus, "simulator/status", qos)
+        self._pub_status = self.create_publisher(SimulatorStatus, "~/status", qos)
         self._pub_urdf = self.create_publisher(String, "robot_description", latched)
         self.create_subscription(ForceCommand, "force_command", self._on_force_command, qos)
-        self.create_service(Reset, "simulator/reset", self._on_reset)
-        self.create_service(SetBool, "simulator/pause", self._on_pause)
-        self.create_service(Step, "simulator/step", self._on_step)
+        self.create_service(Reset, "~/reset", self._on_reset)
+        self.create_service(SetBool, "~/pause", self._on_pause)
+        self.create_service(Step, "~/step", self._on_step)
 
         # reusable messages (publish() serialises at once, so mutating them afterwards is safe)
         self._js = JointState()
