@@ -22,10 +22,10 @@ caller's ROS_DOMAIN_ID or one derived from the pid, never 0): ``simulator`` (rea
   the preset's plant values and resets it, at most once a second, as an operator would.
 
 Pass: both nodes and the recorder alive until the end and exiting 0 on SIGINT, no traceback and no
-``[FATAL]`` in their output; no invalid value accepted and every refusal with a reason; RSS
-growth (VmRSS from /proc, median of the last three samples minus the median of the first three after the
-warm-up, a fifth of the run but at least 20 s) under 5 MB for each process; the bag complete (readable,
-metadata.yaml) with exactly the flood messages the publisher counted, and for every node topic every
+``[FATAL]`` in their output; no invalid value accepted and every refusal with a reason; RSS growth
+(VmRSS from /proc, median of the last three samples minus the median of the first three after the
+warm-up, a fifth of the run but at least 20 s and at most half of it) under 5 MB for each process; the bag
+complete (readable, metadata.yaml) with exactly the flood messages the publisher counted, and for every node topic every
 message published from the recorder's first one on (the writer's last sequence number, seen by the probe
 and the recorder, minus those published before discovery matched the recorder with it), the recorder
 reporting no loss (no gap in the sequence numbers, ``cartpend.record.loss`` in metadata.yaml), and every
@@ -363,7 +363,7 @@ def soak(seconds: float = 60.0, seed: int = 12, out_dir: pathlib.Path | None = N
     pending = []
     rss = {name: [] for name in procs}
     t0 = time.monotonic()
-    warmup = max(20.0, seconds / 5.0)
+    warmup = min(max(20.0, seconds / 5.0), seconds / 2.0)   # a short run keeps half for the RSS trend
     next_storm, next_sample = t0, t0
     died = {}
     try:
@@ -555,9 +555,10 @@ def soak(seconds: float = 60.0, seed: int = 12, out_dir: pathlib.Path | None = N
 
 
 def run() -> dict:
-    """60 s (15 s with CARTPEND_BENCH_QUICK=1), for bench/run_all.py."""
+    """60 s (30 s with CARTPEND_BENCH_QUICK=1: shorter leaves too few RSS samples after the warm-up), for
+    bench/run_all.py."""
     quick = os.environ.get("CARTPEND_BENCH_QUICK", "") not in ("", "0")
-    return soak(15.0 if quick else 60.0)
+    return soak(30.0 if quick else 60.0)
 
 
 def main(argv=None) -> int:
