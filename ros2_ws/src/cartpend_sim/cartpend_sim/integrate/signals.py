@@ -23,7 +23,7 @@ Signals (t in s, f in N)
 At a discontinuity a signal takes the value after the jump (right-continuous),
 so that a segment that starts there sees the new value.
 
-``parse_force_spec`` turns the command line's SPEC strings (README, "Offline command line")
+``parse_force_spec`` turns the command line's SPEC strings (docs/cli.md, "Offline command line")
 (``constant:value=F``, ``step:value=F,time=T``, ``sine:amplitude=A,omega=W[,phase=P]``,
 ``chirp:amplitude=A,f0=F0,f1=F1,duration=T``, ``csv:PATH``) into these signals.
 """

@@ -1,4 +1,4 @@
-"""The ``simulator`` node: the cart with a double pendulum over the topic contract (README, Topics).
+"""The ``simulator`` node: the cart with a double pendulum over the topic contract (docs/interfaces.md).
 
 A thin adapter: the physics, the force path, the watchdog and the lockstep protocol live in
 :class:`cartpend_sim.sim_core.SimCore`; this node turns ROS parameters into a ``SimConfig`` and
