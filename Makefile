@@ -9,12 +9,13 @@ endif
 export ROS_DOMAIN_ID ?= $(shell echo $$(( 101 + $$PPID % 100 )))
 PYTEST_ARGS ?=
 
-.PHONY: help setup demo test bench clean
+.PHONY: help setup demo test lint bench clean
 
 help:
 	@echo "make setup   create .venv, install the pinned wheels, build ros2_ws (idempotent)"
 	@echo "make demo    swing-up and balance over ROS topics, bag + plots + summary in out/"
 	@echo "make test    run the whole test suite (PYTEST_ARGS=... to pass options to pytest)"
+	@echo "make lint    ruff check over the code (ruff.toml; tests/static/test_lint.py runs the same)"
 	@echo "make bench   run the benchmarks in bench/, results in bench/results/latest.json"
 	@echo "make clean   remove .venv and the ros2_ws build, install and log trees"
 
@@ -26,6 +27,9 @@ demo: setup
 
 test: setup
 	. ./env.sh && python -m pytest $(PYTEST_ARGS)
+
+lint: setup
+	. ./env.sh && ruff check
 
 bench: setup
 	. ./env.sh && python bench/run_all.py
