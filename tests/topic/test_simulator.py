@@ -394,9 +394,9 @@ def test_runtime_parameter_changes_are_validated_and_applied(rig):
     [r] = set_(Parameter("plant.bob_mass", value=-1.0))
     assert not r.successful and "plant.bob_mass must be > 0 kg" in r.reason
     [r] = set_(Parameter("mode", value="realtime"))
-    assert not r.successful and "restart" in r.reason
+    assert not r.successful and "read-only" in r.reason     # start-up only: declared read_only
     [r] = set_(Parameter("physics_rate", value=2000.0))
-    assert not r.successful and "restart" in r.reason
+    assert not r.successful and "read-only" in r.reason     # start-up only: declared read_only
     [r] = set_(Parameter("force_limit", value=0.2))
     assert r.successful
     n = len(probe.states)
@@ -431,7 +431,7 @@ def test_runtime_parameters_that_overflowed_or_published_inf_are_refused_naming_
     [r] = set_(Parameter("sensor_noise_std", value=1e308))
     assert not r.successful and "sensor_noise_std must be within [0, 10] state units" in r.reason
     [r] = set_(Parameter("sensor_noise_std", value=[0.0, 0.0, 0.0, 0.0, 0.0, float("inf")]))
-    assert not r.successful and "sensor_noise_std must be finite" in r.reason
+    assert not r.successful and "sensor_noise_std[5] must be finite" in r.reason
     [r] = set_(Parameter("command_timeout", value=1e300))
     assert not r.successful and "command_timeout must be within" in r.reason
     n = len(probe.states)

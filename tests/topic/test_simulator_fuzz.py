@@ -28,7 +28,8 @@ pytestmark = pytest.mark.ros
 
 SEED = 20261217
 OPERATIONS = 12_000
-RULE_WORDS = ("must", "restart", "unknown", "would leave", "beyond", "within", "finite", "number", "singular")
+RULE_WORDS = ("must", "restart", "read-only", "unknown", "would leave", "beyond", "within", "finite", "number",
+              "singular")
 
 
 def _values(rng):

@@ -21,9 +21,9 @@ def _simulator_exe() -> str:
 
 
 @pytest.mark.parametrize("ros_args, message", [
-    (["-p", "physics_rate:=-1"], "physics_rate must be > 0 Hz, got -1"),
+    (["-p", "physics_rate:=-1"], "physics_rate must be within [10, 100000] Hz, got -1"),
     (["-p", "plant.bob_mas:=1.0"], "unknown plant parameter(s) plant.bob_mas; valid names: "),
-    (["-p", "initial_state:=[0.0, 1.0]"], "initial_state must have 6 numbers"),
+    (["-p", "initial_state:=[0.0, 1.0]"], "initial_state must be 6 numbers (m, rad, rad, m/s, rad/s, rad/s), got 2"),
     # issue 12 item 2: these gave a traceback and exit 1 (round(inf), timers of 1e12 s)
     (["-p", "command_delay:=1e308"], "command_delay must be within [0, 5] s, got 1e+308"),
     (["-p", "status_rate:=1e-12"], "status_rate must be within [0.1, 1000] Hz, got 1e-12"),

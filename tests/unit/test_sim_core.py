@@ -48,7 +48,7 @@ def reference(plant, x0, t_final, force=lambda t: 0.0, breaks=()):
 
 # ------------------------------------------------------------------------------------------------ config
 @pytest.mark.parametrize("changes, message", [
-    (dict(physics_rate=-1), "physics_rate must be > 0 Hz, got -1"),
+    (dict(physics_rate=-1), "physics_rate must be within [10, 100000] Hz, got -1"),
     (dict(physics_rate=float("nan")), "physics_rate must be finite"),
     (dict(physics_rate="fast"), "physics_rate must be a number in Hz"),
     (dict(mode="turbo"), "mode must be one of realtime | lockstep, got 'turbo'"),
@@ -57,15 +57,16 @@ def reference(plant, x0, t_final, force=lambda t: 0.0, breaks=()):
     (dict(force_limit=0), "force_limit must be > 0 N, got 0"),
     (dict(rail_length=-0.5), "rail_length must be > 0 m"),
     (dict(command_timeout=0.001), "command_timeout must be at least one control period"),
-    (dict(initial_state=[0, 0, 0]), "initial_state must have 6 numbers"),
+    (dict(initial_state=[0, 0, 0]),
+     "initial_state must be 6 numbers (m, rad, rad, m/s, rad/s, rad/s), got 3"),
     (dict(initial_state=[0, 0, float("inf"), 0, 0, 0]), "initial_state[2] must be finite"),
     (dict(initial_state=[0.6, 0, 0, 0, 0, 0]),
      "lies beyond the end stops (end_stops true) at +-rail_length/2 = +-0.5 m"),
     (dict(sensor_noise_std=[0.1, 0.2]), "sensor_noise_std must be a number or 6 numbers"),
-    (dict(sensor_noise_std=-0.1), "sensor_noise_std must be >= 0"),
+    (dict(sensor_noise_std=-0.1), "sensor_noise_std must be within [0, 10] state units (each element)"),
     (dict(noise_seed=-3), "noise_seed must be an integer >= 0"),
     (dict(command_delay=0.0015), "command_delay must be a whole number of physics steps"),
-    (dict(command_delay=-0.001), "command_delay must be >= 0 s"),
+    (dict(command_delay=-0.001), "command_delay must be within [0, 5] s, got -0.001"),
     (dict(end_stops="yes"), "end_stops must be true or false"),
     (dict(realtime_priority=120), "realtime_priority must be an integer in 0..99"),
     # bounds that make physical sense (issue 12, items 1-3): values that overflowed or made timers of 1e12 s
@@ -76,15 +77,17 @@ def reference(plant, x0, t_final, force=lambda t: 0.0, breaks=()):
     (dict(sensor_noise_std=1e308), "sensor_noise_std must be within [0, 10] state units"),
     (dict(physics_rate=1e9, publish_rate=1e9), "physics_rate must be within [10, 100000] Hz, got 1e+09"),
     (dict(physics_rate=10 ** 400), "physics_rate must be finite"),
-    (dict(publish_rate=0.5, physics_rate=1000.0), "publish_rate must be within [1, 1000] Hz"),
-    (dict(force_limit=1e300), "force_limit must be within [0, 100000] N"),
-    (dict(rail_length=1e300), "rail_length must be within [0, 100] m"),
-    (dict(command_timeout=1e300), "command_timeout must be within [0, 3600] s"),
-    (dict(max_realtime_factor=-1.0), "max_realtime_factor must be 0 (unpaced) or within [0.01, 1000]"),
-    (dict(max_realtime_factor=1e9), "max_realtime_factor must be 0 (unpaced) or within [0.01, 1000]"),
-    (dict(initial_state="[0, 1]"), "initial_state must have 6 numbers [q1 q2 q3 q1d q2d q3d], got 2: [0.0, 1.0]"),
-    (dict(initial_state="zero please"), "initial_state must be 6 numbers [q1 q2 q3 q1d q2d q3d] (m, rad, rad, "
-                                        "m/s, rad/s, rad/s), got the string 'zero please', which is not a list"),
+    (dict(publish_rate=0.5, physics_rate=1000.0), "publish_rate must be within [1, 100000] Hz"),
+    (dict(force_limit=1e300), "force_limit must be within (0, 100000] N"),
+    (dict(rail_length=1e300), "rail_length must be within (0, 100] m"),
+    (dict(command_timeout=1e300), "command_timeout must be within (0, 3600] s"),
+    (dict(max_realtime_factor=-1.0), "max_realtime_factor must be within [0, 1000], got -1"),
+    (dict(max_realtime_factor=0.001), "max_realtime_factor must be 0 (unpaced) or within [0.01, 1000]"),
+    (dict(max_realtime_factor=1e9), "max_realtime_factor must be within [0, 1000], got 1e+09"),
+    (dict(initial_state="[0, 1]"),
+     "initial_state must be 6 numbers (m, rad, rad, m/s, rad/s, rad/s), got 2: [0.0, 1.0]"),
+    (dict(initial_state="zero please"), "initial_state must be 6 numbers (m, rad, rad, m/s, "
+                                        "rad/s, rad/s), got the string 'zero please', which is not a list"),
     (dict(initial_state="[0, nan, 0, 0, 0, 0]"), "initial_state[1] must be finite"),
 ])
 def test_invalid_config_says_what_and_what_is_allowed(changes, message):
@@ -237,7 +240,7 @@ def test_non_finite_state_halts_keeps_the_last_finite_state_and_reset_recovers()
 def test_reset_validates_and_keeps_the_clock_running():
     core = make(initial_state=[0.1, 0.2, 0.3, 0, 0, 0])
     core.step(7)
-    with pytest.raises(ConfigError, match="must have 6 numbers"):
+    with pytest.raises(ConfigError, match="must be 6 numbers .*, got 5"):
         core.reset([0.0] * 5)
     with pytest.raises(ConfigError, match=r"state\[1\] must be finite"):
         core.reset([0.0, math.nan, 0, 0, 0, 0])
@@ -430,7 +433,7 @@ def test_realtime_scheduler_is_thread_or_timer_and_start_up_only():
     with pytest.raises(ConfigError, match="realtime_scheduler must be one of thread | timer, got 'fifo'"):
         SimConfig(realtime_scheduler="fifo")
     core = SimCore(LAB, SimConfig())
-    with pytest.raises(ConfigError, match="realtime_scheduler is chosen at start-up"):
+    with pytest.raises(ConfigError, match="realtime_scheduler is read at start-up only; restart"):
         core.set_params(config_changes={"realtime_scheduler": "timer"})
 
 

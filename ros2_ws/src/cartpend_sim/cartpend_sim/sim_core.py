@@ -32,7 +32,7 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, make_dataclass, replace
 from fractions import Fraction
 from typing import Any, Iterable, Mapping, Sequence
 
@@ -41,6 +41,7 @@ import numpy as np
 from .integrate.stepper import EndStops, rk4_step
 from .model import dynamics
 from .model.params import ParameterError, PlantParams
+from .schema import Param
 
 __all__ = [
     "ConfigError",
@@ -71,19 +72,47 @@ class ConfigError(ParameterError):
 # --------------------------------------------------------------------------------------------------
 # Configuration
 
-# Bounds of the real-valued settings, (low, high) in the setting's unit.  They keep every derived quantity
-# (step counts, timer periods, noise samples) finite and meaningful; docs/simulator.md states them.
-PHYSICS_RATE_RANGE = (10.0, 100_000.0)       # Hz: RK4 steps per simulated second
-PUBLISH_RATE_MIN = 1.0                       # Hz; at most physics_rate
-FORCE_LIMIT_MAX = 100_000.0                  # N
-RAIL_LENGTH_MAX = 100.0                      # m
-COMMAND_TIMEOUT_MAX = 3600.0                 # s; at least one control period
-COMMAND_DELAY_MAX = 5.0                      # s; a whole number of physics steps
-REPORT_RATE_RANGE = (0.1, 1000.0)            # Hz: status_rate and diagnostics_rate (wall-clock timers)
-SENSOR_NOISE_MAX = 10.0                      # state units (m, rad, m/s, rad/s)
-MAX_REALTIME_FACTOR_MAX = 1000.0             # lockstep pacing: 0 (unpaced) or up to this
 PLANT_MASS_MAX = 1e6                         # kg: total moving mass the simulator takes (end-stop stiffness)
 GRAVITY_MAX = 1000.0                         # m/s^2: 100 g; beyond it RK4 at any sensible rate is unstable
+
+#: The simulator's settings (its parameters apart from ``plant.*``): the one place each is defined.  The
+#: bounds keep every derived quantity (step counts, timer periods, noise samples) finite and meaningful;
+#: the rules between settings are SimConfig's.  docs/parameters.md is generated from this table.
+SIM_PARAMS: dict[str, Param] = {
+    "mode": Param("realtime", "", "realtime: paced by the wall clock; lockstep: advances one control period "
+                  "per answering command", kind="str", choices=MODES, read_only=True),
+    "physics_rate": Param(1000.0, "Hz", "RK4 steps per simulated second", low=10.0, high=100_000.0,
+                          read_only=True),
+    "publish_rate": Param(500.0, "Hz", "states per simulated second (the control period is 1/publish_rate); "
+                          "at most physics_rate, which it divides into a whole number of RK4 steps",
+                          low=1.0, high=100_000.0, read_only=True),
+    "force_limit": Param(40.0, "N", "largest actuator force magnitude", low=0.0, low_open=True, high=100_000.0),
+    "rail_length": Param(1.0, "m", "total cart travel centred on q1 = 0; end stops at +-rail_length/2",
+                         low=0.0, low_open=True, high=100.0),
+    "command_timeout": Param(0.1, "s", "a force command holds this long (simulated time), then the force is 0 "
+                             "(watchdog); at least one control period", low=0.0, low_open=True, high=3600.0),
+    "initial_state": Param((0.0,) * 6, "m, rad, rad, m/s, rad/s, rad/s", "[q1 q2 q3 q1d q2d q3d] at start "
+                           "and on a plain reset", kind="vector", length=6),
+    "end_stops": Param(True, "", "rail end stops (a stiff spring-damper) on or off", kind="bool"),
+    "sensor_noise_std": Param((0.0,) * 6, "state units", "std of zero-mean Gaussian noise on each published "
+                              "state component (the true state is never perturbed); one number for all",
+                              kind="vector", length=6, low=0.0, high=10.0, broadcast=True),
+    "noise_seed": Param(0, "", "seed of the sensor noise generator (numpy PCG64)", kind="int", low=0,
+                        read_only=True),
+    "command_delay": Param(0.0, "s", "actuator transport delay: a command takes effect this long after it "
+                           "arrives; a whole number of physics steps", low=0.0, high=5.0),
+    "status_rate": Param(10.0, "Hz", "simulator/status rate, wall time", low=0.1, high=1000.0, read_only=True),
+    "diagnostics_rate": Param(2.0, "Hz", "/diagnostics rate, wall time", low=0.1, high=1000.0, read_only=True),
+    "realtime_priority": Param(0, "", "0: normal scheduling; 1..99: SCHED_FIFO priority of the threads that "
+                               "pace realtime mode (needs the permission, e.g. ulimit -r)", kind="int", low=0,
+                               high=99, read_only=True),
+    "realtime_scheduler": Param("thread", "", "what paces realtime mode: thread (sleeps to absolute "
+                                "deadlines) or timer (an executor timer at physics_rate)", kind="str",
+                                choices=REALTIME_SCHEDULERS, read_only=True),
+    "max_realtime_factor": Param(0.0, "", "lockstep: 0 = unpaced; else at least 0.01: simulated time never "
+                                 "runs faster than this many simulated seconds per wall second", low=0.0,
+                                 high=1000.0, read_only=True),
+}
 
 
 def check_plant_for_simulation(plant: PlantParams, names: Iterable[str] = ()) -> None:
@@ -106,232 +135,62 @@ def check_plant_for_simulation(plant: PlantParams, names: Iterable[str] = ()) ->
                           f"must be within (0, {PLANT_MASS_MAX:g}] kg for the simulator, got {total:g} kg")
 
 
-def _number(name: str, value: Any, unit: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise ConfigError(f"{name} must be a number in {unit}, got {value!r} ({type(value).__name__})")
-    try:
-        v = float(value)
-    except OverflowError:   # an integer beyond the float range
-        raise ConfigError(f"{name} must be finite, got {value!r}") from None
-    if not math.isfinite(v):
-        raise ConfigError(f"{name} must be finite, got {value!r}")
-    return v
-
-
-def _positive(name: str, value: Any, unit: str) -> float:
-    v = _number(name, value, unit)
-    if not v > 0.0:
-        raise ConfigError(f"{name} must be > 0 {unit}, got {value!r}")
-    return v
-
-
-def _within(name: str, v: float, unit: str, low: float, high: float) -> float:
-    """``v`` if ``low <= v <= high``, else a ConfigError stating the range."""
-    if not low <= v <= high:
-        raise ConfigError(f"{name} must be within [{low:g}, {high:g}] {unit}, got {v:g}")
-    return v
-
-
-def parse_number_list(text: str) -> list:
-    """The numbers of a string such as ``"[0.0, 0.1, 0, 0, 0, 0]"`` (what ``ros2 param set`` sends for a
-    list mixing integers and floats): brackets optional, separated by commas and/or blanks.
-
-    Raises
-    ------
-    ValueError
-        If an item is not a number.
-    """
-    body = text.strip()
-    body = body[1:] if body[:1] in ("[", "(") else body
-    body = body[:-1] if body[-1:] in ("]", ")") else body
-    items = body.replace(",", " ").split()
-    return [float(t) for t in items]
-
-
-def _as_sequence(name: str, value: Any, what: str) -> list:
-    """``value`` as a list: a string is parsed as a list of numbers (``parse_number_list``)."""
-    if isinstance(value, str):
-        try:
-            return parse_number_list(value)
-        except ValueError:
-            raise ConfigError(f"{name} must be {what}, got the string {value!r}, which is not a list of "
-                              f"numbers") from None
-    try:
-        return list(value)
-    except TypeError:
-        raise ConfigError(f"{name} must be {what}, got {value!r}") from None
-
-
 def _state6(name: str, value: Any) -> tuple[float, ...]:
-    seq = _as_sequence(name, value, "6 numbers [q1 q2 q3 q1d q2d q3d] (m, rad, rad, m/s, rad/s, rad/s)")
-    if len(seq) != 6:
-        raise ConfigError(f"{name} must have 6 numbers [q1 q2 q3 q1d q2d q3d], got {len(seq)}: {seq!r}")
-    out = []
-    for i, v in enumerate(seq):
-        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
-            raise ConfigError(f"{name}[{i}] must be a number, got {v!r}")
-        try:
-            f = float(v)
-        except OverflowError:
-            f = math.inf
-        if not math.isfinite(f):
-            raise ConfigError(f"{name}[{i}] must be finite, got {v!r}")
-        out.append(f)
-    return tuple(out)
+    """A state [q1 q2 q3 q1d q2d q3d], checked as ``initial_state`` is, named ``name``."""
+    try:
+        return tuple(SIM_PARAMS["initial_state"].check(name, value).tolist())
+    except ParameterError as exc:
+        raise ConfigError(str(exc)) from None
 
 
-@dataclass(frozen=True)
-class SimConfig:
+class _SimConfigBase:
     """Simulator settings (the node's parameters apart from ``plant.*``), validated on construction.
 
-    Parameters
-    ----------
-    mode : str
-        ``"realtime"`` (paced by the wall clock) or ``"lockstep"`` (advances one control period per
-        answering command; see :class:`SimCore`).
-    physics_rate : float
-        RK4 steps per simulated second, Hz.
-    publish_rate : float
-        States published per simulated second, Hz; the control period is ``1 / publish_rate``.
-        ``physics_rate / publish_rate`` must be a whole number.
-    force_limit : float
-        Largest magnitude of the actuator force, N.
-    rail_length : float
-        Total travel of the cart, m, centred on q1 = 0 (end stops at +-rail_length / 2).
-    command_timeout : float
-        How long a force command holds, s (simulated time), at least one control period.
-    initial_state : sequence of 6 float
-        [q1 q2 q3 q1' q2' q3'] (m, rad, rad, m/s, rad/s, rad/s) at start and on a plain reset.
-    end_stops : bool
-        Whether the rail has end stops (a stiff spring-damper, see ``EndStops.for_plant``).
-    sensor_noise_std : float or sequence of 6 float
-        Standard deviation of zero-mean Gaussian noise added to each published state component
-        (same units as the state); 0 for none.  The true state is never perturbed.
-    noise_seed : int
-        Seed of the noise generator (numpy PCG64), so noisy runs repeat.
-    command_delay : float
-        Transport delay of the actuator, s: a command takes effect this long after it arrives.
-        A whole number of physics steps.
-    status_rate, diagnostics_rate : float
-        Publication rates of ``simulator/status`` and ``/diagnostics``, Hz (wall clock).
-    realtime_priority : int
-        0 (default): normal scheduling.  1..99: the node asks the OS for SCHED_FIFO at this priority for
-        the thread that paces realtime mode (the pacing thread, or the executor's with the timer
-        scheduler; needs the permission, e.g. ``ulimit -r`` or root), which keeps the publish jitter low
-        on a busy machine.
-    realtime_scheduler : str
-        What paces the realtime mode: ``"thread"`` (default), a pacing thread of the node's own that
-        sleeps to absolute deadlines (:func:`sleep_until_ns`), or ``"timer"``, an executor timer at
-        ``physics_rate``.  Both follow the same :class:`RealtimeSchedule`; lockstep ignores it.
-    max_realtime_factor : float
-        Lockstep only: 0 (default) advances as fast as the controller answers; a positive value also
-        never lets simulated time run faster than this many simulated seconds per wall second
-        (:class:`LockstepPacer`; 1: simulated time paced to the wall clock at most, as Gazebo does).
-        Realtime mode ignores it.
-
-    Bounds (``ConfigError`` outside them): physics_rate [10, 100000] Hz; publish_rate [1, physics_rate]
-    Hz; force_limit (0, 1e5] N; rail_length (0, 100] m; command_timeout [1/publish_rate, 3600] s;
-    command_delay [0, 5] s; status_rate and diagnostics_rate [0.1, 1000] Hz; sensor_noise_std
-    [0, 10] per component; max_realtime_factor 0 or [0.01, 1000].
+    One field per entry of :data:`SIM_PARAMS` (the meaning, unit, bounds and default of each are there,
+    and in docs/parameters.md); each is checked by its entry, then the rules between settings:
+    ``publish_rate <= physics_rate`` and dividing it into a whole number of RK4 steps, ``command_timeout``
+    at least one control period, ``command_delay`` a whole number of physics steps, ``initial_state``
+    within the end stops, ``max_realtime_factor`` 0 or at least 0.01.  Lists are tuples; a
+    ``sensor_noise_std`` of one number stands for all six.
 
     Raises
     ------
     ConfigError
-        With the name, the rule and the value, e.g. ``physics_rate must be > 0 Hz, got -1.0``.
+        With the name, the rule and the value, e.g. ``force_limit must be > 0 N, got 0``.
     """
 
-    mode: str = "realtime"
-    physics_rate: float = 1000.0
-    publish_rate: float = 500.0
-    force_limit: float = 40.0
-    rail_length: float = 1.0
-    command_timeout: float = 0.1
-    initial_state: tuple[float, ...] = (0.0,) * 6
-    end_stops: bool = True
-    sensor_noise_std: tuple[float, ...] = (0.0,) * 6
-    noise_seed: int = 0
-    command_delay: float = 0.0
-    status_rate: float = 10.0
-    diagnostics_rate: float = 2.0
-    realtime_priority: int = 0
-    realtime_scheduler: str = "thread"
-    max_realtime_factor: float = 0.0
-
     def __post_init__(self) -> None:
-        set_ = lambda name, v: object.__setattr__(self, name, v)  # noqa: E731
-        if self.mode not in MODES:
-            raise ConfigError(f"mode must be one of {' | '.join(MODES)}, got {self.mode!r}")
-        set_("physics_rate", _within("physics_rate", _positive("physics_rate", self.physics_rate, "Hz"), "Hz",
-                                     *PHYSICS_RATE_RANGE))
-        set_("publish_rate", _positive("publish_rate", self.publish_rate, "Hz"))
+        for name, spec in SIM_PARAMS.items():
+            try:
+                value = spec.check(name, getattr(self, name))
+            except ParameterError as exc:
+                raise ConfigError(str(exc)) from None
+            object.__setattr__(self, name, tuple(value.tolist()) if spec.kind == "vector" else value)
         if self.publish_rate > self.physics_rate:
             raise ConfigError(f"publish_rate must be <= physics_rate = {self.physics_rate:g} Hz, "
                               f"got {self.publish_rate:g} Hz")
-        _within("publish_rate", self.publish_rate, "Hz", PUBLISH_RATE_MIN, self.physics_rate)
         ratio = self.physics_rate / self.publish_rate
         if abs(ratio - round(ratio)) > 1e-9 * ratio:
             raise ConfigError(
                 f"physics_rate / publish_rate must be a whole number of RK4 steps per control period, "
                 f"got {self.physics_rate:g} / {self.publish_rate:g} = {ratio:.6g}")
-        set_("force_limit", _within("force_limit", _positive("force_limit", self.force_limit, "N"), "N",
-                                    0.0, FORCE_LIMIT_MAX))
-        set_("rail_length", _within("rail_length", _positive("rail_length", self.rail_length, "m"), "m",
-                                    0.0, RAIL_LENGTH_MAX))
-        set_("command_timeout", _positive("command_timeout", self.command_timeout, "s"))
         if self.command_timeout < 1.0 / self.publish_rate * (1 - 1e-9):
             raise ConfigError(
                 f"command_timeout must be at least one control period 1/publish_rate = "
                 f"{1.0 / self.publish_rate:g} s, got {self.command_timeout:g} s")
-        _within("command_timeout", self.command_timeout, "s", 0.0, COMMAND_TIMEOUT_MAX)
-        if not isinstance(self.end_stops, (bool, np.bool_)):
-            raise ConfigError(f"end_stops must be true or false, got {self.end_stops!r}")
-        set_("end_stops", bool(self.end_stops))
-        x0 = _state6("initial_state", self.initial_state)
+        x0 = self.initial_state
         if self.end_stops and abs(x0[0]) > self.rail_length / 2:
             raise ConfigError(f"initial_state q1 = {x0[0]:g} m lies beyond the end stops (end_stops true) at "
                               f"+-rail_length/2 = +-{self.rail_length / 2:g} m")
-        set_("initial_state", x0)
-        noise = self.sensor_noise_std
-        if isinstance(noise, (int, float, np.integer, np.floating)) and not isinstance(noise, bool):
-            noise = (noise,) * 6
-        noise = tuple(_as_sequence("sensor_noise_std", noise, "a number or 6 numbers"))
-        if len(noise) not in (1, 6):
-            raise ConfigError(f"sensor_noise_std must be a number or 6 numbers (one per state), "
-                              f"got {len(noise)}: {list(noise)!r}")
-        noise = tuple(_number("sensor_noise_std", v, "state units") for v in noise) * (6 // len(noise))
-        if any(v < 0 for v in noise):
-            raise ConfigError(f"sensor_noise_std must be >= 0, got {list(noise)!r}")
-        if any(v > SENSOR_NOISE_MAX for v in noise):
-            raise ConfigError(f"sensor_noise_std must be within [0, {SENSOR_NOISE_MAX:g}] state units "
-                              f"(m, rad, m/s, rad/s), got {list(noise)!r}")
-        set_("sensor_noise_std", noise)
-        if isinstance(self.noise_seed, bool) or not isinstance(self.noise_seed, (int, np.integer)) \
-                or self.noise_seed < 0:
-            raise ConfigError(f"noise_seed must be an integer >= 0, got {self.noise_seed!r}")
-        set_("noise_seed", int(self.noise_seed))
-        delay = _number("command_delay", self.command_delay, "s")
-        if delay < 0:
-            raise ConfigError(f"command_delay must be >= 0 s, got {delay:g}")
-        _within("command_delay", delay, "s", 0.0, COMMAND_DELAY_MAX)
-        steps = delay * self.physics_rate
+        steps = self.command_delay * self.physics_rate
         if abs(steps - round(steps)) > 1e-6:
             raise ConfigError(f"command_delay must be a whole number of physics steps "
-                              f"1/physics_rate = {1.0 / self.physics_rate:g} s, got {delay:g} s")
-        set_("command_delay", delay)
-        for name in ("status_rate", "diagnostics_rate"):
-            set_(name, _within(name, _positive(name, getattr(self, name), "Hz"), "Hz", *REPORT_RATE_RANGE))
-        rtf = _number("max_realtime_factor", self.max_realtime_factor, "")
-        if rtf != 0.0 and not 0.01 <= rtf <= MAX_REALTIME_FACTOR_MAX:
+                              f"1/physics_rate = {1.0 / self.physics_rate:g} s, got {self.command_delay:g} s")
+        rtf = self.max_realtime_factor
+        if rtf != 0.0 and not 0.01 <= rtf:
             raise ConfigError(f"max_realtime_factor must be 0 (unpaced) or within [0.01, "
-                              f"{MAX_REALTIME_FACTOR_MAX:g}] (sim seconds per wall second), got {rtf:g}")
-        set_("max_realtime_factor", rtf)
-        prio = self.realtime_priority
-        if isinstance(prio, bool) or not isinstance(prio, (int, np.integer)) or not 0 <= prio <= 99:
-            raise ConfigError(f"realtime_priority must be an integer in 0..99 (0: normal scheduling), got {prio!r}")
-        set_("realtime_priority", int(prio))
-        if self.realtime_scheduler not in REALTIME_SCHEDULERS:
-            raise ConfigError(f"realtime_scheduler must be one of {' | '.join(REALTIME_SCHEDULERS)}, "
-                              f"got {self.realtime_scheduler!r}")
+                              f"{SIM_PARAMS['max_realtime_factor'].high:g}] (sim seconds per wall second), "
+                              f"got {rtf:g}")
 
     # ------------------------------------------------------------------
     @property
@@ -346,20 +205,7 @@ class SimConfig:
 
     @classmethod
     def names(cls) -> tuple[str, ...]:
-        return tuple(f.name for f in fields(cls))
-
-    #: settings that are read at start-up only (runtime changes are rejected with this reason)
-    STARTUP_ONLY = {
-        "mode": "the mode is chosen at start-up; restart the simulator to change it",
-        "physics_rate": "physics_rate sets the time base; restart the simulator to change it",
-        "publish_rate": "publish_rate sets the control period; restart the simulator to change it",
-        "noise_seed": "noise_seed seeds the noise generator at start-up; restart the simulator to change it",
-        "status_rate": "status_rate is read at start-up; restart the simulator to change it",
-        "diagnostics_rate": "diagnostics_rate is read at start-up; restart the simulator to change it",
-        "realtime_priority": "realtime_priority is applied at start-up; restart the simulator to change it",
-        "realtime_scheduler": "realtime_scheduler is chosen at start-up; restart the simulator to change it",
-        "max_realtime_factor": "max_realtime_factor is read at start-up; restart the simulator to change it",
-    }
+        return tuple(SIM_PARAMS)
 
     @classmethod
     def from_mapping(cls, values: Mapping[str, Any]) -> "SimConfig":
@@ -372,6 +218,13 @@ class SimConfig:
 
     def to_mapping(self) -> dict[str, Any]:
         return {n: getattr(self, n) for n in self.names()}
+
+
+#: The simulator settings: one field per entry of SIM_PARAMS (see _SimConfigBase).
+SimConfig = make_dataclass("SimConfig", [(n, Any, p.default) for n, p in SIM_PARAMS.items()],
+                           bases=(_SimConfigBase,), frozen=True)
+SimConfig.__module__ = __name__
+SimConfig.__doc__ = _SimConfigBase.__doc__
 
 
 # --------------------------------------------------------------------------------------------------
@@ -517,8 +370,9 @@ class SimCore:
         """
         config_changes = dict(config_changes or {})
         for name, value in config_changes.items():
-            if name in SimConfig.STARTUP_ONLY and value != getattr(self.config, name):
-                raise ConfigError(SimConfig.STARTUP_ONLY[name])
+            spec = SIM_PARAMS.get(name)
+            if spec is not None and spec.read_only and value != getattr(self.config, name):
+                raise ConfigError(f"{name} is read at start-up only; restart the simulator to change it")
         plant = self.plant.replace(**dict(plant_changes or {})) if plant_changes else self.plant
         if plant_changes:
             check_plant_for_simulation(plant, plant_changes)
@@ -542,7 +396,7 @@ class SimCore:
         """Change plant and/or simulator parameters atomically, between steps.
 
         The full new parameter set is validated first; on any error nothing changes.  Start-up-only
-        settings (``SimConfig.STARTUP_ONLY``) cannot change.  A new ``initial_state`` is used by the
+        settings (``read_only`` in ``SIM_PARAMS``) cannot change.  A new ``initial_state`` is used by the
         next plain reset; ``command_delay`` applies to commands that arrive afterwards.
         """
         try:

@@ -15,48 +15,45 @@ Conventions
 from __future__ import annotations
 
 import dataclasses
-import math
-import numbers
-from dataclasses import dataclass, fields
+from dataclasses import fields
 from functools import cached_property
 from pathlib import Path
 from typing import Any, Iterable, Mapping
+
+from ..schema import Param, ParameterError
 
 __all__ = [
     "ParameterError",
     "PlantParams",
     "MassProperties",
+    "load_params_files",
     "load_ros_params",
+    "PLANT_PARAMS",
     "PLANT_PREFIX",
 ]
 
 PLANT_PREFIX = "plant."
 
 
-class ParameterError(ValueError):
-    """An invalid parameter value or file.  The message names the parameter,
-    the rule and the offending value."""
-
-
-# name -> (unit, rule, default). Rules: "pos" (> 0), "nonneg" (>= 0).
-_SPEC: dict[str, tuple[str, str]] = {
-    "cart_mass": ("kg", "pos"),
-    "bob_mass": ("kg", "pos"),
-    "link1_length": ("m", "pos"),
-    "link2_length": ("m", "pos"),
-    "bob_inertia": ("kg m^2", "nonneg"),
-    "gravity": ("m/s^2", "nonneg"),
-    "cart_friction": ("N s/m", "nonneg"),
-    "joint1_friction": ("N m s/rad", "nonneg"),
-    "joint2_friction": ("N m s/rad", "nonneg"),
-    "joint1_stiffness": ("N m/rad", "nonneg"),
-    "joint2_stiffness": ("N m/rad", "nonneg"),
-    "link1_mass": ("kg", "nonneg"),
-    "link1_com": ("m", "nonneg"),
-    "link1_inertia": ("kg m^2", "nonneg"),
-    "link2_mass": ("kg", "nonneg"),
-    "link2_com": ("m", "nonneg"),
-    "link2_inertia": ("kg m^2", "nonneg"),
+# The plant's parameters: name (without ``plant.``) -> entry.  The order is the order of the fields.
+PLANT_PARAMS: dict[str, Param] = {
+    "cart_mass": Param(200.0, "kg", "m_C, mass of the cart", low=0.0, low_open=True),
+    "bob_mass": Param(2.0, "kg", "m_B, mass of the bob at B", low=0.0, low_open=True),
+    "link1_length": Param(1.0, "m", "L1, shoulder C to elbow A", low=0.0, low_open=True),
+    "link2_length": Param(1.0, "m", "L2, elbow A to the bob B", low=0.0, low_open=True),
+    "bob_inertia": Param(1.0, "kg m^2", "Gz, inertia of the bob about B", low=0.0),
+    "gravity": Param(10.0, "m/s^2", "G, gravitational acceleration", low=0.0),
+    "cart_friction": Param(0.0, "N s/m", "beta_C, viscous friction of the cart", low=0.0),
+    "joint1_friction": Param(10.0, "N m s/rad", "beta_A, viscous friction of the shoulder", low=0.0),
+    "joint2_friction": Param(10.0, "N m s/rad", "beta_B, viscous friction of the elbow", low=0.0),
+    "joint1_stiffness": Param(0.0, "N m/rad", "k_A, spring of the shoulder", low=0.0),
+    "joint2_stiffness": Param(0.0, "N m/rad", "k_B, spring of the elbow", low=0.0),
+    "link1_mass": Param(0.0, "kg", "mass of arm 1", low=0.0),
+    "link1_com": Param(0.0, "m", "C to the centre of mass of arm 1, in [0, link1_length]", low=0.0),
+    "link1_inertia": Param(0.0, "kg m^2", "inertia of arm 1 about its centre of mass", low=0.0),
+    "link2_mass": Param(0.0, "kg", "mass of arm 2", low=0.0),
+    "link2_com": Param(0.0, "m", "A to the centre of mass of arm 2, in [0, link2_length]", low=0.0),
+    "link2_inertia": Param(0.0, "kg m^2", "inertia of arm 2 about its centre of mass", low=0.0),
 }
 
 
@@ -93,8 +90,7 @@ class MassProperties:
         return f"MassProperties({vals})"
 
 
-@dataclass(frozen=True)
-class PlantParams:
+class _PlantParamsBase:
     """Physical parameters of the plant (SI units).
 
     Defaults are the handout's reference run (m_C = 200 kg, m_B = 2 kg,
@@ -107,43 +103,9 @@ class PlantParams:
         ``plant.bob_mass must be > 0 kg, got -1``.
     """
 
-    cart_mass: float = 200.0
-    bob_mass: float = 2.0
-    link1_length: float = 1.0
-    link2_length: float = 1.0
-    bob_inertia: float = 1.0
-    gravity: float = 10.0
-    cart_friction: float = 0.0
-    joint1_friction: float = 10.0
-    joint2_friction: float = 10.0
-    joint1_stiffness: float = 0.0
-    joint2_stiffness: float = 0.0
-    link1_mass: float = 0.0
-    link1_com: float = 0.0
-    link1_inertia: float = 0.0
-    link2_mass: float = 0.0
-    link2_com: float = 0.0
-    link2_inertia: float = 0.0
-
     def __post_init__(self) -> None:
         for f in fields(self):
-            raw = getattr(self, f.name)
-            unit, rule = _SPEC[f.name]
-            if isinstance(raw, bool) or not isinstance(raw, numbers.Real):
-                raise ParameterError(
-                    f"{PLANT_PREFIX}{f.name} must be a number in {unit}, "
-                    f"got {raw!r} ({type(raw).__name__})")
-            val = float(raw)
-            if not math.isfinite(val):
-                raise ParameterError(
-                    f"{PLANT_PREFIX}{f.name} must be finite, got {raw!r}")
-            if rule == "pos" and not val > 0.0:
-                raise ParameterError(
-                    f"{PLANT_PREFIX}{f.name} must be > 0 {unit}, got {raw!r}")
-            if rule == "nonneg" and not val >= 0.0:
-                raise ParameterError(
-                    f"{PLANT_PREFIX}{f.name} must be >= 0 {unit}, got {raw!r}")
-            object.__setattr__(self, f.name, val)
+            object.__setattr__(self, f.name, PLANT_PARAMS[f.name].check(PLANT_PREFIX + f.name, getattr(self, f.name)))
         for i, length in ((1, self.link1_length), (2, self.link2_length)):
             com = getattr(self, f"link{i}_com")
             if com > length:
@@ -232,6 +194,14 @@ class PlantParams:
         return cls.from_ros_params(load_ros_params(path, node_names))
 
 
+#: The plant parameters, one field per entry of PLANT_PARAMS (SI units), validated on construction.
+PlantParams = dataclasses.make_dataclass(
+    "PlantParams", [(n, float, p.default) for n, p in PLANT_PARAMS.items()], bases=(_PlantParamsBase,),
+    frozen=True)
+PlantParams.__module__ = __name__
+PlantParams.__doc__ = _PlantParamsBase.__doc__
+
+
 def _unknown_msg(unknown: list[str], prefix: str) -> str:
     valid = ", ".join(prefix + n for n in PlantParams.names())
     return f"unknown plant parameter(s) {', '.join(unknown)}; valid names: {valid}"
@@ -248,13 +218,15 @@ def _flatten(d: Mapping[str, Any], base: str, out: dict[str, Any], where: str) -
             out[key] = v
 
 
-def load_ros_params(path: str | Path, node_names: Iterable[str] = ()) -> dict[str, Any]:
+def load_ros_params(path: str | Path, node_names: Iterable[str] = (), *, missing_ok: bool = False) -> dict[str, Any]:
     """Read a standard ROS 2 parameter YAML file into a flat dict.
 
-    The file maps node names (or ``/**``) to ``{ros__parameters: {...}}``;
+    The file maps node names (or ``/**``; ``/**/name`` is read as ``name``) to
+    ``{ros__parameters: {...}}``;
     nested dictionaries become dotted names (``plant: {cart_mass: 1}`` gives
     ``plant.cart_mass``).  The ``/**`` section is read first, then each name
-    in ``node_names`` (with or without a leading ``/``) overrides it.
+    in ``node_names`` (with or without a leading ``/``) overrides it.  A file with none of these
+    sections is an error unless ``missing_ok`` (then the result is empty).
 
     Raises
     ------
@@ -276,7 +248,10 @@ def load_ros_params(path: str | Path, node_names: Iterable[str] = ()) -> dict[st
         raise ParameterError(
             f"{path}: a ROS 2 parameter file maps node names (or /**) to "
             "'ros__parameters:'; this file has no such mapping")
-    sections = {str(k).lstrip("/") or "**": v for k, v in doc.items()}
+    sections = {}
+    for k, v in doc.items():    # "/simulator", "simulator" and "/**/simulator" all name the node simulator
+        key = str(k).lstrip("/") or "**"
+        sections[key[3:] if key.startswith("**/") else key] = v
     wanted = ["**"] + [n.lstrip("/") for n in node_names]
     out: dict[str, Any] = {}
     found = False
@@ -293,8 +268,26 @@ def load_ros_params(path: str | Path, node_names: Iterable[str] = ()) -> dict[st
             raise ParameterError(f"{path}: '{name}.ros__parameters' must be a mapping")
         _flatten(params, "", out, str(path))
         found = True
-    if not found:
+    if not found and not missing_ok:
         raise ParameterError(
             f"{path}: no section for {', '.join('/' + w if w == '**' else w for w in wanted)}; "
             f"sections present: {', '.join(map(str, doc))}")
+    return out
+
+
+def load_params_files(paths: Iterable[str | Path], node_names: Iterable[str] = ()) -> dict[str, Any]:
+    """:func:`load_ros_params` of several files in order, later ones overriding earlier ones (as several
+    ``--params-file`` do for a node): an overlay file needs no section for every node.
+
+    Raises
+    ------
+    ParameterError
+        As load_ros_params; a missing section is an error only if no file has one.
+    """
+    paths, names = list(paths), list(node_names)
+    out: dict[str, Any] = {}
+    for path in paths:
+        out.update(load_ros_params(path, names, missing_ok=True))
+    if not out and paths:
+        load_ros_params(paths[-1], names)     # raises "no section ..." naming what is there
     return out

@@ -10,8 +10,6 @@ Run it with ``simulator --ros-args --params-file ros2_ws/src/cartpend_bringup/co
 """
 from __future__ import annotations
 
-import array
-import difflib
 import functools
 import math
 import os
@@ -27,7 +25,7 @@ from cartpend_msgs.msg import ForceCommand, SimulatorStatus
 from cartpend_msgs.srv import Reset, Step
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PointStamped
-from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
@@ -37,9 +35,11 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from std_srvs.srv import SetBool
 
-from ..model.params import PLANT_PREFIX, ParameterError, PlantParams
-from ..sim_core import (WATCHDOG_TRIPPED, WATCHDOG_WAITING, CommandResult, ConfigError, LockstepPacer,
-                        RealtimeSchedule, SimConfig, SimCore, sleep_until_ns)
+from ..model.params import PLANT_PARAMS, PLANT_PREFIX, ParameterError, PlantParams
+from ..schema import plain
+from ..sim_core import (SIM_PARAMS, WATCHDOG_TRIPPED, WATCHDOG_WAITING, CommandResult, ConfigError,
+                        LockstepPacer, RealtimeSchedule, SimConfig, SimCore, sleep_until_ns)
+from .ros_params import RosParameters, given_names
 from ..urdf import JOINT_NAMES, robot_description
 
 __all__ = ["Simulator", "main", "make_executor", "spin"]
@@ -57,39 +57,6 @@ PACING_SPIN_NS = 200_000            # realtime, thread scheduler: yield-loop thi
 PACING_IDLE_S = 0.01                # realtime, thread scheduler: poll interval while paused or halted
 REPEAT_WAITING_STATE_S = 1.0        # lockstep, before any answer: repeat the waiting state this often
 PACER_SLACK_NS = 20_000_000         # lockstep with max_realtime_factor: lateness made up at once (wall ns)
-# Parameters of the controller node that a shared `/**:` preset section gives the simulator too.
-_CONTROLLER_PARAMS = {"controller", "control_rate", "state_timeout"}
-_RESERVED_PARAMS = {"use_sim_time", "start_type_description_service"}
-
-_DESCRIPTIONS = {
-    "mode": "realtime | lockstep (start-up only)",
-    "physics_rate": "RK4 steps per simulated second, Hz (start-up only)",
-    "publish_rate": "states per simulated second, Hz; the control period is 1/publish_rate (start-up only)",
-    "force_limit": "largest actuator force magnitude, N",
-    "rail_length": "total cart travel centred on 0, m; end stops at +-rail_length/2",
-    "command_timeout": "a force command holds this long, s; then the force is 0 (watchdog)",
-    "initial_state": "[q1 q2 q3 q1d q2d q3d] at start and on a plain reset (m, rad, rad, m/s, rad/s, rad/s)",
-    "end_stops": "rail end stops (spring-damper) on or off",
-    "sensor_noise_std": "std of Gaussian noise on the published state: one number or 6 (state units)",
-    "noise_seed": "seed of the sensor noise (start-up only)",
-    "command_delay": "actuator transport delay, s, a whole number of physics steps",
-    "status_rate": "simulator/status rate, Hz of wall time (start-up only)",
-    "diagnostics_rate": "/diagnostics rate, Hz of wall time (start-up only)",
-    "realtime_priority": "0: normal scheduling; 1..99: SCHED_FIFO priority of the thread that paces realtime mode",
-    "realtime_scheduler": "thread | timer: realtime paced by a thread sleeping to deadlines, or by an executor "
-                          "timer (start-up only)",
-    "max_realtime_factor": "lockstep: 0 = unpaced; > 0 = sim time never faster than this times wall time "
-                           "(start-up only)",
-}
-
-
-def _plain(value: Any) -> Any:
-    """A ROS parameter value as plain Python (arrays become lists)."""
-    if isinstance(value, (array.array, tuple, np.ndarray)):
-        return list(value)
-    return value
-
-
 def _stamp(ns: int) -> Time:
     return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
 
@@ -127,6 +94,9 @@ class Simulator(Node):
 
     Parameters
     ----------
+    given_names : iterable of str
+        Parameter names given on the command line (:func:`ros_params.given_names`; ``main`` passes
+        them): an unknown ``plant.*`` name among them, or among ``parameter_overrides``, is an error.
     **kwargs
         Passed to ``rclpy.node.Node`` (e.g. ``context``, ``parameter_overrides``, ``namespace``).
 
@@ -136,10 +106,11 @@ class Simulator(Node):
         On invalid or unknown start-up parameters (the message says which and what is allowed).
     """
 
-    def __init__(self, **kwargs):
-        kwargs.setdefault("automatically_declare_parameters_from_overrides", True)
-        # Undeclared names reach _on_set_parameters, which refuses them naming the valid ones (rclpy's own
-        # refusal would be "Invalid access to undeclared parameter(s): []").
+    def __init__(self, given_names=(), **kwargs):
+        given = [*given_names, *(p.name for p in kwargs.get("parameter_overrides") or ())]
+        # Only the simulator's own parameters are declared (typed, from the schema); undeclared names reach
+        # _on_set_parameters, which refuses them naming the valid ones (rclpy's own refusal would be
+        # "Invalid access to undeclared parameter(s): []").
         kwargs.setdefault("allow_undeclared_parameters", True)
         super().__init__(NODE_NAME, **kwargs)
         self._lock = threading.RLock()      # held by every callback and by each pacing-thread tick
@@ -148,6 +119,7 @@ class Simulator(Node):
         self._stop_pacing = threading.Event()
         self.sched_fifo_granted = False
         plant, config = self._declare_and_read_parameters()
+        self._params.refuse_unknown(given, PLANT_PREFIX, "plant")
         self.core = SimCore(plant, config)
         c = config
         self._lockstep = c.mode == "lockstep"
@@ -238,44 +210,11 @@ class Simulator(Node):
 
     # ================================================================== parameters
     def _declare_and_read_parameters(self) -> tuple[PlantParams, SimConfig]:
-        given = set(self.get_parameters_by_prefix(""))
-        sim_names = SimConfig.names()
-        plant_names = {PLANT_PREFIX + n for n in PlantParams.names()}
-        bad_plant = sorted(n for n in given if n.startswith(PLANT_PREFIX) and n not in plant_names)
-        if bad_plant:
-            raise ParameterError(
-                f"unknown plant parameter(s) {', '.join(bad_plant)}; valid names: {', '.join(sorted(plant_names))}")
-        ignored = sorted(n for n in given if n not in plant_names and n not in sim_names
-                         and n not in _RESERVED_PARAMS and n not in _CONTROLLER_PARAMS
-                         and not n.startswith("qos_overrides."))
-        typos = {n: difflib.get_close_matches(n, sim_names, n=1, cutoff=0.8) for n in ignored}
-        for name, match in typos.items():
-            if match:
-                self.get_logger().warn(f"unknown parameter {name} ignored: did you mean {match[0]}?")
-        others = [n for n in ignored if not typos[n]]
-        if others:   # a shared `/**:` preset section also carries the other nodes' parameters
-            self.get_logger().info(f"ignoring parameter(s) the simulator does not use: {', '.join(others)}")
-        defaults = SimConfig()
-        plant_defaults = PlantParams()
-        values: dict[str, Any] = {}
-        for name in sim_names + tuple(sorted(plant_names)):
-            if name in given:
-                self.undeclare_parameter(name)
-            if name.startswith(PLANT_PREFIX):
-                default = getattr(plant_defaults, name[len(PLANT_PREFIX):])
-                text = "plant parameter (see README, Parameters), SI units"
-            else:
-                default = getattr(defaults, name)
-                text = _DESCRIPTIONS[name]
-            if isinstance(default, tuple):
-                default = [float(v) for v in default]
-            if name == "sensor_noise_std":
-                default = 0.0
-            descriptor = ParameterDescriptor(description=text, dynamic_typing=True)
-            values[name] = _plain(self.declare_parameter(name, default, descriptor).value)
-        plant = PlantParams.from_ros_params({k: v for k, v in values.items() if k.startswith(PLANT_PREFIX)})
-        config = SimConfig.from_mapping({k: v for k, v in values.items() if not k.startswith(PLANT_PREFIX)})
-        return plant, config
+        """Declare plant.* and the simulator's settings, typed, from the schema; read them."""
+        self._params = RosParameters(self)
+        values = self._params.declare({**{PLANT_PREFIX + n: p for n, p in PLANT_PARAMS.items()}, **SIM_PARAMS})
+        plant = PlantParams(**{n: values[PLANT_PREFIX + n] for n in PLANT_PARAMS})
+        return plant, SimConfig(**{n: values[n] for n in SIM_PARAMS})
 
     @_callback
     def _on_set_parameters(self, params) -> SetParametersResult:
@@ -307,10 +246,13 @@ class Simulator(Node):
         getattr(self.get_logger(), level)(text + more)
 
     def _set_parameters(self, params) -> SetParametersResult:
+        reason = self._params.refusal(params)
+        if reason:
+            return self._refuse(reason)
         plant_changes, config_changes = {}, {}
         plant_names = PlantParams.names()
         for prm in params:
-            name, value = prm.name, _plain(prm.value)
+            name, value = prm.name, plain(prm.value)
             if name.startswith(PLANT_PREFIX):
                 if name[len(PLANT_PREFIX):] not in plant_names:
                     return self._refuse(f"unknown plant parameter {name}; valid names: "
@@ -905,7 +847,7 @@ def main(args=None) -> int:
         return 2
     node = executor = None
     try:
-        node = Simulator()               # first: the executor's threads inherit a realtime_priority
+        node = Simulator(given_names(NODE_NAME, args))   # first: the executor's threads inherit a realtime_priority
         executor = make_executor()
         executor.add_node(node)
         _prioritise_threads(node)
