@@ -242,9 +242,11 @@ def test_the_rail_end_is_the_only_latched_stop_and_says_so(ctrl):
 
 
 def test_realtime_mode_never_waits_for_the_planner(ctrl, mid_swing, monkeypatch):
-    """set_realtime(True): while the worker is busy the call returns the hold at once; the plan is
-    adopted at the first call after it is ready (late), indexed from its adoption time.  (In real
-    time the worker is a process; here a thread stands in for it, gated by the test.)"""
+    """set_realtime(True): while the worker is busy the call returns the hold at once.  A plan ready
+    within late_drop of its adoption time is adopted, indexed from that time; one ready later is
+    dropped (the plant has followed the hold past the plan's start) and re-planned for 1.5 times the
+    solve time it showed.  (In real time the worker is a process; here a thread stands in for it,
+    gated by the test.)"""
     import concurrent.futures
     from cartpend_control import replan
 
@@ -254,32 +256,70 @@ def test_realtime_mode_never_waits_for_the_planner(ctrl, mid_swing, monkeypatch)
         if x_start is None:
             return ("ready", None, None, 0.0)
         gate.wait(120.0)
-        return ("ok", *ctrl._work(np.asarray(x_start, dtype=float)))
+        sol, plan, _ = ctrl._work(np.asarray(x_start, dtype=float))
+        return ("ok", sol, plan, 0.4)                 # the solve time it reports: 0.4 s
 
     pool = concurrent.futures.ThreadPoolExecutor(max_workers=1)
     monkeypatch.setattr(replan, "_worker_solve", gated_worker)
     monkeypatch.setattr(ctrl, "_process_pool", lambda: pool)
+    late_drop = ctrl.params["late_drop"]
     try:
         ctrl.set_realtime(True)
-        ctrl._solve_wall = None     # no measured solve time yet: the latency is planning_latency
-        ctrl.plans.clear()
-        ctrl.reset(0.0, mid_swing)
-        x = mid_swing
-        for k in range(int(0.5 / DT)):                # past the adoption time (0.3 s)
-            u = ctrl(k * DT, x)
-            assert u == pytest.approx(ctrl._hold_force(x))
-        assert ctrl.plans == [] and ctrl.status().phase == "swingup"
-        gate.set()
-        fut = ctrl._future
-        getattr(fut, "_future", fut).result(timeout=300.0)   # synchronisation, not a timing assertion
-        ctrl(0.5, x)
-        rec = ctrl.plans[-1]
-        assert rec.status == "ok" and rec.adopt_at == pytest.approx(0.3) and rec.adopted == 0.5
-        assert ctrl._k_plan == 60                     # indexed from t_a = 0.3 s
+        for late_steps, dropped in ((int(round(late_drop / DT)), False), (40, True)):
+            ctrl._solve_wall = None     # no measured solve time yet: the latency is planning_latency
+            ctrl.plans.clear()
+            gate.clear()
+            ctrl.reset(0.0, mid_swing)
+            x = mid_swing
+            k_ready = 60 + late_steps                 # t_a = 0.3 s, then late_steps periods late
+            for k in range(k_ready):
+                u = ctrl(k * DT, x)
+                assert u == pytest.approx(ctrl._hold_force(x))
+            assert ctrl.plans == [] and ctrl.status().phase == "swingup"
+            gate.set()
+            fut = ctrl._future
+            getattr(fut, "_future", fut).result(timeout=300.0)   # synchronisation, not a timing assertion
+            ctrl(k_ready * DT, x)
+            rec = ctrl.plans[-1]
+            assert rec.adopt_at == pytest.approx(0.3)
+            if dropped:
+                assert rec.status.startswith("dropped") and math.isnan(rec.adopted)
+                assert ctrl._mode == "hold" and ctrl._future is not None
+                # re-planned from now, for the latency the worker has shown
+                assert ctrl._k_request == k_ready and ctrl._k_adopt == k_ready + int(math.ceil(1.5 * 0.4 / DT))
+            else:
+                assert rec.status == "ok" and rec.adopted == pytest.approx(k_ready * DT)
+                assert ctrl._k_plan == 60                 # indexed from t_a = 0.3 s
     finally:
         gate.set()
         ctrl._realtime = False
         pool.shutdown(wait=True)
+
+
+def test_the_damping_hold_brings_swinging_arms_to_where_the_rest_plan_starts():
+    """The hold (the LQR about hanging, within hold_force) is a damper: from arms swinging 1.2 rad
+    at both joints on the nominal plant, the arms' energy falls and the state enters rest_entry
+    (where the cached rest plan starts, no solve needed) within 6 s, the force within its bound."""
+    from cartpend_control.design import pendulum_energy
+    from cartpend_sim.integrate.stepper import rk4_step
+    ctrl = ReplanSwingup(LAB, {"replan_swingup.hold_law": "damp"}, dt=DT, force_limit=FORCE, rail_length=RAIL)
+    x0 = np.array([0.1, 1.2, -1.2, 0.0, 0.0, 0.0])
+    assert not ctrl.predicted_catch(x0) and not ctrl._at_rest(x0)
+    e_rest = float(pendulum_energy(LAB, np.zeros(6)))
+    e0 = float(pendulum_energy(LAB, x0)) - e_rest
+    stops = EndStops.for_plant(LAB, RAIL)
+    x, entered = x0.copy(), None
+    lim = ctrl.params["hold_force"] * FORCE
+    for k in range(int(6.0 / DT)):
+        if ctrl._at_rest(x):
+            entered = k * DT
+            break
+        u = ctrl._hold_force(x)
+        assert abs(u) <= lim + 1e-12 or abs(x[3]) > 0.0 and abs(u) == FORCE   # the rail brake may use all
+        for _ in range(5):
+            x = rk4_step(LAB, x, u, DT / 5, stops)
+    assert entered is not None, "the damping hold did not reach rest_entry within 6 s"
+    assert float(pendulum_energy(LAB, x)) - e_rest < 0.01 * e0
 
 
 # ---- cartpend plan ----------------------------------------------------------------------------

@@ -280,8 +280,11 @@ class Controller(abc.ABC):
             raise ValueError(f"state must be finite, got {x}")
         return self.limit(self._control(float(t), x))
 
-    def set_realtime(self, flag: bool) -> None:
+    def set_realtime(self, flag: bool, priority: int = 0) -> None:
         """Tell the controller how it is run; the default does nothing.
+
+        ``priority`` (real time only): the SCHED_FIFO priority for background work such as a
+        planner process (0: normal scheduling); the node gives one below its control path's.
 
         ``False`` (the default state of every controller): offline simulation, tests,
         lockstep over topics -- the output must be a deterministic function of the calls'

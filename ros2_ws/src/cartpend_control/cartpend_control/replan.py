@@ -12,8 +12,16 @@ What it does (docs/planner.md has the figures)
   from the state x(t_r) predicted ``planning_latency`` ahead with the nominal model under
   the hold law, solved off the control path by a worker thread, and adopted at
   t_a = t_r + planning_latency (rounded up to the control grid), time-indexed from t_a.
-  Meanwhile the *hold* acts: a cart-centring PD within ``hold_force`` x force_limit (the arms
-  swing freely, the cart is kept off the rail ends).
+  Meanwhile the *hold* acts (``hold_law``): a cart-centring PD within ``hold_force`` x
+  force_limit (the arms swing freely) while the first plan is awaited; once a plan came too late
+  or failed, a discrete LQR about hanging at rest within the same bound, which takes energy out of
+  the arms, so that the state a plan starts from is predicted better however long the solve
+  takes (offline every plan is on time, so there the hold stays the PD).  Both keep the cart off
+  the rail ends.  Should the hold bring the plant within
+  ``rest_entry`` of hanging at rest before a plan is ready, the cached rest plan starts at once.
+  In real time a plan ready more than ``late_drop`` after its adoption time is dropped and
+  re-planned for the latency the planner has shown; the planner process runs at the SCHED_FIFO
+  priority the node gives (below its control path), so CPU-bound neighbours do not slow it.
 * If the state is in the upright LQR's catch region (predicted: the saturated discrete
   closed loop on the nominal model, ``catch_horizon`` s, ends upright within the rail) it
   catches and balances at once, without a plan.
@@ -46,9 +54,11 @@ from typing import Any, Mapping
 import numpy as np
 
 from cartpend_sim.model import dynamics as dyn
+from cartpend_sim.model import linearize as lin
 from cartpend_sim.model.params import PlantParams
 
 from .base import Controller, Param, ParameterError
+from .design import c2d_zoh, dlqr
 from .mintime import MinTimePlanner, upright_ends
 from .trajopt import (SwingupSolution, TrajectoryOptimizationError, _load, _save_atomic,
                       cache_dir, cache_key)
@@ -63,6 +73,11 @@ CODE_VERSION = "replan_swingup/1"
 _CATCH_ANGLE, _CATCH_RATE = 0.05, 0.3
 #: rad: "balance" rather than "catch" once both arms are this close to upright
 _BALANCED = 0.1
+
+
+def _wrap(a: float) -> float:
+    """a (rad) wrapped into [-pi, pi) (a scalar: math, not numpy, on the hold's fast path)."""
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
 @dataclass(frozen=True)
@@ -93,6 +108,17 @@ def _hold_kp(plant, dt):
 
 def _hold_kd(plant, dt):
     return max(4.0 * plant.mass.M - plant.cart_friction, 0.0)
+
+
+def _hold_q(plant, dt):
+    # the hanging LQR of the damping hold: the arm rates weigh most (what is to be removed), the
+    # cart position enough to keep it near the centre; tuned on lab (docs/realtime.md, "Recovery")
+    return [10.0, 50.0, 50.0, 1.0, 5.0, 5.0]
+
+
+def _hold_r(plant, dt):
+    # force scale 1.4 M g (20 N on lab, half its force limit)
+    return 1.0 / (1.4 * plant.mass.M * max(plant.gravity, 1e-9)) ** 2
 
 
 class ReplanSwingup(Controller):
@@ -140,6 +166,21 @@ class ReplanSwingup(Controller):
                                low=0.0),
         "hold_force": Param(0.5, "", "the hold uses at most this fraction of force_limit",
                             low=0.0, high=1.0),
+        "hold_law": Param("auto", "", "the hold while a plan is pending: damp (the discrete LQR about "
+                          "hanging at rest, within hold_force: the arms calm down, so the state a plan "
+                          "starts from is predicted well however long the solve), centre (a cart-"
+                          "centring PD; the arms swing freely), or auto (centre while the first plan "
+                          "after a disturbance is awaited, damp once a plan came too late or failed)",
+                          kind="str", choices=("auto", "damp", "centre")),
+        "hold_q": Param(_hold_q, "", "damping hold: LQR state weights diag(Q) about hanging, SI units",
+                        kind="vector", length=6, low=0.0),
+        "hold_r": Param(_hold_r, "1/N^2", "damping hold: LQR force weight R", low=0.0, low_open=True),
+        "rest_entry": Param([0.03, 0.05, 0.1, 0.2], "m, rad, m/s, rad/s", "a state within these of hanging "
+                            "at rest (|q1|, each arm angle, |q1'|, each arm rate) starts the cached rest "
+                            "plan at once (also while a plan is pending)", kind="vector", length=4, low=0.0),
+        "late_drop": Param(0.05, "s", "in real time, a plan ready more than this after its adoption time "
+                           "is dropped (its start is stale) and re-planned with the latency the planner "
+                           "has shown", low=0.0),
         "hold_kp": Param(_hold_kp, "N/m", "cart-centring gain of the hold", low=0.0),
         "hold_kd": Param(_hold_kd, "N s/m", "cart damping of the hold", low=0.0),
         "q": Param(_default_q, "", "TVLQR / upright LQR state weights diag(Q), SI units",
@@ -173,6 +214,9 @@ class ReplanSwingup(Controller):
                                         effort_weight=p["effort_weight"],
                                         max_iter=p["replan_max_iter"])
         self.K_up, _, _ = upright_dlqr(plant, self.dt, self._Q, self._R)
+        Ad, Bd = c2d_zoh(*lin.linearize(plant, np.zeros(6)), self.dt)
+        self.K_hold = np.asarray(dlqr(Ad, Bd, np.diag(p["hold_q"]), np.array([[p["hold_r"]]]))[0],
+                                 dtype=float).reshape(6)
         self._n_latency = int(math.ceil(p["planning_latency"] / self.dt - 1e-9))
         self._target_energy = float(dyn.total_energy(plant, np.array([0, np.pi, 0, 0, 0, 0.0])))
         try:
@@ -191,7 +235,7 @@ class ReplanSwingup(Controller):
         self._reset_state()
 
     # -- the hook for the node -------------------------------------------------------------
-    def set_realtime(self, flag: bool) -> None:
+    def set_realtime(self, flag: bool, priority: int = 0) -> None:
         """True: never wait for the planner (adopt a plan when it is ready); False (default):
         a call at the adoption time waits for the plan (deterministic closed loop).
 
@@ -201,6 +245,7 @@ class ReplanSwingup(Controller):
         during a re-plan).  Offline the worker is a thread (same results, see the tests).
         """
         self._realtime = bool(flag)
+        self._worker_priority = int(priority) if flag else 0
         if self._realtime:
             # start the worker and let it build its controller now (seconds: a new interpreter, the
             # imports, the cached rest plan), not when the first re-plan is needed
@@ -226,7 +271,7 @@ class ReplanSwingup(Controller):
             import multiprocessing
             pool = self._pool = concurrent.futures.ProcessPoolExecutor(
                 max_workers=1, mp_context=multiprocessing.get_context("spawn"),
-                initializer=_worker_init)
+                initializer=_worker_init, initargs=(getattr(self, "_worker_priority", 0),))
         return pool
 
     # -- planning ----------------------------------------------------------------------------
@@ -414,11 +459,17 @@ class ReplanSwingup(Controller):
         return rk4_step(self.plant, x, u, h)
 
     def _hold_force(self, x: np.ndarray) -> float:
-        """Cart-centring PD within hold_force x force_limit; full force against a cart that
+        """The hold law (``hold_law``: the damping LQR about hanging, or the cart-centring PD)
+        within hold_force x force_limit; full force against a cart that
         would otherwise not stop 2 cm before a rail end (deceleration taken as 0.6 force_limit
         / M: the arms' reaction takes part of the force)."""
         p = self.params
-        u = -p["hold_kp"] * x[0] - p["hold_kd"] * x[3]
+        if p["hold_law"] == "damp" or (p["hold_law"] == "auto" and self._damping):
+            K = self.K_hold
+            u = -(K[0] * x[0] + K[1] * _wrap(x[1]) + K[2] * _wrap(x[2])
+                  + K[3] * x[3] + K[4] * x[4] + K[5] * x[5])
+        else:
+            u = -p["hold_kp"] * x[0] - p["hold_kd"] * x[3]
         lim = p["hold_force"] * self.force_limit
         u = min(max(u, -lim), lim)
         if math.isfinite(self.rail_half) and x[0] * x[3] > 0.0:
@@ -465,6 +516,7 @@ class ReplanSwingup(Controller):
         self._K_final = self.K_up
         self._phase = "swingup"
         self._message = ""
+        self._damping = False        # hold_law auto: a plan came too late or failed since the last adoption
 
     def reset(self, t0: float, x0: np.ndarray) -> None:
         x0 = np.asarray(x0, dtype=float)
@@ -480,8 +532,7 @@ class ReplanSwingup(Controller):
             self._K_final = self.K_up
             self._message = f"{why}: in the upright catch region: balancing"
             return
-        rest = state_error(x, np.zeros(6))
-        if np.all(np.abs(rest[:3]) < 0.02) and np.all(np.abs(rest[3:]) < 0.1):
+        if self._at_rest(x):
             self._adopt(k, self.rest_solution, self.rest_plan)
             self._message = f"{why}: at rest hanging: the cached minimum-time plan " \
                             f"({self.rest_solution.duration:.3f} s)"
@@ -490,8 +541,15 @@ class ReplanSwingup(Controller):
         self._message = (f"{why}: planning from the state predicted at "
                          f"t + {self._n_latency * self.dt:.3f} s; holding (cart centring)")
 
+    def _at_rest(self, x: np.ndarray) -> bool:
+        """Is x within ``rest_entry`` of hanging at rest (where the cached rest plan starts)?"""
+        dq1, da, dv, dw = self.params["rest_entry"]
+        return (abs(x[0]) < dq1 and abs(_wrap(x[1])) < da and abs(_wrap(x[2])) < da
+                and abs(x[3]) < dv and abs(x[4]) < dw and abs(x[5]) < dw)
+
     def _adopt(self, k_from: int, sol: SwingupSolution, plan: TVLQRPlan) -> None:
         self._mode = "track"
+        self._damping = False
         self.solution, self.plan = sol, plan
         self._k_plan = k_from
         self._x_final = sol.x[-1].copy()
@@ -558,6 +616,14 @@ class ReplanSwingup(Controller):
     def _hold(self, k: int, t: float, x: np.ndarray):
         """The hold while a plan is pending; None once a plan is adopted (track it now)."""
         self._phase = "swingup"
+        if self._at_rest(x):
+            # calmed down to hanging at rest (the damping hold's aim): the cached plan starts now;
+            # a pending plan's result is not waited for (a worker process finishes it unseen)
+            self._future = None
+            self._adopt(k, self.rest_solution, self.rest_plan)
+            self._message = (f"{self._why}: at rest hanging at t = {t - self._t0:.3f} s: the cached "
+                             f"minimum-time plan ({self.rest_solution.duration:.3f} s)")
+            return None
         if k >= self._k_adopt and self._future is not None and \
                 (not self._realtime or self._future.done()):
             fut, self._future = self._future, None
@@ -568,12 +634,24 @@ class ReplanSwingup(Controller):
             except TrajectoryOptimizationError as exc:
                 self.plans.append(PlanRecord(t_req, t_ad, self._x_start, math.nan, math.nan,
                                              math.nan, f"failed: {exc.status}"))
+                self._damping = True
                 self._request(k, x, "re-plan after a failed plan")
                 self._message = (f"plan from t = {t_req - self._t0:.3f} s failed "
                                  f"({exc.status}); re-planning from t = {t - self._t0:.3f} s, "
                                  "holding")
                 return self._hold_force(x)
             self._solve_wall = wall
+            late_s = (k - self._k_adopt) * self.dt
+            if self._realtime and late_s > self.params["late_drop"]:
+                # the plant has followed the hold past the plan's start: re-plan, now planning for
+                # the latency this solve has shown (_request)
+                self.plans.append(PlanRecord(t_req, t_ad, self._x_start, sol.duration, wall, math.nan,
+                                             f"dropped: {late_s:.3f} s late"))
+                self._damping = True
+                self._request(k, x, self._why)
+                self._message = (f"{self._why}: a plan ready {late_s:.3f} s after its start was "
+                                 f"dropped; re-planning from t = {t - self._t0:.3f} s, holding")
+                return self._hold_force(x)
             self.plans.append(PlanRecord(t_req, t_ad, self._x_start, sol.duration, wall, t, "ok"))
             self._adopt(self._k_adopt, sol, plan)
             late = k - self._k_adopt
@@ -589,12 +667,20 @@ class ReplanSwingup(Controller):
 _WORKER: dict = {}
 
 
-def _worker_init() -> None:
+def _worker_init(priority: int = 0) -> None:
     import os
     import signal
     import threading
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)        # Ctrl-C is the node's; the pool ends with it
+    if priority > 0:
+        # a plan is needed within a fraction of a second: on a busy machine a normal-priority planner
+        # waits behind every CPU-bound neighbour (measured: median solves of 5.4 s beside two hogs);
+        # below the node's own threads, so the control path still preempts it
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(priority))
+        except (OSError, AttributeError):
+            pass                                         # not permitted: plans at normal priority
     parent = os.getppid()
 
     def orphaned():

@@ -305,7 +305,9 @@ def _make_node_class():
         def _set_realtime(self, ctrl) -> None:
             hook = getattr(ctrl, "set_realtime", None)
             if callable(hook):
-                hook(not self.lockstep)
+                # background work (a planner process) runs below the control path, above normal tasks
+                hook(not self.lockstep,
+                     priority=max(self.realtime_priority - 10, 1) if self.realtime_priority else 0)
 
         # ---- switching ------------------------------------------------------------------
         def _request_switch(self, name: Any) -> tuple[bool, str]:
