@@ -225,6 +225,37 @@ def test_lockstep_watchdog_free_runs_with_zero_force_then_recovers(rig):
     rig.spin_until(lambda: probe.status and not probe.status[-1].watchdog_tripped, what="watchdog cleared")
 
 
+def test_lockstep_free_run_stops_at_a_late_answer_and_resumes(rig):
+    """A controller that comes back slower than the free-run's pace answers states that are no longer
+    the latest: the free-run stops at the first such answer and waits for the latest one (before, it
+    went on at 0 N for as long as the answers lagged one state behind)."""
+    import time as _time
+    sim = rig.start(command_timeout=0.05)
+    probe = rig.probe
+    probe.policy = lambda msg: 3.0
+    rig.run_until_states(20)
+    probe.policy = lambda msg: None
+    rig.spin_until(lambda: probe.status and probe.status[-1].watchdog_tripped, what="status: watchdog tripped")
+    held = []                    # (state, wall time): one state behind, or 20 ms late when none follows
+
+    def late(msg):
+        if held:
+            probe.send(3.0, held.pop()[0].header.stamp)
+        held.append((msg, _time.monotonic()))
+
+    def flush():
+        if held and _time.monotonic() - held[0][1] > 0.02:
+            probe.send(3.0, held.pop()[0].header.stamp)
+
+    timer = probe.node.create_timer(0.005, flush)
+    probe.policy = lambda msg: late(msg)
+    n_back = len(probe.states)
+    rig.spin_until(lambda: len(probe.states) >= n_back + 20 and probe.states[-1].effort[0] == 3.0,
+                   timeout_sec=20.0, what="lockstep to resume under late answers")
+    assert sim.core.counters.stale >= 1           # the late answer that stopped the free-run
+    probe.node.destroy_timer(timer)
+
+
 @pytest.mark.parametrize("scheduler", ["thread", "timer"])
 def test_realtime_watchdog_zeroes_the_force_after_command_timeout(rig, scheduler):
     sim = rig.start(mode="realtime", command_timeout=0.05, publish_rate=250.0, realtime_scheduler=scheduler)

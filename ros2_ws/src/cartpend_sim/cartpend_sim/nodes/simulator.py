@@ -660,6 +660,11 @@ class Simulator(Node):
                                 f"{core.applied_force:.4g} N")
             return
         if result == CommandResult.STALE:
+            if self._lockstep and self._free_running:
+                # a controller is back but answers slower than the free-run's pace: every answer would
+                # be stale while the free-run goes on; stop and wait for the answer to the latest state
+                # (the watchdog trips again if none comes within command_timeout)
+                self._stop_free_run()
             self.get_logger().debug(f"ignored a stale force command stamped {msg.header.stamp.sec}."
                                     f"{msg.header.stamp.nanosec:09d} (latest state: t = {core.time:.9f} s)")
             return
