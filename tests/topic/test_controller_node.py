@@ -289,15 +289,15 @@ def test_state_jump_resets_the_controller(bench):
 
 @pytest.mark.multiproc
 @pytest.mark.parametrize("args, expected", [
-    (["-p", "control_rate:=-5.0"], "control_rate must be in [1, 2000] Hz"),
+    (["-p", "control_rate:=-5.0"], "control_rate must be within [1, 2000] Hz"),
     (["-p", "controller:=no_such"], "unknown controller 'no_such'"),
     (["-p", "plant.bob_mass:=-1.0"], "plant.bob_mass"),
     # issue 12: rates and periods need bounds that make sense, not just "finite and > 0"
-    (["-p", "diagnostics_period:=1e300"], "diagnostics_period must be in [0.01, 3600] s"),
-    (["-p", "control_rate:=1e-10"], "control_rate must be in [1, 2000] Hz"),
-    (["-p", "status_rate:=1e-12"], "status_rate must be in [0.1, 1000] Hz"),
-    (["-p", "latency_extra:=5.0"], "latency_extra must be in [0, 0.1] s"),
-    (["-p", "estimator:=maybe"], "estimator must be one of auto, on, off"),
+    (["-p", "diagnostics_period:=1e300"], "diagnostics_period must be within [0.01, 3600] s"),
+    (["-p", "control_rate:=1e-10"], "control_rate must be within [1, 2000] Hz"),
+    (["-p", "status_rate:=1e-12"], "status_rate must be within [0.1, 1000] Hz"),
+    (["-p", "latency_extra:=5.0"], "latency_extra must be within [0, 0.1] s"),
+    (["-p", "estimator:=maybe"], "estimator must be one of auto | on | off"),
     (["-p", "realtime_priority:=200"], "realtime_priority must be an integer in 0..99"),
     (["-p", "estimator.angle_std:=-1.0"], "estimator.angle_std"),
 ])

@@ -17,7 +17,10 @@ Conventions
   holds its own internal state (integrators, filters, phase); ``reset`` clears
   it.
 * Parameters come from a flat ROS-style mapping with controller-prefixed names
-  (``pid_cart.kp``, ``lqr_upright.q``, ...).  Keys under other prefixes are
+  (``pid_cart.kp``, ``lqr_upright.q``, ...), each specified by a
+  :class:`cartpend_sim.schema.Param` in the controller's ``PARAMS`` table (the one
+  schema: the same entries give the controller node's typed ROS parameters and
+  docs/parameters.md).  Keys under other prefixes are
   ignored (one file configures every controller and the plant); an unknown name
   under the controller's own prefix, or an invalid value, raises
   :class:`ParameterError` with the list of valid names or the rule.
@@ -29,11 +32,12 @@ from __future__ import annotations
 import abc
 import math
 from dataclasses import dataclass
-from typing import Any, Callable, ClassVar, Mapping
+from typing import Any, ClassVar, Mapping
 
 import numpy as np
 
 from cartpend_sim.model.params import ParameterError, PlantParams
+from cartpend_sim.schema import Param, validate
 
 __all__ = [
     "Controller",
@@ -70,110 +74,9 @@ class ControllerStatus:
     message: str = ""
 
 
-@dataclass(frozen=True)
-class Param:
-    """Specification of one controller parameter.
-
-    Parameters
-    ----------
-    default : value, or callable ``(plant, dt) -> value``
-        The default; a callable derives it from the plant (so that a gain
-        scales with the preset) and the control period dt (s).
-    unit : str
-        Unit, for docs and errors ("N/m", "s", "" for dimensionless).
-    doc : str
-        One line of documentation.
-    kind : {"float", "bool", "int", "vector", "str"}
-    low, high : float or None
-        Bounds on the value (every element of a vector).
-    low_open, high_open : bool
-        Whether a bound is strict.
-    length : int or None
-        Required length of a vector.
-    choices : tuple of str or None
-        Allowed values of a "str" parameter.
-    """
-
-    default: Any
-    unit: str
-    doc: str
-    kind: str = "float"
-    low: float | None = None
-    high: float | None = None
-    low_open: bool = False
-    high_open: bool = False
-    length: int | None = None
-    choices: tuple[str, ...] | None = None
-
-    def rule(self) -> str:
-        """The rule a value must satisfy, in words."""
-        if self.kind == "bool":
-            return "a bool (true/false)"
-        if self.kind == "str":
-            return "one of " + ", ".join(self.choices or ())
-        parts = []
-        if self.low is not None:
-            parts.append(f"{'>' if self.low_open else '>='} {self.low:g}")
-        if self.high is not None:
-            parts.append(f"{'<' if self.high_open else '<='} {self.high:g}")
-        bound = " and ".join(parts)
-        what = {"float": "a finite number", "int": "an integer",
-                "vector": f"a list of {self.length} finite numbers"}[self.kind]
-        if bound:
-            what += (" each " if self.kind == "vector" else " ") + bound
-        return what + (f" {self.unit}" if self.unit else "")
-
-    def resolve_default(self, plant: PlantParams, dt: float):
-        return self.default(plant, dt) if callable(self.default) else self.default
-
-    def check(self, full_name: str, value):
-        """Return ``value`` converted (float, bool, int, ndarray, str) or raise."""
-        def bad(extra: str = ""):
-            return ParameterError(
-                f"{full_name} must be {self.rule()}, got {value!r}{extra}")
-
-        if self.kind == "bool":
-            if isinstance(value, (bool, np.bool_)):
-                return bool(value)
-            raise bad()
-        if self.kind == "str":
-            if isinstance(value, str) and value in (self.choices or ()):
-                return value
-            raise bad()
-        if self.kind == "vector":
-            if isinstance(value, (str, bytes)) or isinstance(value, bool):
-                raise bad()
-            try:
-                arr = np.asarray(value, dtype=float).reshape(-1)
-            except (TypeError, ValueError):
-                raise bad() from None
-            if np.ndim(value) != 1 or arr.size != self.length:
-                raise bad(f" (length {arr.size})")
-            for v in arr:
-                self._check_scalar(v, bad)
-            return arr
-        if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
-            raise bad()
-        if self.kind == "int":
-            if float(value) != int(value):
-                raise bad()
-            self._check_scalar(float(value), bad)
-            return int(value)
-        self._check_scalar(float(value), bad)
-        return float(value)
-
-    def _check_scalar(self, v: float, bad: Callable[[], Exception]) -> None:
-        if not math.isfinite(v):
-            raise bad()
-        if self.low is not None and (v <= self.low if self.low_open else v < self.low):
-            raise bad()
-        if self.high is not None and (v >= self.high if self.high_open else v > self.high):
-            raise bad()
-
-
 def parse_params(prefix: str, specs: Mapping[str, Param], params: Mapping[str, Any],
                  plant: PlantParams, dt: float) -> dict[str, Any]:
-    """Read the ``prefix.*`` entries of a flat parameter mapping.
+    """Read the ``prefix.*`` entries of a flat parameter mapping (:func:`cartpend_sim.schema.validate`).
 
     Parameters
     ----------
@@ -192,21 +95,7 @@ def parse_params(prefix: str, specs: Mapping[str, Param], params: Mapping[str, A
         For an unknown ``prefix.*`` name (listing the valid names) or a value
         that breaks its rule.
     """
-    head = prefix + "."
-    unknown = sorted(k for k in params if isinstance(k, str) and k.startswith(head)
-                     and k[len(head):] not in specs)
-    if unknown:
-        valid = ", ".join(head + n for n in specs)
-        raise ParameterError(
-            f"unknown {prefix} parameter(s) {', '.join(unknown)}; valid names: {valid}")
-    out: dict[str, Any] = {}
-    for name, spec in specs.items():
-        key = head + name
-        if key in params and params[key] is not None:
-            out[name] = spec.check(key, params[key])
-        else:
-            out[name] = spec.check(key, spec.resolve_default(plant, dt))
-    return out
+    return validate(specs, params, prefix=prefix + ".", plant=plant, dt=dt, what=f"{prefix} ")
 
 
 def wrap_angle(a):
@@ -215,10 +104,7 @@ def wrap_angle(a):
 
 
 def _check_positive(name: str, value, unit: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
-            or not math.isfinite(float(value)) or not float(value) > 0.0:
-        raise ParameterError(f"{name} must be a finite number > 0 {unit}, got {value!r}")
-    return float(value)
+    return Param(1.0, unit, "", low=0.0, low_open=True).check(name, value)
 
 
 class Controller(abc.ABC):

@@ -39,6 +39,7 @@ service     ``controller/select`` (cartpend_msgs/SelectController)
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import sys
 import threading
@@ -47,61 +48,62 @@ from typing import Any
 
 from cartpend_control.controller_core import (  # noqa: F401 (re-exported for older imports)
     ESTIMATOR_CHOICES, JOINT_NAMES, MODES, CoreConfig, StateParseError, jump_error, parse_joint_state)
+from cartpend_sim.schema import Param
 
-#: node parameters: name -> (default, unit, description)
-NODE_PARAMS: dict[str, tuple[Any, str, str]] = {
-    "controller": ("lqr_hanging", "", "name of the active controller (see controller/select)"),
-    "control_rate": (200.0, "Hz", "rate at which the controller is evaluated (1 to 2000)"),
-    "force_limit": (40.0, "N", "actuator limit: the force command is within +-force_limit"),
-    "state_timeout": (0.1, "s", "a state older than this gives zero force and phase 'fault' (0.001 to 10)"),
-    "rail_length": (0.0, "m", "total rail travel centred on q1 = 0, for the controllers; 0 = no limit"),
-    "mode": ("realtime", "", "realtime | lockstep (use_sim_time true also selects lockstep)"),
-    "status_rate": (50.0, "Hz", "rate of controller/status messages (0.1 to 1000)"),
-    "reset_on_jump": (True, "", "reset the controller when the state jumps (a plant reset), see jump_threshold"),
-    "jump_threshold": (0.05, "m or rad", "a position further than this from its prediction is a jump"),
-    "diagnostics_period": (1.0, "s", "period of /diagnostics messages, wall time (0.01 to 3600)"),
-    "latency_compensation": (True, "", "compute each command for the time it acts: predict the state over "
-                                       "its age plus latency_extra with the nominal model"),
-    "latency_extra": (0.0, "s", "known delay of the plant beyond the measured state age (actuator, driver; "
-                                "the simulator's command_delay), 0 to 0.1"),
-    "estimator": ("auto", "", "auto: Kalman filter when joint_states has no velocities; on: always; off: never"),
-    "state_qos": ("auto", "", "joint_states subscription: auto (best_effort in realtime, reliable in "
-                              "lockstep), best_effort or reliable; always keep-last-1"),
-    "effort_topic": ("", "", "if set, also publish the force as std_msgs/Float64MultiArray [force] on this "
-                             "topic (ros2_control effort controllers)"),
-    "realtime_priority": (0, "", "0: normal scheduling; 1..99: SCHED_FIFO priority of the thread that runs the "
-                                 "state path (where the OS grants it; threads it starts do not inherit it)"),
-    "preload": ([""], "", "controllers built at start-up besides the active one, so that selecting them "
-                          "switches at the next state (building a swing-up takes seconds)"),
-}
 STATE_QOS = ("auto", "best_effort", "reliable")
+
+#: The controller node's own parameters (besides plant.*, estimator.* and the controllers' <name>.*): the
+#: one place each is defined (cartpend_sim.schema); docs/parameters.md is generated from it.  Only
+#: ``controller`` changes at run time; the rest are read at start-up (declared read-only).
+NODE_PARAMS: dict[str, Param] = {
+    "controller": Param("lqr_hanging", "", "name of the active controller (see controller/select)", kind="str"),
+    "control_rate": Param(200.0, "Hz", "rate at which the controller is evaluated", low=1.0, high=2000.0,
+                          read_only=True),
+    "force_limit": Param(40.0, "N", "actuator limit: the force command is within +-force_limit", low=1e-6,
+                         high=1e7, read_only=True),
+    "state_timeout": Param(0.1, "s", "a state older than this gives zero force and phase 'fault'", low=1e-3,
+                           high=10.0, read_only=True),
+    "rail_length": Param(0.0, "m", "total rail travel centred on q1 = 0, for the controllers; 0 = no limit",
+                         low=0.0, high=1e4, read_only=True),
+    "mode": Param("realtime", "", "realtime | lockstep (use_sim_time true also selects lockstep)", kind="str",
+                  choices=MODES, read_only=True),
+    "status_rate": Param(50.0, "Hz", "rate of controller/status messages", low=0.1, high=1000.0, read_only=True),
+    "reset_on_jump": Param(True, "", "reset the controller when the state jumps (a plant reset), see "
+                           "jump_threshold", kind="bool", read_only=True),
+    "jump_threshold": Param(0.05, "m or rad", "a position further than this from its prediction is a jump",
+                            low=1e-6, high=100.0, read_only=True),
+    "diagnostics_period": Param(1.0, "s", "period of /diagnostics messages, wall time", low=0.01, high=3600.0,
+                                read_only=True),
+    "latency_compensation": Param(True, "", "compute each command for the time it acts: predict the state "
+                                  "over its age plus latency_extra with the nominal model", kind="bool",
+                                  read_only=True),
+    "latency_extra": Param(0.0, "s", "known delay of the plant beyond the measured state age (actuator, "
+                           "driver; the simulator's command_delay)", low=0.0, high=0.1, read_only=True),
+    "estimator": Param("auto", "", "auto: Kalman filter when joint_states has no velocities; on: always; "
+                       "off: never", kind="str", choices=ESTIMATOR_CHOICES, read_only=True),
+    "state_qos": Param("auto", "", "joint_states subscription: auto (best_effort in realtime, reliable in "
+                       "lockstep), best_effort or reliable; always keep-last-1", kind="str", choices=STATE_QOS,
+                       read_only=True),
+    "effort_topic": Param("", "", "if set, also publish the force as std_msgs/Float64MultiArray [force] on "
+                          "this topic (ros2_control effort controllers)", kind="str", read_only=True),
+    "realtime_priority": Param(0, "", "0: normal scheduling; 1..99: SCHED_FIFO priority of the thread that runs "
+                               "the state path (where the OS grants it; threads it starts do not inherit it)",
+                               kind="int", low=0, high=99, read_only=True),
+    "preload": Param([""], "", "controllers built at start-up besides the active one, so that selecting them "
+                     "switches at the next state (building a swing-up takes seconds)", kind="str_list",
+                     read_only=True),
+}
 #: s: a controller build shorter than this is answered with its result; longer ones are accepted at once
 SYNC_BUILD_S = 0.02
-#: (low, high) bounds of the numeric node parameters
-BOUNDS = {"control_rate": (1.0, 2000.0), "force_limit": (1e-6, 1e7), "state_timeout": (1e-3, 10.0),
-          "rail_length": (0.0, 1e4), "status_rate": (0.1, 1000.0), "jump_threshold": (1e-6, 100.0),
-          "diagnostics_period": (0.01, 3600.0), "latency_extra": (0.0, 0.1)}
 
 
 class ControllerConfigError(ValueError):
     """An invalid parameter of the controller node; the message says what is allowed."""
 
 
-def _number(name: str, value: Any, unit: str) -> float:
-    low, high = BOUNDS[name]
-    u = f" {unit}" if unit else ""
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(float(value)):
-        raise ControllerConfigError(f"{name} must be a finite number in [{low:g}, {high:g}]{u}, got {value!r}")
-    v = float(value)
-    if not low <= v <= high:
-        raise ControllerConfigError(f"{name} must be in [{low:g}, {high:g}]{u}, got {value!r}")
-    return v
-
-
-def _choice(name: str, value: Any, choices) -> str:
-    if value not in choices:
-        raise ControllerConfigError(f"{name} must be one of {', '.join(choices)}, got {value!r}")
-    return value
+def _read_only(entries, prefix: str) -> dict[str, Param]:
+    """``entries`` under full names ``prefix + name``, as start-up-only parameters of this node."""
+    return {prefix + n: dataclasses.replace(p, read_only=True) for n, p in entries.items()}
 
 
 def _make_node_class():
@@ -110,7 +112,7 @@ def _make_node_class():
     from cartpend_msgs.msg import ControllerStatus, ForceCommand
     from cartpend_msgs.srv import SelectController
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-    from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+    from rcl_interfaces.msg import SetParametersResult
     from rclpy.clock import Clock, ClockType
     from rclpy.node import Node
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -120,7 +122,8 @@ def _make_node_class():
     from cartpend_control import registry
     from cartpend_control.controller_core import ControllerCore
     from cartpend_control.estimator import StateEstimator
-    from cartpend_sim.model.params import ParameterError, PlantParams
+    from cartpend_sim.model.params import PLANT_PARAMS, PLANT_PREFIX, ParameterError, PlantParams
+    from cartpend_sim.nodes.ros_params import RosParameters
 
     class ControllerNode(Node):
         """The controller node (see the module docstring).
@@ -128,6 +131,9 @@ def _make_node_class():
         Parameters
         ----------
         node_name : str
+        given_names : iterable of str
+            Parameter names given on the command line (``main`` passes them): an unknown ``plant.*`` name
+            among them, or among ``parameter_overrides``, is an error.
         **kwargs
             Passed to ``rclpy.node.Node`` (``context``, ``parameter_overrides``, ``namespace``, ...).
 
@@ -137,82 +143,69 @@ def _make_node_class():
             If a parameter is invalid (the message names it and the rule); the node is destroyed.
         """
 
-        def __init__(self, node_name: str = "controller", **kwargs):
+        def __init__(self, node_name: str = "controller", given_names=(), **kwargs):
+            given = [*given_names, *(p.name for p in kwargs.get("parameter_overrides") or ())]
             super().__init__(node_name, **kwargs)
             try:
+                try:
+                    self._declare_parameters(given)
+                except ParameterError as exc:
+                    raise ControllerConfigError(str(exc)) from None
                 self._configure()
             except Exception:
                 self.destroy_node()
                 raise
 
         # ---- configuration --------------------------------------------------------------
-        def _configure(self) -> None:
-            dyn = dict(dynamic_typing=True)
-            for name, (default, unit, doc) in NODE_PARAMS.items():
-                self.declare_parameter(name, default, ParameterDescriptor(
-                    description=f"{doc} ({unit})" if unit else doc, **dyn))
-            for name in PlantParams.names():
-                self.declare_parameter("plant." + name, float(getattr(PlantParams(), name)),
-                                       ParameterDescriptor(description="plant parameter (docs/model.md)", **dyn))
-            for name, spec in StateEstimator.PARAMS.items():
-                self.declare_parameter(f"estimator.{name}", spec.resolve_default(PlantParams(), 0.005),
-                                       ParameterDescriptor(description=f"{spec.doc} ({spec.unit})"
-                                                           if spec.unit else spec.doc, **dyn))
-            # controller-prefixed parameters (``lqr_upright.q``, ...) as given by the overrides
-            overrides = getattr(self, "_parameter_overrides", {}) or {}
-            prefixes = tuple(n + "." for n in registry.CONTROLLERS)
-            self._controller_param_names = sorted(n for n in overrides if n.startswith(prefixes))
-            for name in self._controller_param_names:
-                self.declare_parameter(name, overrides[name].value, ParameterDescriptor(**dyn))
+        def _declare_parameters(self, given) -> None:
+            """Declare every parameter the node reads, typed, from the schema: its own, plant.*, estimator.*
+            and the <name>.* of every controller it can build (defaults derived from this plant and
+            control period).  A node never declares another node's parameters."""
+            from cartpend_control.estimator import StateEstimator
 
+            self._params = params = RosParameters(self)
+            self._node_values = params.declare(NODE_PARAMS)
+            plant = params.declare(_read_only(PLANT_PARAMS, PLANT_PREFIX))
+            self.plant = PlantParams(**{n: plant[PLANT_PREFIX + n] for n in PLANT_PARAMS})
+            params.refuse_unknown(given, PLANT_PREFIX, "plant")
+            dt = 1.0 / self._node_values["control_rate"]
+            self._estimator_values = params.declare(_read_only(StateEstimator.PARAMS, "estimator."), self.plant, dt)
+            self._controller_param_names = []
+            for name in registry.CONTROLLERS:
+                try:
+                    cls = registry.controller_class(name)
+                except registry.ControllerUnavailableError:
+                    continue        # reported when it is selected
+                entries = {f"{name}.{n}": p for n, p in cls.PARAMS.items()}
+                params.declare(entries, self.plant, dt)
+                self._controller_param_names += list(entries)
+
+        def _configure(self) -> None:
+            v = self._node_values
+            self.control_rate = v["control_rate"]
+            self.force_limit = v["force_limit"]
+            self.state_timeout = v["state_timeout"]
+            self.rail_length = v["rail_length"] if v["rail_length"] > 0.0 else None
+            self.status_period = 1.0 / v["status_rate"]
+            diag_period = v["diagnostics_period"]
+            mode, estimator, state_qos, effort_topic = v["mode"], v["estimator"], v["state_qos"], v["effort_topic"]
             get = lambda n: self.get_parameter(n).value  # noqa: E731
-            self.control_rate = _number("control_rate", get("control_rate"), "Hz")
-            self.force_limit = _number("force_limit", get("force_limit"), "N")
-            self.state_timeout = _number("state_timeout", get("state_timeout"), "s")
-            rail = _number("rail_length", get("rail_length"), "m")
-            self.rail_length = rail if rail > 0.0 else None
-            self.status_period = 1.0 / _number("status_rate", get("status_rate"), "Hz")
-            diag_period = _number("diagnostics_period", get("diagnostics_period"), "s")
-            for flag in ("reset_on_jump", "latency_compensation"):
-                if not isinstance(get(flag), bool):
-                    raise ControllerConfigError(f"{flag} must be true or false, got {get(flag)!r}")
-            mode = _choice("mode", get("mode"), MODES)
-            estimator = _choice("estimator", get("estimator"), ESTIMATOR_CHOICES)
-            state_qos = _choice("state_qos", get("state_qos"), STATE_QOS)
-            effort_topic = get("effort_topic")
-            if not isinstance(effort_topic, str):
-                raise ControllerConfigError(f"effort_topic must be a topic name or empty, got {effort_topic!r}")
             self.use_sim_time = bool(get("use_sim_time"))
             self.lockstep = self.use_sim_time or mode == "lockstep"
             self.dt = 1.0 / self.control_rate
+            self.realtime_priority = v["realtime_priority"]
+            est_params = dict(self._estimator_values)
             try:
-                self.plant = PlantParams.from_ros_params(
-                    {"plant." + n: get("plant." + n) for n in PlantParams.names()})
-            except (ParameterError, TypeError, ValueError) as exc:
-                raise ControllerConfigError(str(exc)) from None
-            prio = get("realtime_priority")
-            if isinstance(prio, bool) or not isinstance(prio, int) or not 0 <= prio <= 99:
-                raise ControllerConfigError(f"realtime_priority must be an integer in 0..99 (0: normal "
-                                            f"scheduling), got {prio!r}")
-            self.realtime_priority = prio
-            est_params = {f"estimator.{n}": get(f"estimator.{n}") for n in StateEstimator.PARAMS}
-            try:
-                StateEstimator(self.plant, est_params)       # validates the estimator.* values
+                StateEstimator(self.plant, est_params)       # the rules between estimator.* values
             except (ParameterError, TypeError, ValueError) as exc:
                 raise ControllerConfigError(str(exc)) from None
             cfg = CoreConfig(control_rate=self.control_rate, force_limit=self.force_limit,
                              state_timeout=self.state_timeout, lockstep=self.lockstep,
-                             use_sim_time=self.use_sim_time, reset_on_jump=get("reset_on_jump"),
-                             jump_threshold=_number("jump_threshold", get("jump_threshold"), "m or rad"),
-                             latency_compensation=get("latency_compensation"),
-                             latency_extra=_number("latency_extra", get("latency_extra"), "s"),
-                             estimator=estimator)
-            self.core = ControllerCore(cfg, self._build(get("controller")), self.plant, est_params)
-            preload = get("preload")
-            if isinstance(preload, str):
-                preload = [preload]
-            if not isinstance(preload, (list, tuple)) or not all(isinstance(n, str) for n in preload):
-                raise ControllerConfigError(f"preload must be a list of controller names, got {preload!r}")
+                             use_sim_time=self.use_sim_time, reset_on_jump=v["reset_on_jump"],
+                             jump_threshold=v["jump_threshold"], latency_compensation=v["latency_compensation"],
+                             latency_extra=v["latency_extra"], estimator=estimator)
+            self.core = ControllerCore(cfg, self._build(v["controller"]), self.plant, est_params)
+            preload = v["preload"]
             # built now, once: a selection then switches at the next state instead of building
             self._ready = {n: self._build(n) for n in dict.fromkeys(preload) if n and n != self.core.ctrl.name}
             self._pending = None           # (controller or None, error message) from the build thread
@@ -364,6 +357,9 @@ def _make_node_class():
                 self._publish_status()
 
         def _on_set_parameters(self, params):
+            reason = self._params.refusal(params)     # the schema's check, run before rclpy's (ros_params)
+            if reason:
+                return SetParametersResult(successful=False, reason=reason)
             for p in params:
                 if p.name == "controller":
                     if p.value == self.ctrl.name and self._building is None:
@@ -371,11 +367,6 @@ def _make_node_class():
                     ok, msg = self._request_switch(p.value)
                     if not ok:
                         return SetParametersResult(successful=False, reason=msg)
-                elif p.name in NODE_PARAMS or p.name.startswith(("plant.", "estimator.")):
-                    return SetParametersResult(
-                        successful=False,
-                        reason=f"{p.name} is read at start-up only; restart the node to change it "
-                               "(only 'controller' can change at run time)")
             return SetParametersResult(successful=True)
 
         def _install(self, new) -> None:
@@ -629,7 +620,8 @@ def main(args: list[str] | None = None) -> int:
     # hand it to the executor thread sooner than Python's default 5 ms
     sys.setswitchinterval(0.001)
     try:
-        node = node_class()()
+        from cartpend_sim.nodes.ros_params import given_names
+        node = node_class()(given_names=given_names("controller", args))
         node.apply_realtime_priority()
         executor = make_executor()
         executor.add_node(node)
