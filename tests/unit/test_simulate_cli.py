@@ -216,9 +216,10 @@ def _handout_flat():
     ("/**:\n  ros__parameters:\n    plant:\n      bob_mass: .nan\n", ["plant.bob_mass must be finite"]),
     ("/**:\n  ros__parameters: [1, 2\n", ["not valid YAML"]),
     ("just text\n", ["ros__parameters"]),
-    ("/**:\n  ros__parameters:\n    initial_state: [0, 0, 0]\n", ["initial_state must be six finite numbers"]),
-    ("/**:\n  ros__parameters:\n    rail_length: -1.0\n", ["rail_length must be a finite number > 0 m"]),
-    ("/**:\n  ros__parameters:\n    force_limit: abc\n", ["force_limit must be a finite number > 0 N"]),
+    ("/**:\n  ros__parameters:\n    initial_state: [0, 0, 0]\n",
+     ["initial_state must be 6 numbers (m, rad, rad, m/s, rad/s, rad/s), got 3"]),
+    ("/**:\n  ros__parameters:\n    rail_length: -1.0\n", ["rail_length must be > 0 m, got -1"]),
+    ("/**:\n  ros__parameters:\n    force_limit: abc\n", ["force_limit must be a number in N, got 'abc'"]),
     (b"\x89PNG\r\n\x1a\n\x00\x00\xff\xfe", ["is not a YAML parameter file", "not UTF-8 text"]),
     ("{{{: [\n", ["not valid YAML"]),
 ])
@@ -254,8 +255,12 @@ def test_plot_writes_a_png(tmp_path, capsys):
 # the preset files (read from the source tree)
 
 def _preset(name):
+    """The parameters of a preset file: /** (plant) with the simulator's and the controller's sections."""
     doc = yaml.safe_load((CONFIG / f"{name}.yaml").read_text())
-    return doc["/**"]["ros__parameters"]
+    params = dict(doc["/**"]["ros__parameters"])
+    for node in ("/**/simulator", "/**/controller"):
+        params.update(doc[node]["ros__parameters"])
+    return params
 
 
 NODE_PARAMS = ("mode", "physics_rate", "publish_rate", "force_limit", "rail_length", "command_timeout",

@@ -40,11 +40,11 @@ def fit_link_lengths(run: Run) -> tuple[float, float] | None:
 
 def _rail_from_file(preset, params_file):
     from cartpend_bringup import presets
-    from cartpend_sim.model.params import load_ros_params
+    from cartpend_sim.model.params import load_params_files
 
     try:
-        path = params_file or presets.preset_path(preset or "lab")
-        value = load_ros_params(path, ["simulator"]).get("rail_length")
+        files = presets.files_of(params_file) if params_file else presets.preset_files(preset or "lab")
+        value = load_params_files(files, ["simulator"]).get("rail_length")
         return float(value) if value else None
     except Exception:
         return None

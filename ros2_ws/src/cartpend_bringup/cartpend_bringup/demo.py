@@ -106,9 +106,9 @@ def check_offline(name: str, params_file: pathlib.Path, duration: float) -> tupl
 
     from cartpend_bringup.summary import time_to_upright
     from cartpend_control import registry
-    from cartpend_sim.model.params import PlantParams, load_ros_params
+    from cartpend_sim.model.params import PlantParams, load_params_files
 
-    flat = load_ros_params(params_file, ["controller"])
+    flat = load_params_files(presets.files_of(params_file), ["controller"])   # an overlay after its base
     plant = PlantParams.from_ros_params({k: v for k, v in flat.items() if k.startswith("plant.")})
     rate = float(flat.get("control_rate", 200.0))
     limit = float(flat.get("force_limit", 40.0))
@@ -374,7 +374,7 @@ def main(argv: list[str]) -> int:
                     raise RuntimeError(f"timed out after {timeout:g} s {what}")
                 executor.spin_once(timeout_sec=0.02)
 
-        common = ["--ros-args", "--params-file", str(params_file)]
+        common = ["--ros-args", *presets.params_file_args(presets.files_of(params_file))]
         procs["simulator"] = start(node_command("cartpend_sim", "simulator") + common +
                                    sim_mode + ["-p", f"initial_state:={HANGING_AT_REST}"] + rt,
                                    env, out / "simulator.log")
@@ -458,11 +458,11 @@ def main(argv: list[str]) -> int:
     from cartpend_bringup.animate import animate_run
     from cartpend_bringup.plotting import load_bag, plot_run
     from cartpend_bringup.summary import format_summary, summarize
-    from cartpend_sim.model.params import PlantParams, load_ros_params
+    from cartpend_sim.model.params import PlantParams, load_params_files
 
     log(f"demo: reading the bag back ({bag})")
     run = load_bag(bag)
-    plant = PlantParams.from_file(params_file)
+    plant = PlantParams.from_ros_params(load_params_files(presets.files_of(params_file)))
     # control starts with the first status of the selected controller (a stamp of the same clock as the
     # states: sim time in lockstep, ROS time in realtime)
     starts = [t for t, c in zip(run.status_t, run.controller) if c == controller]
@@ -476,7 +476,7 @@ def main(argv: list[str]) -> int:
     plot_run(shown, out / "plots.png", plant=plant,
              title=f"cartpend demo: {controller} on {preset_name} ({args.mode}), from the bag")
     if not args.no_gif:
-        rail = load_ros_params(params_file, ["simulator"]).get("rail_length")
+        rail = load_params_files(presets.files_of(params_file), ["simulator"]).get("rail_length")
         log("demo: animating")
         animate_run(shown, out / "demo.gif", lengths=(plant.link1_length, plant.link2_length),
                     rail_length=float(rail) if rail else None, title=f"{controller} on {preset_name}")

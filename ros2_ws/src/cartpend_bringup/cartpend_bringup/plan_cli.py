@@ -55,15 +55,13 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _setup(args):
-    from cartpend_sim.model.params import PlantParams, load_ros_params
-    from cartpend_bringup.presets import preset_path
+    from cartpend_sim.model.params import PlantParams, load_params_files
+    from cartpend_bringup.presets import files_of, preset_files
 
-    flat: dict = {}
-    paths = [preset_path(args.preset or "lab")]
+    paths = preset_files(args.preset or "lab")            # an overlay preset after its base
     if args.params_file:
-        paths.append(args.params_file)
-    for path in paths:
-        flat.update(load_ros_params(path, ["simulator"]))
+        paths += files_of(args.params_file)
+    flat = load_params_files(paths, ["simulator"])
     plant = PlantParams.from_ros_params(flat)
     force_limit = flat.get("force_limit")
     if isinstance(force_limit, bool) or not isinstance(force_limit, (int, float)) or \

@@ -203,12 +203,11 @@ def plant_from_args(preset: str | None, params_file: str | None):
     """The PlantParams of ``--preset`` / ``--params-file`` (None if neither is given)."""
     if preset is None and params_file is None:
         return None
-    from cartpend_sim.model.params import PlantParams
+    from cartpend_bringup import presets
+    from cartpend_sim.model.params import PlantParams, load_params_files
 
-    if params_file is None:
-        from cartpend_bringup import presets
-        params_file = presets.preset_path(preset)
-    return PlantParams.from_file(params_file)
+    files = presets.files_of(params_file) if params_file is not None else presets.preset_files(preset)
+    return PlantParams.from_ros_params(load_params_files(files))     # an overlay after its base
 
 
 def plot_run(run: Run, out, plant=None, title: str | None = None) -> pathlib.Path:

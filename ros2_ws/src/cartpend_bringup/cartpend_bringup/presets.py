@@ -1,13 +1,21 @@
 """Find the preset configuration files ``config/<name>.yaml`` of cartpend_bringup.
 
-A preset is a standard ROS 2 parameter file (a ``/**:`` section with ``ros__parameters``) that configures
-the simulator, the controller and the offline command line alike.
+A preset is a standard ROS 2 parameter file: ``plant.*`` under ``/**`` (every node reads it), the
+simulator's settings under ``/**/simulator`` and the controller's under ``/**/controller`` (each node
+reads ``/**`` and its own section).  A preset may be an *overlay* on another, holding only what differs:
+its line ``# cartpend-overlay-on: <base>`` names the base preset (or a ``.yaml`` path relative to the
+file), and it is loaded after the base, as several ``--params-file`` arguments are for a node
+(:func:`preset_files`, :func:`params_file_args`).  The offline command line reads the same files.
 """
 from __future__ import annotations
 
 import pathlib
 
 PACKAGE = "cartpend_bringup"
+#: the line of an overlay preset that names its base
+OVERLAY_MARK = "# cartpend-overlay-on:"
+#: the node sections of a preset, in the order a flat view of the whole preset merges them
+NODE_SECTIONS = ("simulator", "controller")
 
 
 def config_dir() -> pathlib.Path:
@@ -39,7 +47,7 @@ def available_presets() -> list[str]:
 
 
 def preset_path(name: str) -> pathlib.Path:
-    """Path of the preset file ``config/<name>.yaml``.
+    """Path of the preset file ``config/<name>.yaml`` (an overlay's own file: see :func:`preset_files`).
 
     Raises
     ------
@@ -55,23 +63,64 @@ def preset_path(name: str) -> pathlib.Path:
     return config_dir() / f"{name}.yaml"
 
 
-def load_preset(name: str, node_names=()):
-    """The plant and the flat parameters of preset ``name``.
+def overlay_base(path) -> pathlib.Path | None:
+    """The base file an overlay parameter file names on its ``# cartpend-overlay-on:`` line, or None."""
+    path = pathlib.Path(path)
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError):
+        return None                 # the loader reports an unreadable file
+    for line in text.splitlines():
+        if line.startswith(OVERLAY_MARK):
+            base = line[len(OVERLAY_MARK):].strip()
+            return (path.parent / base) if base.endswith(".yaml") else preset_path(base)
+    return None
+
+
+def files_of(path) -> list[pathlib.Path]:
+    """The parameter files to load for ``path``, bases first (``[path]`` for a file that is no overlay).
+
+    Raises
+    ------
+    ValueError
+        For an overlay chain that loops or names an unknown preset.
+    """
+    chain = [pathlib.Path(path)]
+    while (base := overlay_base(chain[0])) is not None:
+        if any(base.resolve() == p.resolve() for p in chain):
+            raise ValueError(f"{chain[-1]}: the overlay chain loops at {base}")
+        chain.insert(0, base)
+    return chain
+
+
+def preset_files(name: str) -> list[pathlib.Path]:
+    """The files of preset ``name``, bases first: ``[lab.yaml, lab_nmpc.yaml]`` for ``lab_nmpc``."""
+    return files_of(preset_path(name))
+
+
+def params_file_args(files) -> list[str]:
+    """``["--params-file", f1, "--params-file", f2, ...]`` for a node's ``--ros-args``."""
+    return [a for f in files for a in ("--params-file", str(f))]
+
+
+def load_preset(name: str, node_names=None):
+    """The plant and the flat parameters of preset ``name`` (its bases first, for an overlay).
 
     Parameters
     ----------
     name : str
         Preset name (``config/<name>.yaml``), e.g. ``"lab"``.
     node_names : iterable of str, optional
-        Node sections that override ``/**`` (see ``cartpend_sim.model.params.load_ros_params``).
+        Node sections read over ``/**`` (see ``cartpend_sim.model.params.load_ros_params``); ``()``: only
+        ``/**``.  Default: every node section (simulator, then controller), the whole preset.
 
     Returns
     -------
     plant : cartpend_sim.model.params.PlantParams
         The ``plant.*`` parameters of the preset.
     flat : dict
-        Every parameter of the preset as a flat dict with dotted names (``plant.cart_mass``,
-        ``force_limit``, ``rail_length``, ...; SI units as in docs/model.md).
+        The parameters as a flat dict with dotted names (``plant.cart_mass``, ``force_limit``,
+        ``rail_length``, ...; SI units as in docs/parameters.md).
 
     Raises
     ------
@@ -79,7 +128,7 @@ def load_preset(name: str, node_names=()):
         If there is no preset of that name (cartpend_sim's ParameterError, a ValueError, if the
         file is not a valid parameter file).
     """
-    from cartpend_sim.model.params import PlantParams, load_ros_params
+    from cartpend_sim.model.params import PlantParams, load_params_files
 
-    flat = load_ros_params(preset_path(name), node_names)
+    flat = load_params_files(preset_files(name), NODE_SECTIONS if node_names is None else node_names)
     return PlantParams.from_ros_params(flat), flat

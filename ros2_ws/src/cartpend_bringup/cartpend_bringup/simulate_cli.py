@@ -6,9 +6,10 @@
 
 The plant and the simulator settings come from a preset and/or a ROS 2
 parameter file (``/**`` and ``simulator`` sections; ``controller`` section
-for the controller): ``plant.*``, ``initial_state`` (six numbers),
-``rail_length`` (m, end stops at +-rail_length/2), ``force_limit`` (N) and,
-with ``--controller``, ``control_rate`` (Hz).  Invalid input prints one line
+for the controller; an overlay preset after its base), checked by the same
+schema as the nodes (docs/parameters.md): ``plant.*``, ``initial_state``
+(six numbers), ``rail_length`` (m, end stops at +-rail_length/2),
+``force_limit`` (N) and, with ``--controller``, ``control_rate`` (Hz).  Invalid input prints one line
 ``cartpend simulate: error: ...`` on stderr and exits with status 2.
 
 The work is bounded: at most ``--max-rows`` output rows and ``--max-steps`` integration steps.  A run
@@ -254,8 +255,10 @@ def _check_work(args, plant, control_period: Optional[float]) -> None:
 # ---------------------------------------------------------------------------
 
 def _load_params(args) -> tuple[dict[str, Any], dict[str, Any], str]:
-    """Flat parameters for the simulator and for the controller, and a description of the source."""
-    from cartpend_sim.model.params import load_ros_params
+    """Flat parameters for the simulator and for the controller (``/**`` and the node's own section, an
+    overlay preset after its base), and a description of the source."""
+    from cartpend_bringup.presets import files_of, preset_files
+    from cartpend_sim.model.params import load_params_files
 
     sources = []
     if args.preset is not None:
@@ -264,53 +267,37 @@ def _load_params(args) -> tuple[dict[str, Any], dict[str, Any], str]:
         sources.append(("file", args.params_file))
     if not sources:
         sources.append(("preset", "handout"))
-    sim: dict[str, Any] = {}
-    ctl: dict[str, Any] = {}
-    names = []
+    files, names = [], []
     for kind, value in sources:
         if kind == "preset":
-            from cartpend_bringup.presets import preset_path
-            path = preset_path(value)  # ValueError listing the valid names
+            files += preset_files(value)  # ValueError listing the valid names
             names.append(f"preset {value}")
         else:
-            path = value
-            names.append(str(path))
+            files += files_of(value)
+            names.append(str(value))
+    for path in files:
         try:
-            sim.update(load_ros_params(path, ["simulator"]))
-            if args.controller is not None:
-                # the controller node reads /** and its own section (a file with only a simulator
-                # section still gives the plant)
-                ctl.update(load_ros_params(path, ["simulator", "controller"]))
+            open(path, "rb").read().decode("utf-8")
         except UnicodeDecodeError as exc:
             raise UsageError(f"{path} is not a YAML parameter file: it is not UTF-8 text "
                              f"(byte {exc.start} is 0x{exc.object[exc.start]:02x})") from None
+        except OSError:
+            pass                     # the loader names the file and the reason
+    sim = load_params_files(files, ["simulator"])
+    ctl = load_params_files(files, ["controller"]) if args.controller is not None else {}
     return sim, ctl, " + ".join(names)
 
 
-def _number(flat: dict, key: str, unit: str, positive: bool = True) -> Optional[float]:
-    from cartpend_sim.model.params import ParameterError
-
-    if key not in flat:
-        return None
-    v = flat[key]
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)) or \
-            (positive and not float(v) > 0):
-        raise ParameterError(f"{key} must be a finite number{' > 0' if positive else ''} {unit}, got {v!r}")
-    return float(v)
+def _checked(flat: dict, key: str, entries) -> Any:
+    """``flat[key]`` checked by its schema entry (the nodes' own check), or None if absent."""
+    return entries[key].check(key, flat[key]) if key in flat else None
 
 
-def _initial_state(flat: dict) -> Optional[np.ndarray]:
-    from cartpend_sim.model.params import ParameterError
+def _sim_settings(sim: dict) -> None:
+    """The simulator's settings in ``sim``, checked together as the simulator node checks them."""
+    from cartpend_sim.sim_core import SIM_PARAMS, SimConfig
 
-    if "initial_state" not in flat:
-        return None
-    v = flat["initial_state"]
-    ok = isinstance(v, (list, tuple)) and len(v) == 6 and all(
-        isinstance(e, (int, float)) and not isinstance(e, bool) and math.isfinite(float(e)) for e in v)
-    if not ok:
-        raise ParameterError(f"initial_state must be six finite numbers [q1 m, q2 rad, q3 rad, q1' m/s, "
-                             f"q2' rad/s, q3' rad/s], got {v!r}")
-    return np.array(v, dtype=float)
+    SimConfig(**{k: v for k, v in sim.items() if k in SIM_PARAMS})
 
 
 def _make_controller(name: str, flat: dict, plant, *, dt: float, force_limit: float, rail_length):
@@ -336,23 +323,30 @@ def run(args) -> int:
     from cartpend_sim.model import dynamics as dyn
     from cartpend_sim.model.params import PlantParams
 
+    from cartpend_sim.sim_core import SIM_PARAMS
+
     sim, ctl, source = _load_params(args)
     plant = PlantParams.from_ros_params(sim)
-    x0 = np.array(args.x0, dtype=float) if args.x0 is not None else _initial_state(sim)
+    _sim_settings(sim)
+    x0 = np.array(args.x0, dtype=float) if args.x0 is not None else _checked(sim, "initial_state", SIM_PARAMS)
     if x0 is None:
         x0 = np.array(HANDOUT_X0)
-    rail = _number(sim, "rail_length", "m")
+    rail = _checked(sim, "rail_length", SIM_PARAMS)
     end_stops = EndStops.for_plant(plant, rail) if rail is not None else None
     force = parse_force_spec(args.force) if args.force is not None else None
     if force is not None and args.controller is not None:
         raise UsageError("--force and --controller exclude each other (open or closed loop)")
 
     controller = control_period = None
-    force_limit = _number(sim, "force_limit", "N")
+    force_limit = _checked(sim, "force_limit", SIM_PARAMS)
     if args.controller is not None:
-        rate = _number(ctl, "control_rate", "Hz")
+        try:
+            from cartpend_control.nodes.controller import NODE_PARAMS
+        except Exception as exc:
+            raise UsageError(f"controller {args.controller} is not available: {type(exc).__name__}: {exc}") from None
+        rate = _checked(ctl, "control_rate", NODE_PARAMS)
         control_period = 1.0 / (rate if rate is not None else DEFAULT_CONTROL_RATE)
-        limit_c = _number(ctl, "force_limit", "N")
+        limit_c = _checked(ctl, "force_limit", NODE_PARAMS)
         if limit_c is not None:
             force_limit = limit_c if force_limit is None else min(force_limit, limit_c)
         if force_limit is None:

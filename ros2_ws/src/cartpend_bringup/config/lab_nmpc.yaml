@@ -1,50 +1,14 @@
-# Preset "lab_nmpc": the lab rig (config/lab.yaml, every plant and simulator number the same) with the
-# nonlinear MPC swing-up set up for real time on this kind of machine: one IPOPT solve takes about 9 ms,
-# more than the 5 ms period of 200 Hz, so the controller runs at 50 Hz and is told that its force acts
-# about 12 ms after the state it answers (docs/nmpc.md "Real time"). `cartpend demo --preset lab_nmpc`.
-/**:
+# Preset "lab_nmpc": an overlay on the lab preset (config/lab.yaml: every plant and simulator number the
+# same, and the controller settings it does not change here) with the nonlinear MPC swing-up set up for
+# real time on this kind of machine: one IPOPT solve takes about 9 ms, more than the 5 ms period of 200 Hz,
+# so the controller runs at 50 Hz and is told that its force acts about 12 ms after the state it answers
+# (docs/nmpc.md "Real time"). `cartpend demo --preset lab_nmpc`.
+# Load it after lab.yaml, e.g. `controller --ros-args --params-file lab.yaml --params-file lab_nmpc.yaml`;
+# the cartpend tools do that from the next line (cartpend_bringup.presets.preset_files).
+# cartpend-overlay-on: lab
+/**/controller:
   ros__parameters:
-    plant:
-      # Cart: an aluminium carriage on a linear guide with the belt clamp and the arm-1 bearing block.
-      cart_mass: 1.2            # kg
-      # Arms: aluminium tubes (about 12 mm x 1 mm wall: 0.33 kg/m) as uniform slender rods,
-      # centre of mass at mid-length, inertia about the centre m L^2 / 12.
-      link1_length: 0.30        # m, shoulder C to elbow A
-      link1_mass: 0.10          # kg, tube with the elbow bearing
-      link1_com: 0.15           # m, L1 / 2
-      link1_inertia: 7.5e-4     # kg m^2, 0.10 * 0.30^2 / 12
-      link2_length: 0.25        # m, elbow A to the bob centre B (arms together 0.55 m)
-      link2_mass: 0.08          # kg
-      link2_com: 0.125          # m, L2 / 2
-      link2_inertia: 4.1667e-4  # kg m^2, 0.08 * 0.25^2 / 12
-      # Bob: a 100 g steel sphere, radius (3 m / (4 pi 7850 kg/m^3))^(1/3) = 14.5 mm, taken as 15 mm;
-      # inertia about its centre 2/5 m r^2 = 0.4 * 0.10 * 0.015^2.
-      bob_mass: 0.10            # kg
-      bob_inertia: 9.0e-6       # kg m^2
-      gravity: 9.81             # m/s^2
-      # Viscous friction. Cart: belt, pulleys, guide carriage and the motor's reflected damping of a small
-      # belt drive, typically a few N s/m (time constant M / beta_C = 0.37 s for the 1.48 kg total mass).
-      cart_friction: 4.0        # N s/m
-      # Joints: deep-groove ball bearings, a few 1e-4 N m s/rad; the free swing (arm 2 with the bob,
-      # about 7.9e-3 kg m^2 about the elbow) then decays over tens of periods, as on real rigs.
-      joint1_friction: 2.0e-4   # N m s/rad
-      joint2_friction: 2.0e-4   # N m s/rad
-      # No springs at the joints (no cables or return springs).
-      joint1_stiffness: 0.0     # N m/rad
-      joint2_stiffness: 0.0     # N m/rad
-    # simulator node
-    mode: realtime              # realtime | lockstep
-    physics_rate: 1000.0        # Hz: RK4 at 1 ms resolves the 50 Hz end-stop contact (w h = 0.31)
-                                # and the arm modes (the fastest small-angle mode is below 20 rad/s)
-    publish_rate: 500.0         # Hz, joint_states: an encoder read-out rate of a servo drive
-    force_limit: 40.0           # N, continuous force of a small servo belt drive (about 0.4 N m continuous
-                                # torque on a 10 mm pulley radius); also the controller's limit
-    rail_length: 1.0            # m, total travel: end stops at +-0.5 m
-    command_timeout: 0.1        # s, the drive falls back to zero force without a fresh command
-    initial_state: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]   # hanging at rest, the swing-up demo's start
-    # controller node
     controller: nmpc            # swing up along the trajopt_swingup nominal by nonlinear MPC, then balance
     control_rate: 50.0          # Hz: the solve (about 9 ms, p95 12 ms on the 2-core dev machine) fits the period
     nmpc:
       latency: 0.012            # s from a state's stamp to its force acting (solve + transport), < 1 / control_rate
-    state_timeout: 0.1          # s, stop commanding without fresh joint_states
