@@ -100,12 +100,17 @@ def test_fixed_point_with_the_rail_active_is_the_ipopt_solution():
     assert np.max(np.abs(c.prediction - ip.prediction)) < 1e-6
 
 
-@pytest.mark.parametrize("solver", ["daqp", "qrqp"])
-def test_every_qp_solver_reaches_the_same_solution(rti, solver):
-    c = NMPCRTI(LAB, {"nmpc_rti.qp_solver": solver}, **KW)
+def test_daqp_reaches_the_same_solution(rti):
+    c = NMPCRTI(LAB, {"nmpc_rti.qp_solver": "daqp"}, **KW)
     x = rti.reference.plan.x[150] + [0.02, 0.1, -0.1, 0.0, 0.3, 0.0]
     u = _frozen(c, 150 * DT, x, 25)
     assert u == pytest.approx(_frozen(rti, 150 * DT, x, 25), abs=1e-6)
+    # and with the rail slacks active
+    c = NMPCRTI(LAB, {"nmpc_rti.qp_solver": "daqp", "nmpc_rti.rail_margin": 0.1}, **KW)
+    q = NMPCRTI(LAB, {"nmpc_rti.rail_margin": 0.1}, **KW)
+    x = UPRIGHT + [0.38, 0.03, -0.02, 0.3, 0.0, 0.0]
+    assert _frozen(c, 0.0, x, 30) == pytest.approx(_frozen(q, 0.0, x, 30), abs=1e-6)
+    assert np.max(np.abs(c.prediction - q.prediction)) < 1e-7
 
 
 @pytest.mark.parametrize("step", [60, 200, 330])
@@ -242,7 +247,7 @@ def test_deviation_fault_is_latched_until_reset(rti):
 
 
 @pytest.mark.parametrize("params, words", [
-    ({"nmpc_rti.qp_solver": "gurobi"}, "nmpc_rti.qp_solver must be one of qpoases.*daqp.*qrqp"),
+    ({"nmpc_rti.qp_solver": "gurobi"}, "nmpc_rti.qp_solver must be one of qpoases.*daqp"),
     ({"nmpc_rti.interval": 0.007}, "multiple of the control period"),
     ({"nmpc_rti.iterations": 0}, "nmpc_rti.iterations must be an integer.*1"),
     ({"nmpc_rti.compiled": "yes"}, "nmpc_rti.compiled must be"),
@@ -275,14 +280,11 @@ def test_states_off_the_control_grid_give_no_force_chatter(rti):
     def run(jitter):
         x, us = np.zeros(6), [0.0]
         rti.reset(0.0, x.copy())
-        for k in range(400):
+        for k in range(240):                  # the first 1.2 s of the swing-up, its fastest part
             h = rng.uniform(0.0, 0.004) if jitter else 0.0
-            xp = x.copy()
-            for _ in range(4):
-                xp = rk4_step(LAB, xp, us[-1], h / 4, stops)
+            xp = rk4_step(LAB, x, us[-1], h, stops) if h > 0 else x
             us.append(rti(k * DT + h, xp))
-            for _ in range(5):
-                x = rk4_step(LAB, x, us[-1], DT / 5, stops)
+            x = rk4_step(LAB, rk4_step(LAB, x, us[-1], DT / 2, stops), us[-1], DT / 2, stops)
         return np.std(np.diff(us[2:])), x
 
     smooth, _ = run(False)

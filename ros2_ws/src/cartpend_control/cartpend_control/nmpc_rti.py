@@ -13,7 +13,7 @@ weights, force bound and soft rail with its exact L1 penalty.  What differs is h
   ``dx_{k+1} = A_k dx_k + B_k du_k + d_k`` (d_k the shooting defects), the QP in the N force steps
   (and N rail slacks) is dense and small: 2N variables, 2N rows.  The Gauss-Newton Hessian of the
   least-squares cost is ``2 G' W G + 2 diag(w R)``, positive definite; the slacks carry the L1
-  penalty as a linear term (and a 1e-9 quadratic term so that every Hessian is regular).
+  penalty as a linear term (and a 1e-3 quadratic term so that every Hessian is regular).
 * **Preparation / feedback split**: everything that does not need the new state (the shift, the
   N sensitivities ``(Phi_k, A_k, B_k)`` of the RK4 flow, the condensed Hessian, the gradient's and
   the rail rows' affine dependence on ``dx_0 = x - xbar_0``) is computed right after a force is
@@ -29,7 +29,7 @@ weights, force bound and soft rail with its exact L1 penalty.  What differs is h
   conversion).
 
 The QP solver (``nmpc_rti.qp_solver``) is one of CasADi's dense QP interfaces: ``qpoases``
-(default; active set, the right tool for a 20-variable dense QP), ``daqp``, ``qrqp``.
+(default; primal active set) or ``daqp`` (dual active set, faster here).
 
 Cold start (the first call after ``reset``, or after a fault): the guess is the reference with the
 measured state as its first knot, and up to ``initial_iterations`` SQP steps are taken at that state
@@ -64,9 +64,11 @@ from .nmpc import PROBLEM_PARAMS, TrackingMPC, rk4_flow
 __all__ = ["NMPCRTI", "RTIInfo", "QP_SOLVERS"]
 
 #: dense QP solvers of CasADi that this controller can use
-QP_SOLVERS = ("qpoases", "daqp", "qrqp")
-#: the regularising Hessian entry of a rail slack (cost units per m^2; the penalty is 1e4 per m)
-_SLACK_HESSIAN = 1e-9
+QP_SOLVERS = ("qpoases", "daqp")
+#: the regularising Hessian entry of a rail slack (cost units per m^2, against the penalty's 1e4 per
+#: m: it moves the optimum by about 1e-7 of a slack); daqp, a dual method, fails with 1e-6 and less
+#: when the rail binds (measured), qrqp (not offered) fails there even with 1e-3
+_SLACK_HESSIAN = 1e-3
 #: a QP solution further than this outside a bound or row is a failed solve
 _FEASIBILITY_TOL = 1e-6
 #: cold start: SQP steps end once the largest step (N, m, rad, m/s, rad/s) is below this
@@ -300,9 +302,6 @@ class NMPCRTI(TrackingMPC):
         opts: dict[str, Any] = {"error_on_fail": False}
         if solver == "qpoases":
             opts.update({"printLevel": "none", "sparse": False, "nWSR": 20 * nz})
-        elif solver == "qrqp":
-            opts.update({"print_iter": False, "print_header": False, "print_info": False,
-                         "max_iter": 20 * nz})
         self._qpsol = ca.conic("nmpc_rti_qp", solver, qp, opts)
         z = self._qpsol(h=H_, g=g, a=ca.densify(Amat), lbx=lbz, ubx=ubz, lba=lba, uba=uba)["x"]
         du = z[:N]
