@@ -25,7 +25,7 @@ def test_sequence_gaps_one_publisher_exact():
     g = SequenceGaps()
     assert [g.add(s) for s in (1, 2, 3, 7, 8, 10)] == [0, 0, 0, 3, 0, 1]
     assert g.as_dict() == {"received": 6, "lost": 4, "publishers": 1, "before_first": 0, "untracked": 0,
-                           "first": [1], "last": [10]}
+                           "gaps": 2, "largest_gap": 3, "first": [1], "last": [10]}
     late = SequenceGaps()                      # joined after 4 messages: not lost, counted apart
     for s in (5, 6, 8):
         late.add(s)

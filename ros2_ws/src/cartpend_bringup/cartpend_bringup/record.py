@@ -109,6 +109,8 @@ class SequenceGaps:
         self.received = 0
         self.lost = 0
         self.untracked = 0
+        self.gap_events = 0             # gaps (each one run of consecutive lost messages)
+        self.largest_gap = 0
 
     def _plausible(self, st, seq, publishers) -> bool:
         return seq - st[2] - 1 <= self.SLACK or publishers is None or self.streams >= publishers
@@ -128,6 +130,9 @@ class SequenceGaps:
             if self._plausible(st, seq, publishers):
                 gap = seq - st[2] - 1
                 self.lost += gap
+                if gap:
+                    self.gap_events += 1
+                    self.largest_gap = max(self.largest_gap, gap)
                 st[2], st[3] = seq, stamp
                 return gap
         self._streams.append([seq, stamp, seq, stamp])
@@ -150,11 +155,12 @@ class SequenceGaps:
         return sum(st[0] - 1 for st in self._streams)
 
     def as_dict(self) -> dict:
-        """received, lost, publishers (streams), before_first, untracked, and the first and last sequence
-        number of each stream (a stream's last number is what that publisher had published by then)."""
+        """received, lost, publishers (streams), before_first, untracked, gaps (runs of lost messages) and
+        the largest, and the first and last sequence number of each stream (a stream's last number is what
+        that publisher had published by then)."""
         return {"received": self.received, "lost": self.lost, "publishers": self.streams,
-                "before_first": self.before_first, "untracked": self.untracked,
-                "first": self.first, "last": self.last}
+                "before_first": self.before_first, "untracked": self.untracked, "gaps": self.gap_events,
+                "largest_gap": self.largest_gap, "first": self.first, "last": self.last}
 
 
 def _never_called(_data) -> None:     # subscriptions taken by the recorder's thread, never by an executor
