@@ -124,3 +124,26 @@ def test_an_unknown_plant_name_among_the_overrides_is_an_error(ros_context):
     with pytest.raises(ControllerConfigError, match=r"unknown plant parameter\(s\) plant.bob_mas"):
         node_class()(context=ros_context.context, parameter_overrides=bad)
 
+
+@pytest.mark.parametrize("max_catchup, periods", [(0.1, 50), (0.02, 10), (0.0001, 1)])
+def test_max_catchup_bounds_the_simulated_time_made_up_at_one_tick(ros_context, max_catchup, periods):
+    """The parameter added through the schema alone (one SIM_PARAMS entry): realtime mode makes up at most
+    max_catchup s of simulated time at one tick, in whole control periods and at least one."""
+    from cartpend_sim.nodes.simulator import Simulator
+    from cartpend_sim.sim_core import RealtimeSchedule
+
+    flat = {k: v for k, v in lab_flat().items() if k.startswith("plant.")}
+    flat.update(mode="realtime", physics_rate=1000.0, publish_rate=500.0, max_catchup=max_catchup)
+    sim = Simulator(context=ros_context.context, parameter_overrides=parameter_overrides(flat))
+    try:
+        assert sim.describe_parameter("max_catchup").read_only
+        schedule = sim._schedule
+        assert schedule.max_catchup == periods * sim.core.config.substeps
+        # the schedule it makes: a stall of 1 s owes at most that many steps, whole control periods
+        ref = RealtimeSchedule(1000.0, schedule.max_catchup, quantum=schedule.quantum)
+        ref.start(0)
+        owed = ref.owed(1_000_000_000)
+        assert owed == periods * 2 and owed % 2 == 0 and ref.slipped == 1000 - owed
+    finally:
+        sim.stop_pacing()
+        sim.destroy_node()

@@ -109,6 +109,9 @@ SIM_PARAMS: dict[str, Param] = {
     "realtime_scheduler": Param("thread", "", "what paces realtime mode: thread (sleeps to absolute "
                                 "deadlines) or timer (an executor timer at physics_rate)", kind="str",
                                 choices=REALTIME_SCHEDULERS, read_only=True),
+    "max_catchup": Param(0.1, "s", "realtime: the most simulated time made up at one tick after the loop "
+                         "fell behind (whole control periods, at least one); the rest is dropped, a slip "
+                         "counted in /diagnostics", low=0.0, low_open=True, high=10.0, read_only=True),
     "max_realtime_factor": Param(0.0, "", "lockstep: 0 = unpaced; else at least 0.01: simulated time never "
                                  "runs faster than this many simulated seconds per wall second", low=0.0,
                                  high=1000.0, read_only=True),

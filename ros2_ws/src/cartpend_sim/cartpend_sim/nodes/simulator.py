@@ -51,7 +51,6 @@ FRAME_ID = "world"
 # the default rates take 0.1-0.6 s, bench/bench_simulator.py).
 MAX_STEP_PERIODS = 2_000
 MAX_STEP_PHYSICS = 10_000
-CATCHUP_SECONDS = 0.1               # realtime: at most this much physics is caught up at one tick
 PUBLISH_LOG_SIZE = 1 << 16          # publish instants kept for the timing statistics
 PACING_SPIN_NS = 200_000            # realtime, thread scheduler: yield-loop this long before a deadline
 PACING_IDLE_S = 0.01                # realtime, thread scheduler: poll interval while paused or halted
@@ -179,7 +178,7 @@ class Simulator(Node):
                 self._pacing_thread = threading.Thread(target=self._lockstep_pacing_loop,
                                                        name="simulator lockstep pacing", daemon=True)
         else:
-            catchup = max(1, int(CATCHUP_SECONDS * c.publish_rate)) * c.substeps
+            catchup = max(1, int(c.max_catchup * c.publish_rate)) * c.substeps
             self._schedule = RealtimeSchedule(c.physics_rate, catchup, quantum=c.substeps)
             self._slipped_seen = 0          # slips already reported in diagnostics
             self._slipped_offset_seen = 0   # slips already folded into the stamp offset
