@@ -19,6 +19,7 @@ time quantiles, means of the metrics) and the PNG figures of :mod:`cartpend_brin
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import io
 import json
@@ -255,6 +256,9 @@ def _normalise(c: dict) -> dict:
 # ---- one task -------------------------------------------------------------------------------------
 
 _CTRL_CACHE: dict = {}
+#: keys of a result row that carry its CPU time (s, the thread that ran it) and are not written to
+#: runs.csv: the closed loop alone, and the whole run (closed loop, metrics, row)
+SIM_CPU, RUN_CPU = "_sim_cpu_s", "_run_cpu_s"
 
 
 def _nominal(c: dict):
@@ -280,13 +284,17 @@ def run_one(c: dict, ctl: dict, spec: RunSpec, t_min: float | None = None) -> di
     """The runs.csv row of run ``spec`` with controller ``ctl``: the Dask task (pure, no I/O)."""
     from cartpend_control import metrics
 
+    cpu0 = time.thread_time()
     row = {"controller": ctl["label"], "run": spec.index, "seed": c["seed"], "stream": c["stream"],
            **spec.perturbation()}
     timing: list = []
+    sim_cpu = math.nan
     try:
         ctrl = make_controller(c, ctl)
         before = getattr(ctrl, "solver_failures", 0)
+        started = time.thread_time()
         x, f = simulate_spec(c, spec, ctrl, timing=timing)
+        sim_cpu = time.thread_time() - started
         s = c["success"]
         row.update(metrics.run_metrics(x, f, c["dt"], force_limit=c["force_limit"] * spec.force_scale,
                                        rail_length=c["rail_length"], hold=s["hold"], tol=s["tol"],
@@ -305,6 +313,8 @@ def run_one(c: dict, ctl: dict, spec: RunSpec, t_min: float | None = None) -> di
     row["call_ms_max"] = float(t.max()) if t.size else math.nan
     ts = row.get("swingup_time_s", math.nan)
     row["t_min_ratio"] = ts / t_min if t_min and math.isfinite(ts) else math.nan
+    # CPU accounting (not runs.csv columns): the closed loop alone, and the whole row
+    row[SIM_CPU], row[RUN_CPU] = sim_cpu, time.thread_time() - cpu0
     return row
 
 
@@ -572,7 +582,8 @@ def run_campaign(c: dict, out, *, workers: int | None = None, scheduler: str | N
     processes on 127.0.0.1 (default: one per core); ``scheduler`` / ``scheduler_file``: an existing
     Dask cluster (``timeout`` s to reach it). ``resume``: keep the runs of ``out/runs.csv`` and run
     only the missing ones (the campaign must be the same). ``batch``: runs per Dask task (default
-    :func:`auto_batch`: about 8 tasks per worker, at most 20 runs each).
+    :func:`auto_batch`: about 1 s of work per task, at most runs / (8 workers), per controller).
+    ``summary["cost"]``: tasks, runs per task and the CPU of the runs where they ran.
     """
     t_start = time.perf_counter()
     say = log or (lambda msg: print(msg, file=sys.stderr))
@@ -597,6 +608,18 @@ def run_campaign(c: dict, out, *, workers: int | None = None, scheduler: str | N
     os.replace(tmp, camp_path)
     runs_file = RunsFile(out / "runs.csv", columns(c), resume)
     t_min = minimum_time(c, say)
+    cost = {"runs": 0, "tasks": 0, "runs_per_task": {}, "sim_cpu_s": 0.0, "run_cpu_s": 0.0}
+
+    def collect(rows: list[dict]) -> None:
+        """Append finished rows (a row already written is skipped: exactly once) and count their CPU."""
+        for row in rows:
+            sim, whole = row.pop(SIM_CPU, math.nan), row.pop(RUN_CPU, math.nan)
+            if runs_file.append(row):
+                cost["runs"] += 1
+                cost["sim_cpu_s"] += sim if math.isfinite(sim) else 0.0
+                cost["run_cpu_s"] += whole if math.isfinite(whole) else 0.0
+        bar.update(len(rows))
+
     try:
         todo = [(ctl, i) for ctl in c["controllers"] for i in range(c["runs"])
                 if (ctl["label"], i) not in runs_file.done]
@@ -610,11 +633,11 @@ def run_campaign(c: dict, out, *, workers: int | None = None, scheduler: str | N
         try:
             if n_workers == 0:
                 for ctl, i in todo:
-                    runs_file.append(run_one(c, ctl, specs[i], t_min))
-                    bar.update(1)
+                    collect([run_one(c, ctl, specs[i], t_min)])
+                cost["tasks"] = len(todo)
                 engine = "in process"
             else:
-                engine = _run_dask(c, todo, specs, runs_file, bar, n_workers, scheduler,
+                engine = _run_dask(c, todo, specs, collect, cost, n_workers, scheduler,
                                    scheduler_file, timeout, t_min, batch)
         finally:
             bar.close()
@@ -631,6 +654,11 @@ def run_campaign(c: dict, out, *, workers: int | None = None, scheduler: str | N
     summary["engine"] = engine
     summary["runs_this_call"] = len(todo)
     summary["wall_time_s"] = time.perf_counter() - t_start
+    # what the runs of this call cost in CPU where they ran (the thread of each run): the closed
+    # loops alone and the whole rows (closed loop + metrics); bench_evaluate sets the campaign's
+    # total CPU (client, scheduler, workers) against the first
+    cost["sim_cpu_ms_per_run"] = cost["sim_cpu_s"] / cost["runs"] * 1e3 if cost["runs"] else None
+    summary["cost"] = cost
     tmp = (out / "summary.json.tmp")
     tmp.write_text(json.dumps(summary, indent=2, default=str) + "\n")
     os.replace(tmp, out / "summary.json")
@@ -641,44 +669,132 @@ def run_campaign(c: dict, out, *, workers: int | None = None, scheduler: str | N
     return summary
 
 
-def auto_batch(runs: int, workers: int) -> int:
-    """Runs per task by default: about 8 tasks per worker, at most 20 runs each (a task costs the
-    client, scheduler and worker some 20 ms of CPU: bench_evaluate), at least 1."""
-    return max(1, min(20, runs // (8 * max(1, workers))))
+#: Dask settings for a campaign (the cluster and the client). Dask's defaults sample every worker's
+#: stack every 10 ms for its profiler, check each event loop every 20 ms, the memory every 100 ms
+#: and the system every 500 ms: some 60 ms of CPU per second for a 1-worker LocalCluster on this
+#: machine, idle, against 12 ms with these (bench_evaluate, components), i.e. 6 % against 1 % of
+#: a worker's core. None of it serves a batch of closed loops (no dashboard, no spilling, tasks of
+#: equal size: no work stealing, no replicas to manage). A LocalCluster gets them; workers and
+#: schedulers started with ``dask worker`` / ``dask scheduler`` from the environment of
+#: :func:`dask_env`.
+DASK_CONFIG = {
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.tick.interval": "1s",
+    "distributed.admin.tick.cycle": "5s",
+    "distributed.admin.system-monitor.interval": "5s",
+    "distributed.admin.system-monitor.disk": False,
+    "distributed.admin.system-monitor.gil.enabled": False,
+    "distributed.worker.memory.monitor-interval": "1s",
+    "distributed.scheduler.work-stealing": False,
+    "distributed.scheduler.active-memory-manager.start": False,
+    "distributed.client.scheduler-info-interval": "10s",
+}
+#: heartbeat period (s) of the workers of a LocalCluster: Dask's scheduler asks for 0.5 s up to 10
+#: workers, 2 s from 50 (its ``heartbeat_interval``, which has no setting); 2 s halves the idle
+#: CPU of a small cluster again (bench_evaluate). A dead worker is noticed by its closed connection,
+#: not by a missed heartbeat (its time to live stays 5 min).
+HEARTBEAT_S = 2.0
+#: seconds of work per Dask task that :func:`auto_batch` aims at: a task costs the client, the
+#: scheduler and its worker some 3 to 7 ms of CPU (bench_evaluate), under 1 % of a second
+TASK_TARGET_S = 1.0
 
 
-def _run_dask(c, todo, specs, runs_file, bar, n_workers, scheduler, scheduler_file, timeout, t_min,
+@contextlib.contextmanager
+def _slow_heartbeats(seconds: float = HEARTBEAT_S):
+    """Within: the schedulers of this process (a LocalCluster's) ask their workers for heartbeats no
+    more often than every ``seconds`` (Dask's module function replaced, then restored)."""
+    try:
+        import distributed.scheduler as sched
+    except ImportError:  # pragma: no cover
+        yield
+        return
+    orig = getattr(sched, "heartbeat_interval", None)
+    if not callable(orig):      # another Dask: its own heartbeats
+        yield
+        return
+    sched.heartbeat_interval = lambda n: max(orig(n), seconds)
+    try:
+        yield
+    finally:
+        sched.heartbeat_interval = orig
+
+
+def dask_env() -> dict:
+    """:data:`DASK_CONFIG` as the environment variables a ``dask scheduler`` / ``dask worker`` reads."""
+    out = {}
+    for key, value in DASK_CONFIG.items():
+        name = "DASK_" + "__".join(part.upper().replace("-", "_") for part in key.split("."))
+        out[name] = str(value)
+    return out
+
+
+def run_cost(c: dict, ctl: dict, periods: int = 20) -> float:
+    """Estimated CPU seconds of one run of ``ctl``: its closed loop on the nominal plant for
+    ``periods`` control periods (after two of warm-up) in this thread, times the run's periods.
+    Sizes the Dask tasks only (:func:`auto_batch`); NaN when it cannot be measured."""
+    from cartpend_bringup.evaluate_run import closed_loop, n_steps
+
+    init = c["initial"]
+    x0 = init["cycle"][0] if "cycle" in init else init["centre"]
+    kw = dict(dt=c["dt"], substeps=c["substeps"], force_limit=c["force_limit"],
+              rail=c["rail_length"], x0=x0)
+    try:
+        ctrl = make_controller(c, ctl)
+        closed_loop(_nominal(c), ctrl, 2 * c["dt"], **kw)
+        started = time.thread_time()
+        closed_loop(_nominal(c), ctrl, periods * c["dt"], **kw)
+        return (time.thread_time() - started) / periods * n_steps(c)
+    except Exception:  # noqa: BLE001 - only a task size: the default then
+        return math.nan
+
+
+def auto_batch(runs: int, workers: int, run_cost_s: float | None = None) -> int:
+    """Runs per task by default: about :data:`TASK_TARGET_S` of work (``run_cost_s`` the CPU of one
+    run, :func:`run_cost`; unknown: 20 runs), at most ``runs / (8 workers)`` so that every worker
+    gets some 8 tasks (a short tail, progress, little lost with a killed worker), at least 1."""
+    cap = max(1, runs // (8 * max(1, workers)))
+    if run_cost_s is not None and math.isfinite(run_cost_s) and run_cost_s > 0:
+        want = math.ceil(TASK_TARGET_S / run_cost_s)
+    else:
+        want = 20
+    return max(1, min(cap, want))
+
+
+def _run_dask(c, todo, specs, collect, cost, n_workers, scheduler, scheduler_file, timeout, t_min,
               batch) -> str:
+    import dask
     from distributed import as_completed
 
-    client, cluster = _connect(scheduler, scheduler_file, n_workers, timeout)
-    try:
-        n = n_workers if cluster is not None else len(client.scheduler_info().get("workers", {}))
-        if batch is None:
-            batch = auto_batch(len(todo), n)
-        groups: list[tuple[dict, list]] = []
-        for ctl in c["controllers"]:
-            idx = [i for cc, i in todo if cc is ctl]
-            for j in range(0, len(idx), batch):
-                groups.append((ctl, [specs[i] for i in idx[j:j + batch]]))
-        engine = (f"dask LocalCluster, {n_workers} worker processes" if cluster is not None
-                  else f"dask scheduler {scheduler or scheduler_file}, {n} workers")
-        engine += f", {batch} runs per task"
-        futures = [client.submit(run_batch, c, ctl, group, t_min, pure=False, retries=2,
-                                 key=f"cartpend-run-{ctl['label']}-{group[0].index}-{len(group)}-"
-                                     f"{c['seed']}-{os.getpid()}")
-                   for ctl, group in groups]
-        for fut in as_completed(futures):
-            rows = fut.result()
-            for row in rows:
-                runs_file.append(row)
-            bar.update(len(rows))
-            fut.release()
-        return engine
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
+    local = not (scheduler or scheduler_file)
+    with dask.config.set(DASK_CONFIG), (_slow_heartbeats() if local else contextlib.nullcontext()):
+        client, cluster = _connect(scheduler, scheduler_file, n_workers, timeout)
+        try:
+            n = n_workers if cluster is not None else len(client.scheduler_info().get("workers", {}))
+            groups: list[tuple[dict, list]] = []
+            for ctl in c["controllers"]:
+                idx = [i for cc, i in todo if cc is ctl]
+                if not idx:
+                    continue
+                b = batch or auto_batch(len(idx), n, run_cost(c, ctl))
+                cost["runs_per_task"][ctl["label"]] = b
+                for j in range(0, len(idx), b):
+                    groups.append((ctl, [specs[i] for i in idx[j:j + b]]))
+            cost["tasks"] = len(groups)
+            engine = (f"dask LocalCluster, {n_workers} worker processes" if cluster is not None
+                      else f"dask scheduler {scheduler or scheduler_file}, {n} workers")
+            engine += ", runs per task " + ", ".join(f"{k} {v}" for k, v in cost["runs_per_task"].items())
+            futures = [client.submit(run_batch, c, ctl, group, t_min, pure=False, retries=2,
+                                     key=f"cartpend-run-{ctl['label']}-{group[0].index}-{len(group)}-"
+                                         f"{c['seed']}-{os.getpid()}")
+                       for ctl, group in groups]
+            for fut in as_completed(futures):
+                collect(fut.result())
+                fut.release()
+            return engine
+        finally:
+            client.close()
+            if cluster is not None:
+                cluster.close()
 
 
 # ---- replay ---------------------------------------------------------------------------------------
@@ -739,7 +855,8 @@ def build_parser() -> argparse.ArgumentParser:
     eng.add_argument("--scheduler-file", metavar="FILE", help="an existing Dask scheduler's file")
     eng.add_argument("--timeout", type=float, default=10.0, help="s to reach the scheduler (default 10)")
     eng.add_argument("--batch", type=int, metavar="N",
-                     help="runs per Dask task (default: about 8 tasks per worker, at most 20 runs each)")
+                     help="runs per Dask task (default: about 1 s of work per task, at most runs / "
+                          "(8 workers))")
     eng.add_argument("--resume", action="store_true", help="keep DIR's finished runs, run the others")
     eng.add_argument("--no-progress", action="store_true", help="no progress bar")
     eng.add_argument("--no-figures", action="store_true", help="no PNG figures")
