@@ -82,12 +82,12 @@ def swingup_time(x, dt: float, hold: float = 2.0, tol: float = 0.05) -> float:
     ``inf`` if never. Identical to the benchmarks' and the tests' criterion."""
     ok = upright_mask(x, tol)
     n = int(round(hold / dt))
-    run = 0
-    for k, v in enumerate(ok):
-        run = run + 1 if v else 0
-        if run > n:
-            return (k - n) * dt
-    return math.inf
+    if ok.size < n + 1:
+        return math.inf
+    # upright samples in every window k..k+n (a cumulative count): the first full window
+    count = np.concatenate(([0], np.cumsum(ok, dtype=np.int64)))
+    full = np.flatnonzero(count[n + 1:] - count[:-(n + 1)] == n + 1)
+    return float(full[0] * dt) if full.size else math.inf
 
 
 def upright_at_end(x, dt: float, hold: float = 2.0, tol: float = 0.05) -> bool:
