@@ -338,13 +338,18 @@ def minimum_time(c: dict, log=None) -> float | None:
     if "cycle" in init or any(init["centre"]) or any(init.get("half_width", [0.0] * 6)):
         return None
     try:
-        solve = importlib.import_module("cartpend_control.mintime").solve_min_time
+        mintime = importlib.import_module("cartpend_control.mintime")
+        solve = mintime.solve_min_time
         from cartpend_control.trajopt import cache_dir
     except (ImportError, AttributeError):
         return None
     nominal = _nominal(c)
-    key = hashlib.sha256(json.dumps([repr(nominal), c["force_limit"], c["rail_length"]]).encode()
-                         ).hexdigest()[:20]
+    try:        # a planner that changed gives another T_min: its source is part of the key
+        source = hashlib.sha256(pathlib.Path(mintime.__file__).read_bytes()).hexdigest()
+    except (OSError, TypeError):
+        source = ""
+    key = hashlib.sha256(json.dumps([repr(nominal), c["force_limit"], c["rail_length"], source]
+                                    ).encode()).hexdigest()[:20]
     path = pathlib.Path(cache_dir()) / f"evaluate_tmin_{key}.json"
     try:
         return float(json.loads(path.read_text())["t_min_s"])
