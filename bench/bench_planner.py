@@ -293,6 +293,7 @@ def plot_tradeoff(rows, png: Path) -> None:
     pts = [r for r in rows if math.isfinite(r.get("nominal_swingup_s", math.nan))]
     line = sorted((r for r in pts if r["point"].startswith("force_fraction")
                    and "," not in r["point"]), key=lambda r: r["nominal_swingup_s"])
+    labels: dict = {}          # points at the same place share one label
     for r in pts:
         lo, hi = (float(v) for v in r["mc_wilson95"].strip("[]").split(","))
         y = 100 * r["mc_success"]
@@ -300,9 +301,19 @@ def plot_tradeoff(rows, png: Path) -> None:
         ax.errorbar(r["nominal_swingup_s"], y, yerr=[[y - 100 * lo], [100 * hi - y]],
                     fmt="*" if ref else "o", ms=9 if ref else 5, capsize=3,
                     color="0.4" if ref else ("C1" if "," in r["point"] else "C0"))
-        ax.annotate(r["point"].replace("force_fraction ", "ff ").replace("trajopt_swingup",
-                    "trajopt_swingup (2 s, min. effort)"), (r["nominal_swingup_s"], y),
-                    textcoords="offset points", xytext=(5, 4), fontsize=7)
+        key = (round(r["nominal_swingup_s"], 3), round(y, 1))
+        labels.setdefault(key, []).append(r["point"].replace("force_fraction ", "ff ").replace(
+            "trajopt_swingup", "trajopt_swingup\n(2 s, min. effort)"))
+    blue = 0
+    for (x, y), names in sorted(labels.items()):
+        variant = all(n.startswith("ff") and "," in n for n in names)   # orange: labels on the left
+        if not variant:
+            blue += 1
+        ax.annotate(" = ".join(names), (x, y), textcoords="offset points", fontsize=7,
+                    xytext=(-6, 4) if variant else (6, 6 if blue % 2 else -12),
+                    ha="right" if variant else "left")
+    ax.set_xlim(min(r["nominal_swingup_s"] for r in pts) - 0.2,
+                max(r["nominal_swingup_s"] for r in pts) + 0.45)
     ax.plot([r["nominal_swingup_s"] for r in line], [100 * r["mc_success"] for r in line], "-",
             color="C0", lw=0.8)
     ax.axhline(95, color="C3", ls="--", lw=0.8, label="target: 95 % success")
