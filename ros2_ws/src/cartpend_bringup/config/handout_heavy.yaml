@@ -7,6 +7,28 @@
 # /**/simulator and the controller's under /**/controller (a node reads only /** and its own section; the
 # /**/ prefix matches the node in any namespace). Standard ROS 2 parameter YAML: nested keys become dotted
 # names (plant.cart_mass, ...); docs/parameters.md lists every parameter.
+# The /** section comes last on purpose: rcl resolves a node's parameters section by section in the
+# order the sections first appear, and `-p name:=value` on the command line joins the /** section; so
+# with /** last, `--params-file <preset> -p controller:=lqr_upright` overrides the preset, as users expect
+# (tests/topic/test_param_precedence.py).
+/**/simulator:
+  ros__parameters:
+    mode: realtime              # realtime | lockstep
+    physics_rate: 1000.0        # Hz, RK4 steps of 1 ms (swing about 2 rad/s, friction decay 50-60 1/s)
+    publish_rate: 100.0         # Hz, joint_states
+    force_limit: 2000.0         # N; the handout has no actuator limit, and
+                                # 2000 N is 10 m/s^2 on the 200 kg cart, more than any controller here asks
+    rail_length: 20.0           # m, end stops at +-10 m: the handout has no rail (the two free runs move the
+                                # cart by 0.012 m and 0.13 m), so the stops only catch runaway runs
+    command_timeout: 0.1        # s, force falls back to 0 without a fresh command
+    initial_state: [0.0, 0.0, 0.7853981633974483, 0.0, 0.0, 0.0]   # the handout's x0, pi/4 elbow
+/**/controller:
+  ros__parameters:
+    controller: lqr_hanging     # regulate about hanging at rest, the natural companion of the free run
+    control_rate: 200.0         # Hz, 5 ms zero-order hold: 600 samples per 3 s swing period
+    state_timeout: 0.1          # s, stop commanding without fresh joint_states
+    force_limit: 2000.0         # N, the actuator limit the controller plans and clips to (the simulator's)
+    rail_length: 20.0           # m, the rail the controller keeps to (the simulator's)
 /**:
   ros__parameters:
     plant:
@@ -27,21 +49,3 @@
       link2_mass: 0.0
       link2_com: 0.0
       link2_inertia: 0.0
-/**/simulator:
-  ros__parameters:
-    mode: realtime              # realtime | lockstep
-    physics_rate: 1000.0        # Hz, RK4 steps of 1 ms (swing about 2 rad/s, friction decay 50-60 1/s)
-    publish_rate: 100.0         # Hz, joint_states
-    force_limit: 2000.0         # N; the handout has no actuator limit, and
-                                # 2000 N is 10 m/s^2 on the 200 kg cart, more than any controller here asks
-    rail_length: 20.0           # m, end stops at +-10 m: the handout has no rail (the two free runs move the
-                                # cart by 0.012 m and 0.13 m), so the stops only catch runaway runs
-    command_timeout: 0.1        # s, force falls back to 0 without a fresh command
-    initial_state: [0.0, 0.0, 0.7853981633974483, 0.0, 0.0, 0.0]   # the handout's x0, pi/4 elbow
-/**/controller:
-  ros__parameters:
-    controller: lqr_hanging     # regulate about hanging at rest, the natural companion of the free run
-    control_rate: 200.0         # Hz, 5 ms zero-order hold: 600 samples per 3 s swing period
-    state_timeout: 0.1          # s, stop commanding without fresh joint_states
-    force_limit: 2000.0         # N, the actuator limit the controller plans and clips to (the simulator's)
-    rail_length: 20.0           # m, the rail the controller keeps to (the simulator's)

@@ -5,6 +5,31 @@
 # /**/simulator and the controller's under /**/controller (a node reads only /** and its own section; the
 # /**/ prefix matches the node in any namespace). Standard ROS 2 parameter YAML: nested keys become dotted
 # names (plant.cart_mass, ...); docs/parameters.md lists every parameter.
+# The /** section comes last on purpose: rcl resolves a node's parameters section by section in the
+# order the sections first appear, and `-p name:=value` on the command line joins the /** section; so
+# with /** last, `--params-file <preset> -p controller:=lqr_upright` overrides the preset, as users expect
+# (tests/topic/test_param_precedence.py).
+/**/simulator:
+  ros__parameters:
+    mode: realtime              # realtime | lockstep
+    physics_rate: 1000.0        # Hz: RK4 at 1 ms resolves the 50 Hz end-stop contact (w h = 0.31)
+                                # and the arm modes (the fastest small-angle mode is below 20 rad/s)
+    publish_rate: 500.0         # Hz, joint_states: an encoder read-out rate of a servo drive
+    force_limit: 40.0           # N, continuous force of a small servo belt drive (about 0.4 N m continuous
+                                # torque on a 10 mm pulley radius)
+    rail_length: 1.0            # m, total travel: end stops at +-0.5 m
+    command_timeout: 0.1        # s, the drive falls back to zero force without a fresh command
+    initial_state: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]   # hanging at rest, the swing-up demo's start
+/**/controller:
+  ros__parameters:
+    controller: trajopt_swingup # the demo: swing up from hanging at rest along an optimised trajectory,
+                                # then balance (`cartpend simulate --preset lab --controller
+                                # trajopt_swingup` is upright and still after 8 s)
+    control_rate: 200.0         # Hz, 5 ms zero-order hold: about 12 samples per time constant of the
+                                # fastest unstable upright mode (roughly 15 1/s)
+    state_timeout: 0.1          # s, stop commanding without fresh joint_states
+    force_limit: 40.0           # N, the actuator limit the controller plans and clips to (the simulator's)
+    rail_length: 1.0            # m, the rail the controller keeps to (the simulator's)
 /**:
   ros__parameters:
     plant:
@@ -35,24 +60,3 @@
       # No springs at the joints (no cables or return springs).
       joint1_stiffness: 0.0     # N m/rad
       joint2_stiffness: 0.0     # N m/rad
-/**/simulator:
-  ros__parameters:
-    mode: realtime              # realtime | lockstep
-    physics_rate: 1000.0        # Hz: RK4 at 1 ms resolves the 50 Hz end-stop contact (w h = 0.31)
-                                # and the arm modes (the fastest small-angle mode is below 20 rad/s)
-    publish_rate: 500.0         # Hz, joint_states: an encoder read-out rate of a servo drive
-    force_limit: 40.0           # N, continuous force of a small servo belt drive (about 0.4 N m continuous
-                                # torque on a 10 mm pulley radius)
-    rail_length: 1.0            # m, total travel: end stops at +-0.5 m
-    command_timeout: 0.1        # s, the drive falls back to zero force without a fresh command
-    initial_state: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]   # hanging at rest, the swing-up demo's start
-/**/controller:
-  ros__parameters:
-    controller: trajopt_swingup # the demo: swing up from hanging at rest along an optimised trajectory,
-                                # then balance (`cartpend simulate --preset lab --controller
-                                # trajopt_swingup` is upright and still after 8 s)
-    control_rate: 200.0         # Hz, 5 ms zero-order hold: about 12 samples per time constant of the
-                                # fastest unstable upright mode (roughly 15 1/s)
-    state_timeout: 0.1          # s, stop commanding without fresh joint_states
-    force_limit: 40.0           # N, the actuator limit the controller plans and clips to (the simulator's)
-    rail_length: 1.0            # m, the rail the controller keeps to (the simulator's)
