@@ -100,8 +100,8 @@ def test_unknown_parameter_under_the_prefix_is_rejected_with_the_valid_names():
     ("pid_cart.kp", -1.0, ">= 0"),
     ("pid_cart.derivative_filter", 0.0, "> 0"),
     ("pid_cart.kd", float("nan"), "finite"),
-    ("pid_cart.setpoint", "0.3", "finite number"),
-    ("pid_cart.ki", True, "finite number"),
+    ("pid_cart.setpoint", "0.3", "must be a number"),
+    ("pid_cart.ki", True, "must be a number"),
 ])
 def test_invalid_pid_values_name_the_rule(key, value, rule):
     with pytest.raises(ParameterError) as err:
@@ -110,10 +110,10 @@ def test_invalid_pid_values_name_the_rule(key, value, rule):
 
 
 @pytest.mark.parametrize("params, fragment", [
-    ({"lqr_upright.q": [1.0] * 5}, "list of 6"),
+    ({"lqr_upright.q": [1.0] * 5}, "must be 6 numbers"),
     ({"lqr_upright.q": [1, 1, 1, 1, 1, -1]}, ">= 0"),
     ({"lqr_upright.r": 0.0}, "> 0"),
-    ({"lqr_upright.integral": 1}, "bool"),
+    ({"lqr_upright.integral": 1}, "true or false"),
     ({"lqr_upright.setpoint": 0.7}, "on the rail"),
     ({"lqr_upright.q": [0, 1, 1, 1, 1, 1]}, "q1 is a free integrator"),
 ])

@@ -326,11 +326,11 @@ def test_bad_input_raises_value_error_and_changes_nothing(call, match):
 
 
 def test_parameters_validated_with_name_and_rule():
-    with pytest.raises(ParameterError, match=r"estimator\.angle_std must be a finite number > 0"):
+    with pytest.raises(ParameterError, match=r"estimator\.angle_std must be > 0 rad"):
         StateEstimator(LAB, angle_std=0.0)
     with pytest.raises(ParameterError, match="unknown estimator parameter"):
         StateEstimator(LAB, {"estimator.nosuch": 1.0})
-    with pytest.raises(ParameterError, match="velocity_source must be one of estimate, fuse, pass"):
+    with pytest.raises(ParameterError, match=r"velocity_source must be one of estimate \| fuse \| pass"):
         StateEstimator(LAB, velocity_source="bypass")
     est = StateEstimator(LAB, {"estimator.max_gap": 0.5, "lqr_upright.q": [1, 2], "plant.x": 1},
                          angle_std=2e-3)
