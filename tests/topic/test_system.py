@@ -204,7 +204,7 @@ def test_balance_over_topics_is_the_library_closed_loop(system):
     assert forces[s.state_stamps()[0]] == pytest.approx(f_ref[0], abs=1e-12)
 
 
-@pytest.mark.parametrize("controller", ["trajopt_swingup", "nmpc"])
+@pytest.mark.parametrize("controller", ["trajopt_swingup", "nmpc", "nmpc_rti"])
 def test_swingup_over_topics(system, controller):
     """From hanging at rest, the swing-up reaches upright and stays there, within the rail and the limit."""
     s = system(controller, [0.0] * 6)

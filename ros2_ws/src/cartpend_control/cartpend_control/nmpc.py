@@ -49,7 +49,9 @@ at the reference step of t + latency.  It must be shorter than the control perio
 Cost: one IPOPT solve per period (bench/bench_trajopt.py ``nmpc``: milliseconds to tens of ms on
 the development machine); at the default 200 Hz that can exceed the period, so in real time run the
 node at a lower ``control_rate`` (the reference and the NMPC follow it) with ``nmpc.latency`` set
-(measured: 50 Hz and 12 ms swing up over topics in real time), or use ``trajopt_swingup``.
+(measured: 50 Hz and 12 ms swing up over topics in real time), or use ``nmpc_rti`` (the same
+problem by real-time iteration, :mod:`cartpend_control.nmpc_rti`, well under a millisecond) or
+``trajopt_swingup``.
 In lockstep the simulator waits for the force and the loop is exact.  No rclpy.
 """
 from __future__ import annotations
