@@ -88,6 +88,19 @@ def _cpu_s(pid: int) -> float:
         return math.nan
 
 
+def _die_with_parent():
+    """preexec_fn of every process the soak starts: SIGINT when the soak process dies, however it dies
+    (prctl PR_SET_PDEATHSIG), so that a soak killed or crashed leaves nothing running."""
+    _LIBC.prctl(1, int(signal.SIGINT))
+
+
+try:
+    import ctypes
+    _LIBC = ctypes.CDLL(None, use_errno=True)
+except OSError:          # not Linux: no parent-death signal
+    _LIBC = None
+
+
 def _stamp_ns(header) -> int:
     return header.stamp.sec * 1_000_000_000 + header.stamp.nanosec
 
@@ -268,6 +281,34 @@ def _parameter_msg(name, value):
 
 # ---- the run ---------------------------------------------------------------------------------------
 def soak(seconds: float = 60.0, seed: int = 12, out_dir: pathlib.Path | None = None) -> dict:
+    """Run the soak (see the module docstring); whatever happens, no process it started outlives it."""
+    procs: dict[str, subprocess.Popen] = {}
+    try:
+        return _soak(seconds, seed, out_dir, procs)
+    finally:
+        _stop_all(procs)
+
+
+def _stop_all(procs: dict) -> None:
+    """SIGINT, then SIGKILL after 10 s, to every started process (its session) that still runs."""
+    for p in procs.values():
+        if p.poll() is None:
+            try:
+                os.killpg(p.pid, signal.SIGINT)
+            except OSError:
+                pass
+    for p in procs.values():
+        try:
+            p.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            try:
+                os.killpg(p.pid, signal.SIGKILL)
+            except OSError:
+                pass
+            p.wait(timeout=10)
+
+
+def _soak(seconds: float, seed: int, out_dir: pathlib.Path | None, procs: dict) -> dict:
     domain = _isolate()
     import rclpy
     import rclpy.context
@@ -319,11 +360,11 @@ def soak(seconds: float = 60.0, seed: int = 12, out_dir: pathlib.Path | None = N
     executor = SingleThreadedExecutor(context=ctx)
     executor.add_node(node)
 
-    procs = {}
     topics = [f"{ns}/{t}" for t in (*NODE_TOPICS, "force_command")]
     procs["recorder"] = subprocess.Popen([_node_executable("cartpend_bringup", "cartpend"), "record", "-o", str(bag),
                                           "--quiet", *topics], env=env, stdout=logs["recorder"],
-                                         stderr=subprocess.STDOUT, start_new_session=True)
+                                         stderr=subprocess.STDOUT, start_new_session=True,
+                                         preexec_fn=_die_with_parent if _LIBC is not None else None)
 
     def spin_until(pred, timeout):
         end = time.monotonic() + timeout
@@ -338,10 +379,12 @@ def soak(seconds: float = 60.0, seed: int = 12, out_dir: pathlib.Path | None = N
     common = ["--ros-args", "--params-file", lab, "-r", f"__ns:={ns}"]
     procs["simulator"] = subprocess.Popen([_node_executable("cartpend_sim", "simulator"), *common],
                                           env=env, stdout=logs["simulator"], stderr=subprocess.STDOUT,
-                                          start_new_session=True)
+                                          start_new_session=True,
+                                         preexec_fn=_die_with_parent if _LIBC is not None else None)
     procs["controller"] = subprocess.Popen([_node_executable("cartpend_control", "controller"), *common,
                                             "-p", "controller:=lqr_hanging"], env=env, stdout=logs["controller"],
-                                           stderr=subprocess.STDOUT, start_new_session=True)
+                                           stderr=subprocess.STDOUT, start_new_session=True,
+                                         preexec_fn=_die_with_parent if _LIBC is not None else None)
     if not spin_until(lambda: all(seen[t] for t in NODE_TOPICS) and all(c.service_is_ready()
                                                                            for c in clients.values()), 120.0):
         raise RuntimeError(f"the nodes did not start: {[(t, len(v)) for t, v in seen.items()]}")
@@ -349,7 +392,8 @@ def soak(seconds: float = 60.0, seed: int = 12, out_dir: pathlib.Path | None = N
     # the flood: a process of its own (this one's Python thread would compete with the probe and the storm)
     procs["flood"] = subprocess.Popen([sys.executable, str(pathlib.Path(__file__).resolve()), "--flood-child", ns,
                                        "--seed", str(seed + 1)], env=env, stdout=subprocess.PIPE,
-                                      stderr=logs["flood"], text=True, start_new_session=True)
+                                      stderr=logs["flood"], text=True, start_new_session=True,
+                                         preexec_fn=_die_with_parent if _LIBC is not None else None)
     ready = procs["flood"].stdout.readline().strip()
     if ready != "ready":
         raise RuntimeError(f"the flood process did not start: {ready!r}")
