@@ -345,3 +345,26 @@ def test_cartpend_plan_prints_the_plan_and_writes_it(tmp_path, capsys):
     assert plan_cli.main(["--intervals", "3"]) == 2
     assert plan_cli.main(["--cart-end", "left"]) == 2
     assert "cartpend plan: error:" in capsys.readouterr().err
+
+
+# ---- a small force bound: the rest plan's longer guesses ----------------------------------------
+
+def test_rest_plan_at_16_newtons_is_found_is_slower_than_the_20_newton_limit_and_swings_up(
+        tmp_path, monkeypatch):
+    """force_fraction 0.4 (16 N): the 1 s guesses do not converge; the longer ones do.  Independent
+    bound: at 16 N and +-0.4 m the swing-up cannot be faster than T_min at 20 N on the whole rail
+    (1.106 s, the issue's independent figure; test_minimum_time_* assert the planner's 1.107 s)."""
+    monkeypatch.setenv("CARTPEND_CACHE_DIR", str(tmp_path))
+    c = ReplanSwingup(LAB, {"replan_swingup.force_fraction": 0.4, "replan_swingup.rest_rollouts": 0},
+                      dt=DT, force_limit=FORCE, rail_length=RAIL)
+    sol, rep = c.rest_solution, c.rest_solution.settings["report"]
+    assert rep["force_bound"] == pytest.approx(16.0) and rep["rail_bound"] == pytest.approx(0.4)
+    assert 1.106 < sol.duration < 4.0                               # measured 1.74 s
+    assert np.max(np.abs(np.r_[sol.u, sol.u_mid])) <= 16.0 + 1e-6
+    # (open loop the 40-interval mesh of a 1.7 s plan is too coarse to follow: DOP853 with its force
+    # is 0.18 rad off within the first half; the plan is tracked in closed loop)
+    # closed loop on the nominal plant (RK4 1 kHz, end stops): swung up, on the rail
+    tr = closed_loop(c, np.zeros(6), sol.duration + 2.6)
+    t_up = swingup_time(tr.t, tr.x)
+    assert t_up <= sol.duration + 0.05
+    assert np.max(np.abs(tr.x[:, 0])) < 0.45 and c.plans == []

@@ -306,7 +306,8 @@ class ReplanSwingup(Controller):
         """The minimum-time plan from hanging at rest (the cached nominal).
 
         Hanging at rest is mirror-symmetric, so only q2 -> +pi is searched.  (1) q3 -> 0
-        from the straight line and both counter-swings, under the margins; (2) the elbow
+        from the straight line and both counter-swings, under the margins, guessed 1 s long
+        (then 1.5, 2, 3 s until one converges: a small force bound swings up slower); (2) the elbow
         turning against the shoulder (q3 -> -2 pi) by continuation: the plan without margins
         (force_limit, the whole rail, the cart free) from ``rest_rollouts`` bang-bang
         rollouts, then the margins grown in four equal steps (and the cart's end fixed),
@@ -323,11 +324,15 @@ class ReplanSwingup(Controller):
             if best is None or sol.duration < best.duration:
                 best = sol
 
-        try:
-            keep(self.planner.solve(x0, ends=[(math.pi, 0.0)],
-                                    guesses=("straight", "swing-", "swing+"), **kw))
-        except TrajectoryOptimizationError as exc:
-            errors.append(str(exc))
+        # the guesses' duration: 1 s first; a small force bound needs more pumps and a longer
+        # swing-up (16 N: 1.74 s), which the 1 s guesses do not reach (IPOPT: not converged)
+        for time_guess in (1.0, 1.5, 2.0, 3.0):
+            try:
+                keep(self.planner.solve(x0, ends=[(math.pi, 0.0)], time_guess=time_guess,
+                                        guesses=("straight", "swing-", "swing+"), **kw))
+                break
+            except TrajectoryOptimizationError as exc:
+                errors.append(str(exc))
         if p["elbow_turns"] and p["rest_rollouts"] > 0:
             end = [(math.pi, -2.0 * math.pi)]
             # margins from none to the parameters in 4 equal steps, then the cart's end
