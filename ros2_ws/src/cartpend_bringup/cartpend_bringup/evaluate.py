@@ -733,9 +733,11 @@ def dask_env() -> dict:
     return out
 
 
-def run_cost(c: dict, ctl: dict, periods: int = 20) -> float:
-    """Estimated CPU seconds of one run of ``ctl``: its closed loop on the nominal plant for
-    ``periods`` control periods (after two of warm-up) in this thread, times the run's periods.
+def run_cost(c: dict, ctl: dict, periods: int = 50, budget_s: float = 0.3) -> float:
+    """Estimated CPU seconds of one run of ``ctl``: its closed loop on the nominal plant for 5 and
+    for ``periods`` control periods in this thread; the difference gives the cost per period (the
+    least of up to 3 tries within ``budget_s``: CPU time only grows with disturbances), the rest the
+    cost of starting a run (plant, reset), and the estimate is start + the periods of a run.
     Sizes the Dask tasks only (:func:`auto_batch`); NaN when it cannot be measured."""
     from cartpend_bringup.evaluate_run import closed_loop, n_steps
 
@@ -743,14 +745,26 @@ def run_cost(c: dict, ctl: dict, periods: int = 20) -> float:
     x0 = init["cycle"][0] if "cycle" in init else init["centre"]
     kw = dict(dt=c["dt"], substeps=c["substeps"], force_limit=c["force_limit"],
               rail=c["rail_length"], x0=x0)
+    short, tries, spent = 5, [], 0.0
     try:
         ctrl = make_controller(c, ctl)
-        closed_loop(_nominal(c), ctrl, 2 * c["dt"], **kw)
-        started = time.thread_time()
-        closed_loop(_nominal(c), ctrl, periods * c["dt"], **kw)
-        return (time.thread_time() - started) / periods * n_steps(c)
+        closed_loop(_nominal(c), ctrl, 2 * c["dt"], **kw)             # warm-up (numba, caches)
+        while len(tries) < 3 and (not tries or spent < budget_s):
+            started = time.thread_time()
+            closed_loop(_nominal(c), ctrl, short * c["dt"], **kw)
+            t_short = time.thread_time() - started
+            started = time.thread_time()
+            closed_loop(_nominal(c), ctrl, periods * c["dt"], **kw)
+            t_long = time.thread_time() - started
+            spent += t_short + t_long
+            tries.append((t_long - t_short, t_short))
     except Exception:  # noqa: BLE001 - only a task size: the default then
         return math.nan
+    diff, t_short = min(tries)
+    per_period = diff / (periods - short)
+    if not per_period > 0:
+        return spent / len(tries) / (periods + short) * n_steps(c)
+    return max(0.0, t_short - short * per_period) + per_period * n_steps(c)
 
 
 def auto_batch(runs: int, workers: int, run_cost_s: float | None = None) -> int:
