@@ -247,3 +247,43 @@ def test_bad_campaign_file_and_unreachable_scheduler(tmp_path):
     assert out.returncode == 2, out.stderr
     assert f"cannot reach the Dask scheduler at tcp://127.0.0.1:{port} within 2 s" in out.stderr
     assert "Traceback" not in out.stderr
+
+
+def test_cost_accounting_counts_every_run_once(campaign_file, tmp_path):
+    """summary['cost']: every run of the call once, its closed loop's CPU inside the whole row's."""
+    c = ev.load_campaign(campaign_file)
+    s = ev.run_campaign(c, tmp_path / "a", workers=0, progress=False, figures=False)
+    cost = s["cost"]
+    assert cost["runs"] == c["runs"] == cost["tasks"]
+    assert 0.0 < cost["sim_cpu_s"] <= cost["run_cpu_s"]
+    with open(tmp_path / "a" / "runs.csv", newline="") as fh:
+        header = next(csv.reader(fh))
+    assert ev.SIM_CPU not in header and ev.RUN_CPU not in header     # accounting, not a column
+    s2 = ev.run_campaign(c, tmp_path / "a", workers=0, progress=False, figures=False, resume=True)
+    assert s2["cost"]["runs"] == 0 and s2["runs_this_call"] == 0      # nothing left to run
+
+
+def test_auto_batch_aims_at_the_task_target():
+    # about TASK_TARGET_S of work per task, at most runs / (8 workers), at least 1
+    assert ev.auto_batch(10_000, 2, ev.TASK_TARGET_S / 24.5) == 25
+    assert ev.auto_batch(200, 2, 0.042) == 12                 # capped: 8 tasks per worker
+    assert ev.auto_batch(200, 1, 0.042) == 24
+    assert ev.auto_batch(200, 2, 8.0) == 1                    # an nmpc run is a task of its own
+    assert ev.auto_batch(5, 4, 0.001) == 1
+    assert ev.auto_batch(10_000, 2, math.nan) == 20           # unknown cost: the former default
+    c = ev.load_campaign(None, controllers="lqr_upright", initial="upright", t_final=3.0)
+    cost = ev.run_cost(c, c["controllers"][0])
+    assert math.isfinite(cost) and cost > 0
+
+
+def test_dask_env_gives_dask_the_campaign_settings():
+    """The environment of dask_env(), read the way `dask worker` reads its environment, is
+    DASK_CONFIG."""
+    import dask.config
+
+    read = dask.config.collect_env(ev.dask_env())
+    for key, value in ev.DASK_CONFIG.items():
+        node = read
+        for part in key.split("."):
+            node = node[part.replace("-", "_")] if part.replace("-", "_") in node else node[part]
+        assert node == value, key
