@@ -122,6 +122,11 @@ def test_recorder_counts_what_its_full_queue_dropped(ros_context, tmp_path, monk
     assert loss["lost"] >= 100 - 5 - 1 - loss["before_first"]     # 5 queued, 1 taken before the hold
     assert loss["publishers"] == 1
     assert record.bag_loss(path) == {"/loss/force_command": loss}
+    # the bag's MCAP message records carry the publisher's sequence numbers: force k was its (k+1)-th message
+    found = record.scan_mcap(next(path.glob("*.mcap")))
+    seqs = [m[3] for m in found["messages"]]
+    assert seqs == [int(f) + 1 for f in forces]
+    assert sum(b - a - 1 for a, b in zip(seqs, seqs[1:])) == loss["lost"]
 
 
 @pytest.mark.ros

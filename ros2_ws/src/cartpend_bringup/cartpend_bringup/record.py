@@ -30,6 +30,7 @@ import os
 import pathlib
 import shutil
 import signal
+import struct
 import sys
 import threading
 import time
@@ -46,6 +47,8 @@ TAKE_WAIT = 0.05
 HANDOFF_PERIOD = 0.02
 #: s at most that close() keeps taking messages that are still arriving
 FINAL_DRAIN = 5.0
+#: an MCAP message record's opcode, length, channel id, sequence, log time and publish time
+_MCAP_MESSAGE = struct.Struct("<BQHIQQ")
 
 
 def _partial(path: pathlib.Path) -> pathlib.Path:
@@ -111,6 +114,7 @@ class SequenceGaps:
         self.untracked = 0
         self.gap_events = 0             # gaps (each one run of consecutive lost messages)
         self.largest_gap = 0
+        self._recent = None             # the stream of the last message
 
     def _plausible(self, st, seq, publishers) -> bool:
         return seq - st[2] - 1 <= self.SLACK or publishers is None or self.streams >= publishers
@@ -123,6 +127,10 @@ class SequenceGaps:
         if not seq:                     # None, or 0: numbers are not available
             self.untracked += 1
             return 0
+        st = self._recent               # the common case: the next number of the last stream used
+        if st is not None and st[2] == seq - 1 and (stamp is None or st[3] is None or st[3] <= stamp):
+            st[2], st[3] = seq, stamp
+            return 0
         candidates = sorted((st for st in self._streams
                              if st[2] < seq and (stamp is None or st[3] is None or st[3] <= stamp)),
                             key=lambda st: seq - st[2])
@@ -134,8 +142,10 @@ class SequenceGaps:
                     self.gap_events += 1
                     self.largest_gap = max(self.largest_gap, gap)
                 st[2], st[3] = seq, stamp
+                self._recent = st
                 return gap
-        self._streams.append([seq, stamp, seq, stamp])
+        self._recent = [seq, stamp, seq, stamp]
+        self._streams.append(self._recent)
         return 0
 
     @property
@@ -161,6 +171,49 @@ class SequenceGaps:
         return {"received": self.received, "lost": self.lost, "publishers": self.streams,
                 "before_first": self.before_first, "untracked": self.untracked, "gaps": self.gap_events,
                 "largest_gap": self.largest_gap, "first": self.first, "last": self.last}
+
+
+def _can_write_fast(writer) -> bool:
+    """Whether :func:`_write_mcap` knows every field of this rosbags writer that a message updates."""
+    st = writer.storage
+    chunk = getattr(st, "chunk", None)
+    return (type(st).__name__ == "McapWriter" and chunk is not None
+            and all(hasattr(st, a) for a in ("message_start_time", "message_end_time", "channel_stats",
+                                             "close_chunk"))
+            and all(hasattr(chunk, a) for a in ("message_start_time", "message_end_time", "msgs", "bio"))
+            and all(hasattr(writer, a) for a in ("counts", "min_timestamp", "max_timestamp"))
+            and getattr(getattr(writer, "compression_mode", None), "name", "") == "NONE")
+
+
+def _write_mcap(writer, conn, log_time: int, data: bytes, seq, publish_time) -> None:
+    """What rosbags' ``Writer.write`` + ``McapWriter.write`` do, with one packed header instead of a BytesIO
+    and five writes (3.5 instead of 7.7 us of CPU per message, measured here), and with the publisher's
+    sequence number and write time in the MCAP message record's ``sequence`` and ``publish_time`` fields
+    (rosbags writes 0 and the log time)."""
+    st = writer.storage
+    chunk = st.chunk
+    cid = conn.id
+    if log_time < st.message_start_time:
+        st.message_start_time = log_time
+    if log_time > st.message_end_time:
+        st.message_end_time = log_time
+    st.channel_stats[cid] += 1
+    if log_time < chunk.message_start_time:
+        chunk.message_start_time = log_time
+    if log_time > chunk.message_end_time:
+        chunk.message_end_time = log_time
+    bio = chunk.bio
+    chunk.msgs[cid].append((log_time, bio.tell()))
+    bio.write(_MCAP_MESSAGE.pack(0x05, 22 + len(data), cid, (seq or 0) & 0xFFFFFFFF, log_time,
+                                 publish_time or log_time))
+    bio.write(data)
+    if bio.tell() > 2**20:
+        st.close_chunk()
+    writer.counts[cid] += 1
+    if log_time < writer.min_timestamp:
+        writer.min_timestamp = log_time
+    if log_time > writer.max_timestamp:
+        writer.max_timestamp = log_time
 
 
 def _never_called(_data) -> None:     # subscriptions taken by the recorder's thread, never by an executor
@@ -239,6 +292,7 @@ class BagRecorder:
             raise RuntimeError("this rosbags version's MCAP writer has no close_chunk(): "
                                "install the rosbags version of requirements.txt")
         self._storage.bio.flush()          # the MCAP header is on disk at once
+        self._fast = _can_write_fast(self._writer)
         self.flush_period = float(flush_period)
         self._last_flush = time.monotonic()
         self.flushes = 0
@@ -349,7 +403,10 @@ class BagRecorder:
         with self._lock:
             if self._closed:
                 return
-            self._writer.write(conn, time.time_ns(), data)
+            if self._fast:
+                _write_mcap(self._writer, conn, time.time_ns(), data, seq, stamp)
+            else:
+                self._writer.write(conn, time.time_ns(), data)
             self.counts[topic] += 1
             self.gaps[topic].add(seq, stamp, publishers)
             if time.monotonic() - self._last_flush >= self.flush_period:   # also under a flood
@@ -549,9 +606,9 @@ def scan_mcap(path) -> dict:
     """Everything complete in an MCAP file, also one without summary or footer (a killed writer's).
 
     Returns ``{"schemas": {id: (name, encoding, data)}, "channels": {id: (topic, schema_id, encoding,
-    metadata)}, "messages": [(channel_id, log_time_ns, bytes)], "chunks": n, "complete": bool (footer
-    reached), "dropped_bytes": size of the incomplete tail}``.  Chunks are decompressed ('' or zstd/lz4
-    through rosbags) and their CRC checked when it is set.
+    metadata)}, "messages": [(channel_id, log_time_ns, bytes, sequence, publish_time_ns)], "chunks": n,
+    "complete": bool (footer reached), "dropped_bytes": size of the incomplete tail}``.  Chunks are
+    decompressed ('' or zstd/lz4 through rosbags) and their CRC checked when it is set.
     """
     buf = pathlib.Path(path).read_bytes()
     if not buf.startswith(MCAP_MAGIC):
@@ -567,8 +624,8 @@ def scan_mcap(path) -> dict:
             cid, sid = b.uint(2), b.uint(2)
             out["channels"][cid] = (b.string(), sid, b.string(), b.string_map())
         elif op == 0x05:
-            cid, _seq, log_time, _pub_time = b.uint(2), b.uint(4), b.uint(8), b.uint(8)
-            out["messages"].append((cid, log_time, bytes(body[b.pos:])))
+            cid, seq, log_time, pub_time = b.uint(2), b.uint(4), b.uint(8), b.uint(8)
+            out["messages"].append((cid, log_time, bytes(body[b.pos:]), seq, pub_time))
         elif op == 0x06 and not inside_chunk:
             _t0, _t1, size, crc = b.uint(8), b.uint(8), b.uint(8), b.uint(4)
             compression = b.string()
@@ -666,11 +723,15 @@ def recover(partial, out_dir=None) -> dict:
                                                serialization_format=encoding or "cdr",
                                                offered_qos_profiles=qos)
             counts[topic] = 0
-        for cid, stamp, data in found["messages"]:
+        fast = _can_write_fast(writer)
+        for cid, stamp, data, seq, pub_time in found["messages"]:
             conn = conns.get(cid)
             if conn is None:
                 raise RecoveryError(f"a message on channel {cid}, which is not in the file")
-            writer.write(conn, stamp, data)
+            if fast:                  # the sequence numbers and write times stay
+                _write_mcap(writer, conn, stamp, data, seq, pub_time)
+            else:
+                writer.write(conn, stamp, data)
             counts[conn.topic] += 1
         writer.close()
     except BaseException:
