@@ -18,7 +18,8 @@ nominal
 handout_force_ladder
     Direct solves (default warm starts, 3 s, no rail) on handout for a ladder of force limits.
 monte_carlo
-    trajopt_swingup on lab from hanging at rest, >= 200 runs: every nonzero plant parameter
+    trajopt_swingup on lab from hanging at rest, >= 200 runs through ``cartpend evaluate``'s library
+    (cartpend_bringup.evaluate, stream ``sequential``, two local Dask workers): every nonzero plant parameter
     drawn uniformly within +-10 % (the controller keeps its nominal design), Gaussian measurement
     noise (sigma 0.5 mm, 1 mrad, 1 mrad, 5 mm/s, 20 mrad/s, 20 mrad/s), one control period of
     delay (the force computed from the measurement at t_k is applied from t_{k+1}).  Success: the
@@ -154,31 +155,47 @@ def handout_force_ladder(limits=(10000.0, 15000.0, 20000.0)) -> list[dict]:
     return rows
 
 
-def monte_carlo(lab: PlantParams, runs: int = 200, seed: int = 20251213) -> list[dict]:
+def monte_carlo_campaign(lab: PlantParams, runs: int = 200, seed: int = 20251213, rel: float = 0.10,
+                         params=None) -> dict:
+    """The Monte Carlo of one row as a ``cartpend evaluate`` campaign: stream ``sequential`` (one
+    generator ``default_rng(seed)``, run after run: the plant, then 6 noise normals per period),
+    runs as long as the nominal plus 3 s, success = swung up within 2.5 s on the rail."""
+    from cartpend_bringup import evaluate
+
+    c = TrajoptSwingup(lab, dict(params or {}), dt=DT, force_limit=LAB_FORCE, rail_length=LAB_RAIL)
+    steps = int(round((c.solution.duration + 3.0) / DT))
+    return evaluate.load_campaign(None, preset="lab", runs=runs, seed=seed, stream="sequential",
+                                  controllers=[{"name": "trajopt_swingup", "params": dict(params or {})}],
+                                  t_final=steps * DT, stream_steps=steps, plant=rel, noise=1.0, delay=1,
+                                  initial="hanging", within=2.5, criterion="within", hold=2.0, tol=0.05)
+
+
+def monte_carlo(lab: PlantParams, runs: int = 200, seed: int = 20251213, workers: int = 2) -> list[dict]:
+    """Each row's runs through ``cartpend evaluate``'s library (cartpend_bringup.evaluate) on
+    ``workers`` local Dask worker processes (0: this process); the results do not depend on it."""
+    from cartpend_bringup import evaluate
+
     rows = []
     for label, params, rel in (("default", {}, 0.10),
                                ("default, +-5 %", {}, 0.05)):
-        c = TrajoptSwingup(lab, params, dt=DT, force_limit=LAB_FORCE, rail_length=LAB_RAIL)
-        rng = np.random.default_rng(seed)
-        ts, peak, travel, on_rail = [], [], [], []
-        for _ in range(runs):
-            p = perturbed(lab, rng, rel)
-            x, f = closed_loop(p, c, c.solution.duration + 3.0, force_limit=LAB_FORCE, rail=LAB_RAIL,
-                               noise=NOISE_SIGMA, delay=1, rng=rng)
-            ts.append(swingup_time(x))
-            peak.append(np.max(np.abs(f)))
-            travel.append(np.max(np.abs(x[:, 0])))
-            on_rail.append(np.max(np.abs(x[:, 0])) < LAB_RAIL / 2)
-        ts, on_rail = np.array(ts), np.array(on_rail)
-        ok = (ts <= 2.5) & on_rail
+        camp = monte_carlo_campaign(lab, runs, seed, rel, params)
+        with tempfile.TemporaryDirectory(prefix="cartpend_bench_mc_") as out:
+            summary = evaluate.run_campaign(camp, out, workers=workers, progress=False, figures=False,
+                                            log=lambda m: None)
+            _, mine = evaluate.read_runs(Path(out) / "runs.csv")
+        e = summary["controllers"]["trajopt_swingup"]
+        ts = np.array([float(r["swingup_time_s"]) for r in mine])
+        on_rail = np.array([r["on_rail"] == "1" for r in mine])
         fin = ts[np.isfinite(ts)]
         rows.append({"design": label, "param_error": f"+-{rel:.0%}", "runs": runs,
-                     "success_rate": float(ok.mean()),
+                     "success_rate": e["success_rate"],
+                     "success_wilson95": "%.3f-%.3f" % tuple(e["success_rate_wilson95"]),
                      "balanced_on_rail_rate": float((np.isfinite(ts) & on_rail).mean()),
                      "swingup_time_median_s": float(np.median(fin)) if fin.size else math.nan,
                      "swingup_time_p95_s": float(np.percentile(fin, 95)) if fin.size else math.nan,
-                     "peak_force_p95_N": float(np.percentile(peak, 95)),
-                     "max_abs_q1_p95_m": float(np.percentile(travel, 95))})
+                     "peak_force_p95_N": float(np.percentile([float(r["peak_force_N"]) for r in mine], 95)),
+                     "max_abs_q1_p95_m": float(np.percentile([float(r["max_abs_q1_m"]) for r in mine], 95)),
+                     "engine": summary["engine"]})
     return rows
 
 
