@@ -48,6 +48,11 @@ NOISE_SIGMA = [5e-4, 1e-3, 1e-3, 5e-3, 2e-2, 2e-2]     # the Monte Carlo benches
 CLK = os.sysconf("SC_CLK_TCK")
 
 
+#: s: a controller's start-up (imports, controller build, a planner process) on a loaded 2-core
+#: machine took 50-120 s; the bench waits this long for the first command
+START_TIMEOUT_S = 240.0
+
+
 def cpu_seconds(pid: int) -> float:
     """utime + stime of process ``pid`` (s), from the kernel's counters."""
     with open(f"/proc/{pid}/stat") as fh:
@@ -149,10 +154,13 @@ def _disturb(kind, procs, node, ex, obs, controller_cmd, ctrl_args, env, logs) -
     if kind == "restart":
         procs["ctrl"].kill()
         procs["ctrl"].wait()
+        drain = time.monotonic() + 0.5        # commands of the killed controller still on their way
+        while time.monotonic() < drain:
+            ex.spin_once(timeout_sec=0.05)
         n = len(obs.cmd)
         procs["ctrl"] = subprocess.Popen([*controller_cmd, *ctrl_args], env=env,
                                          stdout=open(f"{logs}/ctrl2.log", "w"), stderr=subprocess.STDOUT)
-        end = time.monotonic() + 120
+        end = time.monotonic() + START_TIMEOUT_S
         while len(obs.cmd) == n and time.monotonic() < end:
             ex.spin_once(timeout_sec=0.05)
         return obs.cmd[n][0] * 1e-9 if len(obs.cmd) > n else None
@@ -228,13 +236,13 @@ def closed_loop(controller_cmd: list[str], *, driver_seed: int | None, hogs: int
             ex.spin_once(timeout_sec=0.05)
         procs["ctrl"] = subprocess.Popen([*controller_cmd, *ctrl_args], env=env,
                                          stdout=open(f"{logs}/ctrl.log", "w"), stderr=subprocess.STDOUT)
-        end = time.monotonic() + 90
+        end = time.monotonic() + START_TIMEOUT_S
         while not obs.cmd and time.monotonic() < end:
             ex.spin_once(timeout_sec=0.05)
             if procs["ctrl"].poll() is not None:
                 raise RuntimeError("controller exited: " + open(f"{logs}/ctrl.log").read()[-2000:])
         if not obs.cmd:
-            raise RuntimeError("no force_command within 90 s")
+            raise RuntimeError(f"no force_command within {START_TIMEOUT_S:g} s")
         n_states0 = len(obs.states)
         cpu0 = {k: cpu_seconds(p.pid) for k, p in procs.items()}
         wall0 = time.monotonic()
@@ -244,7 +252,11 @@ def closed_loop(controller_cmd: list[str], *, driver_seed: int | None, hogs: int
             ex.spin_once(timeout_sec=0.05)
             if disturb and t_disturb is None and time.monotonic() - wall0 >= disturb_at:
                 t_disturb = _disturb(disturb, procs, node, ex, obs, controller_cmd, ctrl_args, env, logs)
-                wall0 = time.monotonic()        # the run goes on for `duration` after the disturbance
+                # the run goes on for `duration` after the disturbance; the figures are of that part
+                # (a restarted controller is a new process: its own CPU counters)
+                wall0 = time.monotonic()
+                n_states0, first_cmd = len(obs.states), len(obs.cmd)
+                cpu0 = {k: cpu_seconds(p.pid) for k, p in procs.items()}
         wall = time.monotonic() - wall0
         cpu = {k: (cpu_seconds(p.pid) - cpu0.get(k, 0.0)) / wall for k, p in procs.items()}
         load1 = os.getloadavg()[0]

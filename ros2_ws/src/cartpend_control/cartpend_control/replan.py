@@ -178,6 +178,9 @@ class ReplanSwingup(Controller):
         "rest_entry": Param([0.03, 0.05, 0.1, 0.2], "m, rad, m/s, rad/s", "a state within these of hanging "
                             "at rest (|q1|, each arm angle, |q1'|, each arm rate) starts the cached rest "
                             "plan at once (also while a plan is pending)", kind="vector", length=4, low=0.0),
+        "planning_latency_max": Param(1.5, "s", "in real time, the longest latency a re-plan is "
+                                      "planned for (1.5 x the last solve time, at least "
+                                      "planning_latency)", low=0.0),
         "late_drop": Param(0.05, "s", "in real time, a plan ready more than this after its adoption time "
                            "is dropped (its start is stale) and re-planned with the latency the planner "
                            "has shown", low=0.0),
@@ -205,14 +208,9 @@ class ReplanSwingup(Controller):
         self._Q = np.diag(p["q"])
         self._R = np.array([[p["r"]]])
         self._cart_end = 0.0 if p["cart_end"] == "centre" else None
-        #: the rest plan's planner (offline, cached) and the re-planner (the worker's)
-        self.planner = MinTimePlanner(plant, force_limit=self.force_limit,
-                                      intervals=p["intervals"], effort_weight=p["effort_weight"],
-                                      max_iter=300)
-        self.replanner = MinTimePlanner(plant, force_limit=self.force_limit,
-                                        intervals=p["replan_intervals"],
-                                        effort_weight=p["effort_weight"],
-                                        max_iter=p["replan_max_iter"])
+        #: the rest plan's planner (offline, cached) and the re-planner (the worker's): built when
+        #: first used (properties below), since in real time the node's process uses neither
+        self._planners: dict[str, MinTimePlanner] = {}
         self.K_up, _, _ = upright_dlqr(plant, self.dt, self._Q, self._R)
         Ad, Bd = c2d_zoh(*lin.linearize(plant, np.zeros(6)), self.dt)
         self.K_hold = np.asarray(dlqr(Ad, Bd, np.diag(p["hold_q"]), np.array([[p["hold_r"]]]))[0],
@@ -233,6 +231,26 @@ class ReplanSwingup(Controller):
         self.plans: list[PlanRecord] = []
         self._t0 = None
         self._reset_state()
+
+    @property
+    def planner(self) -> MinTimePlanner:
+        """The planner of the rest plan (used on a cache miss)."""
+        if "rest" not in self._planners:
+            p = self.params
+            self._planners["rest"] = MinTimePlanner(
+                self.plant, force_limit=self.force_limit, intervals=p["intervals"],
+                effort_weight=p["effort_weight"], max_iter=300)
+        return self._planners["rest"]
+
+    @property
+    def replanner(self) -> MinTimePlanner:
+        """The planner of re-plans (the worker's: a thread offline, a process in real time)."""
+        if "replan" not in self._planners:
+            p = self.params
+            self._planners["replan"] = MinTimePlanner(
+                self.plant, force_limit=self.force_limit, intervals=p["replan_intervals"],
+                effort_weight=p["effort_weight"], max_iter=p["replan_max_iter"])
+        return self._planners["replan"]
 
     # -- the hook for the node -------------------------------------------------------------
     def set_realtime(self, flag: bool, priority: int = 0) -> None:
@@ -428,8 +446,11 @@ class ReplanSwingup(Controller):
         """Request a plan at step k from state x; hold until step k + n_latency."""
         n_lat = self._n_latency
         if self._realtime and self._solve_wall is not None:
-            # in real time, plan for the latency the worker has shown (1.5 x its last solve)
-            n_lat = max(n_lat, int(math.ceil(1.5 * self._solve_wall / self.dt)))
+            # in real time, plan for the latency the worker has shown (1.5 x its last solve), up to
+            # planning_latency_max: further ahead the prediction of swinging arms is worth little (the
+            # damping hold and rest_entry take over), and predicting costs the state path time
+            n_lat = max(n_lat, min(int(math.ceil(1.5 * self._solve_wall / self.dt)),
+                                   int(math.ceil(self.params["planning_latency_max"] / self.dt - 1e-9))))
         x_start = self._predict_hold(x, n_lat)
         if self._realtime:
             try:
@@ -469,7 +490,15 @@ class ReplanSwingup(Controller):
         would otherwise not stop 2 cm before a rail end (deceleration taken as 0.6 force_limit
         / M: the arms' reaction takes part of the force)."""
         p = self.params
-        if p["hold_law"] == "damp" or (p["hold_law"] == "auto" and self._damping):
+        damp = p["hold_law"] == "damp" or (p["hold_law"] == "auto" and self._damping)
+        if damp:
+            # arms already calm (within twice rest_entry) and only the cart away from the centre: the
+            # gentle centring PD, not the LQR's hard cart action, which swings the arms up again (seen:
+            # from q1 = 0.43 m with the arms hanging still, the LQR ran the cart into the far rail guard)
+            _, da, _, dw = p["rest_entry"]
+            damp = not (abs(_wrap(x[1])) < 2.0 * da and abs(_wrap(x[2])) < 2.0 * da
+                        and abs(x[4]) < 2.0 * dw and abs(x[5]) < 2.0 * dw)
+        if damp:
             K = self.K_hold
             u = -(K[0] * x[0] + K[1] * _wrap(x[1]) + K[2] * _wrap(x[2])
                   + K[3] * x[3] + K[4] * x[4] + K[5] * x[5])
@@ -709,6 +738,7 @@ def _worker_solve(spec: tuple, x_start):
         _WORKER.clear()
         _WORKER[spec] = ctrl
     if x_start is None:
+        ctrl.replanner                  # the warm-up builds the re-planner's NLP (seconds) now
         return ("ready", None, None, 0.0)
     try:
         return ("ok", *ctrl._work(np.asarray(x_start, dtype=float)))
