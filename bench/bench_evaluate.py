@@ -1,33 +1,59 @@
-"""Throughput of ``cartpend evaluate`` (issue 14): engines, overhead per run, a 10,000-run campaign.
+"""Throughput and overhead of ``cartpend evaluate`` (issue 14): components, engines, a big campaign.
 
 Run through ``bench/run_all.py evaluate`` or alone: ``python bench/bench_evaluate.py [--runs N]
-[--big N]`` (after ``. ./env.sh``). Nothing here is a test.
+[--big N] [--big-workers W]`` (after ``. ./env.sh``). Nothing here is a test.
 
 Campaign: lqr_upright on lab from random states near upright (cart +-5 cm, both arms +-0.1 rad, at
 rest), +-10 % on every plant parameter, the bench noise, one period of delay, 5 s per run (1000
 control periods, 5000 RK4 steps), success = upright for the last 2 s; stream per_run.
 
+The run's own cost is the CPU time of its closed loop (``evaluate_run.simulate_spec``: the plant
+steps and the controller calls), measured in the thread that runs it (``time.thread_time``), in the
+same campaign as everything else: ``summary["cost"]["sim_cpu_s"]``. The overhead is all the CPU
+the campaign took beyond that, in every process it used (client, scheduler, workers: psutil), over
+the sum of the runs' own costs. Both are CPU times: on this shared machine wall times say mostly how
+busy it was, while CPU times move much less (caches and clock still make the same run cost 20-40 %
+more CPU at a load of 8 than alone, which is why both are measured in the same campaign).
+
 Tables
 ------
+components
+    In this process, one after the other: the closed loop of a run (the own cost), then what a run
+    adds to it: metrics and the row, the draws, a controller design (what building it every run
+    would cost; the cache lookup instead), pickling the task's arguments and its rows both ways,
+    appending the row to runs.csv; and on a warm LocalCluster of 1 worker with Dask's default
+    settings and with ``evaluate.DASK_CONFIG``: the CPU (every process) of an empty task and per
+    second of an idle cluster. ``pct_of_run``: per run, as a fraction of the own cost.
 engines
-    The same ``runs`` runs on each engine: in this process (no Dask), a LocalCluster of 1 and of 2
-    worker processes (127.0.0.1), and an external ``dask scheduler`` + two ``dask worker`` processes
-    started from the command line on 127.0.0.1 (stopped after). Clusters are warmed up by a 4-run
-    campaign first (imports, numba cache, controller design); their start-up is ``startup_s``.
-    Columns: wall time, runs per second, and the overhead per run in CPU time: all the CPU the
-    campaign took (client, scheduler, workers) per run against the CPU of one run alone in this
-    process (``own_cpu_ms``); CPU, unlike wall time, does not depend on how busy the machine is.
+    The same ``runs`` runs on each engine: in this process (no Dask), LocalClusters of 1 and 2 worker
+    processes (127.0.0.1, ``evaluate.DASK_CONFIG``, runs per task by ``evaluate.auto_batch``), 2
+    workers with 1 run per task, 2 workers with Dask's default settings (the engine before this
+    table), and an external ``dask scheduler`` + two ``dask worker`` processes started from the
+    command line on 127.0.0.1 with ``evaluate.dask_env()`` (stopped after). Clusters are warmed up by
+    a 4-run campaign first (imports, numba cache, controller design); their start-up is
+    ``startup_s``. Columns: wall time, runs per second, own cost per run, CPU per run of the whole
+    campaign and the overhead: ``overhead`` = total / own - 1, split into ``in_task`` (metrics and
+    rows, in the workers' run threads) and ``engine_part`` (everything else: draws, Dask, CSV, the
+    event loops' timers). Of the latter, ``idle_part`` is the cluster's CPU per second when idle
+    (``idle_cpu_ms_per_s``, measured on the warm cluster just before) times the wall time: it grows
+    with how long a shared machine makes the runs take (``wall_per_worker_cpu``: wall time per CPU
+    second of each worker, 1 when each worker has a core). ``overhead_unshared``: the same overhead
+    with the idle part taken at a wall time of own cost / workers, i.e. each worker on a core of
+    its own (an estimate from the measured parts). ``load_average_1min`` at the end of the row.
 big
-    ``big`` runs (default 10,000 alone, 1,000 under run_all) on 2 local workers with ``--batch 20``:
-    wall time (on this shared machine it says mostly how busy it was), and what 64 cores would take:
-    the CPU per run with Dask (the LocalCluster 2 row, overhead included) times the runs, over 64
-    workers (an estimate: it assumes the scheduler keeps up, which 20 runs per task make easy).
+    ``big`` runs on ``big_workers`` local workers (default batch): wall time, runs per second, the
+    same CPU accounting, and what a 64-core cluster would take (an estimate, see its columns).
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
+import json
+import logging
 import math
 import os
+import pathlib
+import pickle
 import shutil
 import signal
 import socket
@@ -37,6 +63,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 _ROOT = Path(__file__).resolve().parent.parent
 for _pkg in ("cartpend_sim", "cartpend_control", "cartpend_bringup"):
     _src = str(_ROOT / "ros2_ws" / "src" / _pkg)
@@ -44,9 +72,10 @@ for _pkg in ("cartpend_sim", "cartpend_control", "cartpend_bringup"):
         sys.path.append(_src)
 
 from cartpend_bringup import evaluate  # noqa: E402
-from cartpend_bringup.evaluate_run import draw_runs  # noqa: E402
+from cartpend_bringup.evaluate_run import draw_runs, simulate_spec  # noqa: E402
 
 NEAR_UPRIGHT = {"centre": [0.0, math.pi, 0.0, 0.0, 0.0, 0.0], "half_width": [0.05, 0.1, 0.1, 0, 0, 0]}
+QUIET = logging.CRITICAL      # the workers' heartbeat errors while a cluster closes
 
 
 def campaign(runs: int, seed: int = 1) -> dict:
@@ -55,18 +84,18 @@ def campaign(runs: int, seed: int = 1) -> dict:
                                   criterion="final", within=None)
 
 
-def own_cost(c: dict, n: int = 20) -> tuple[float, float]:
-    """(wall s, CPU s) per run of run_one alone (simulation + metrics), in this process, after a
-    warm-up."""
-    ctl = c["controllers"][0]
-    specs = draw_runs(c, evaluate._nominal(c), range(min(n + 2, c["runs"])))
-    evaluate.run_one(c, ctl, specs[0])              # numba compilation, controller design
-    evaluate.run_one(c, ctl, specs[1])
-    started, cpu0 = time.perf_counter(), time.process_time()
-    for s in specs[2:]:
-        evaluate.run_one(c, ctl, s)
-    n = max(1, len(specs) - 2)
-    return (time.perf_counter() - started) / n, (time.process_time() - cpu0) / n
+def _cpu(pids=()) -> float:
+    """CPU seconds (user + system) used so far by this process and the processes ``pids``."""
+    import psutil
+
+    total = 0.0
+    for pid in (os.getpid(), *pids):
+        try:
+            c = psutil.Process(pid).cpu_times()
+            total += c.user + c.system
+        except psutil.Error:
+            pass
+    return total
 
 
 def _free_port() -> int:
@@ -75,8 +104,34 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@contextlib.contextmanager
+def _local_cluster(workers: int, lean: bool = True):
+    """A LocalCluster like evaluate's (127.0.0.1, one thread per worker, evaluate.DASK_CONFIG and its
+    heartbeats: ``lean``) or with Dask's default settings; yields (cluster, client, worker pids,
+    start-up s)."""
+    import dask
+    import warnings
+    from distributed import Client, LocalCluster
+
+    started = time.perf_counter()
+    with dask.config.set(evaluate.DASK_CONFIG if lean else {}), \
+            (evaluate._slow_heartbeats() if lean else contextlib.nullcontext()), \
+            warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Port .* is already in use")
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                               host="127.0.0.1", dashboard_address=None, scheduler_port=0,
+                               silence_logs=QUIET)
+        client = Client(cluster)
+        pids = list(client.run(os.getpid).values())
+        try:
+            yield cluster, client, pids, time.perf_counter() - started
+        finally:
+            evaluate._close(client, cluster, pids)
+
+
 class ExternalCluster:
-    """``dask scheduler`` + N ``dask worker`` processes on 127.0.0.1, stopped on exit."""
+    """``dask scheduler`` + N ``dask worker`` processes on 127.0.0.1 with evaluate.dask_env(),
+    stopped (by pid) on exit."""
 
     def __init__(self, workers: int = 2):
         self.workers, self.procs = workers, []
@@ -85,21 +140,26 @@ class ExternalCluster:
         port = _free_port()
         self.address = f"tcp://127.0.0.1:{port}"
         self.log = open(os.devnull, "w")
+        env = dict(os.environ, **evaluate.dask_env())
+        started = time.perf_counter()
         self.procs.append(subprocess.Popen(["dask", "scheduler", "--host", "127.0.0.1", "--port",
                                             str(port), "--no-dashboard"], stdout=self.log,
-                                           stderr=subprocess.STDOUT))
+                                           stderr=subprocess.STDOUT, env=env))
         for i in range(self.workers):
             self.procs.append(subprocess.Popen(["dask", "worker", self.address, "--host", "127.0.0.1",
                                                 "--nthreads", "1", "--no-nanny", "--no-dashboard",
                                                 "--name", f"bench{i}"], stdout=self.log,
-                                               stderr=subprocess.STDOUT))
+                                               stderr=subprocess.STDOUT, env=env))
         from distributed import Client
 
-        started = time.perf_counter()
         with Client(self.address, timeout=60) as client:
             client.wait_for_workers(self.workers, timeout=120)
         self.startup = time.perf_counter() - started
         return self
+
+    @property
+    def pids(self):
+        return [p.pid for p in self.procs]
 
     def __exit__(self, *exc):
         for p in reversed(self.procs):
@@ -113,109 +173,215 @@ class ExternalCluster:
         self.log.close()
 
 
-def _cpu(pids) -> float:
-    """CPU seconds (user + system) used so far by this process and the processes ``pids``."""
-    import psutil
+# ---- components ----------------------------------------------------------------------------------
 
-    t = os.times()
-    total = t.user + t.system
-    for pid in pids:
-        try:
-            c = psutil.Process(pid).cpu_times()
-            total += c.user + c.system
-        except psutil.Error:
-            pass
-    return total
+def _noop(i):
+    return i
 
 
-def _measure(c, warm, address, pids, batch=None) -> tuple[float, float]:
-    """(wall s, CPU s of client + scheduler + workers) of campaign ``c`` on a warm cluster."""
+def _dask_rates(lean: bool, tasks: int = 300, idle_s: float = 8.0) -> tuple[float, float]:
+    """(CPU ms of every process per empty task, CPU ms per second of the idle cluster) on a warm
+    LocalCluster of 1 worker."""
+    with _local_cluster(1, lean) as (cluster, client, pids, _):
+        client.gather(client.map(_noop, range(20), pure=False))      # warm
+        time.sleep(1.0)
+        cpu0, t0 = _cpu(pids), time.perf_counter()
+        time.sleep(idle_s)
+        idle = (_cpu(pids) - cpu0) / (time.perf_counter() - t0)
+        cpu0 = _cpu(pids)
+        client.gather(client.map(_noop, range(tasks), pure=False))
+        per_task = (_cpu(pids) - cpu0) / tasks
+    return per_task * 1e3, idle * 1e3
+
+
+def components(n: int = 30) -> tuple[list[dict], dict]:
+    """Per run, in this thread (CPU ms, median of ``n`` runs unless said): the own cost and what
+    each part of the engine adds; the Dask rates of a 1-worker cluster, default and lean."""
+    from cartpend_control.registry import make_controller as build
+
+    c = campaign(200)
+    ctl = c["controllers"][0]
+    nominal = evaluate._nominal(c)
+    tt = time.thread_time
+    t0 = tt()
+    specs = draw_runs(c, nominal, range(200))
+    draw = (tt() - t0) / 200
+    ctrl = evaluate.make_controller(c, ctl)
+    evaluate.run_one(c, ctl, specs[0])                 # numba, design
+    sim, extra = [], []
+    for s in specs[1:n + 1]:
+        t0 = tt()
+        simulate_spec(c, s, ctrl, timing=[])
+        sim.append(tt() - t0)
+        row = evaluate.run_one(c, ctl, s)
+        extra.append(row[evaluate.RUN_CPU] - row[evaluate.SIM_CPU])
+    own = float(np.median(sim))
+    t0 = tt()
+    for _ in range(5):
+        build(ctl["name"], ctl["params"], nominal, dt=c["dt"], force_limit=c["force_limit"],
+              rail_length=c["rail_length"])
+    design = (tt() - t0) / 5
+    t0 = tt()
+    for _ in range(1000):
+        evaluate.make_controller(c, ctl)
+    lookup = (tt() - t0) / 1000
+    batch = 12
+    rows = [evaluate.run_one(c, ctl, s) for s in specs[:batch]]
+    t0 = tt()
+    for _ in range(50):
+        pickle.loads(pickle.dumps((c, ctl, specs[:batch], None), protocol=5))
+        pickle.loads(pickle.dumps(rows, protocol=5))
+    pick = (tt() - t0) / 50 / batch
+    with tempfile.TemporaryDirectory(prefix="cartpend_bench_eval_") as out:
+        f = evaluate.RunsFile(pathlib.Path(out) / "runs.csv", evaluate.columns(c), False)
+        t0 = tt()
+        for i in range(200):
+            f.append(dict(rows[i % batch], run=i))
+        csv_row = (tt() - t0) / 200
+        f.close()
+    ms = 1e3
+    out = [("closed loop of one run (the own cost)", own * ms, "per run"),
+           ("metrics and row (run_one beyond the closed loop)", float(np.median(extra)) * ms, "per run"),
+           ("draws (evaluate_run.draw_runs, in the client)", draw * ms, "per run"),
+           ("controller design (if built every run)", design * ms, "per run, avoided: cached"),
+           ("controller cache lookup (instead)", lookup * ms, "per run"),
+           (f"pickle arguments and rows both ways ({batch} per task)", pick * ms, "per run"),
+           ("append and flush the runs.csv row", csv_row * ms, "per run")]
+    rates = {}
+    for lean in (False, True):
+        task_ms, idle_ms = _dask_rates(lean)
+        name = "evaluate.DASK_CONFIG" if lean else "Dask defaults"
+        out.append((f"Dask task, empty, every process ({name})", task_ms, "per task"))
+        out.append((f"idle 1-worker LocalCluster, every process ({name})", idle_ms, "per second"))
+        rates[lean] = (task_ms, idle_ms)
+    table = [{"component": k, "cpu_ms": v, "unit": u,
+              "pct_of_run": (v / (own * ms) if u == "per run" else
+                             v / batch / (own * ms) if u == "per task" else
+                             v / 1e3 if u == "per second" else math.nan)}
+             for k, v, u in out]
+    # per second: the fraction of a core of one busy worker, i.e. of the own cost when the worker has
+    # a core to itself; on a shared core stretch it by the wall time per CPU second
+    return table, {"own_ms": own * ms, "rates": rates}
+
+
+# ---- engines -------------------------------------------------------------------------------------
+
+def _measure(c, warm, address, pids, batch=None, idle_s: float = 6.0) -> tuple[float, float, dict, float]:
+    """(wall s, CPU s of client + scheduler + workers, summary, idle CPU s per s) of campaign ``c`` on
+    a warm cluster; the idle rate measured for ``idle_s`` between the warm-up and the campaign."""
     with tempfile.TemporaryDirectory(prefix="cartpend_bench_eval_") as out:
         evaluate.run_campaign(warm, out, scheduler=address, progress=False, figures=False,
                               log=lambda m: None)   # imports, numba cache, controller design
+    from distributed import Client
+
+    with Client(address, timeout=60):                 # a client is connected during the campaign too
+        time.sleep(1.0)
+        cpu0, started = _cpu(pids), time.perf_counter()
+        time.sleep(idle_s)
+        idle = (_cpu(pids) - cpu0) / (time.perf_counter() - started)
     with tempfile.TemporaryDirectory(prefix="cartpend_bench_eval_") as out:
         cpu0, started = _cpu(pids), time.perf_counter()
-        evaluate.run_campaign(c, out, scheduler=address, progress=False, figures=False,
-                              log=lambda m: None, batch=batch)
-        return time.perf_counter() - started, _cpu(pids) - cpu0
+        s = evaluate.run_campaign(c, out, scheduler=address, progress=False, figures=False,
+                                  log=lambda m: None, batch=batch)
+        return time.perf_counter() - started, _cpu(pids) - cpu0, s, idle
 
 
-def engines(runs: int = 200) -> tuple[list[dict], float]:
-    """Each engine: wall time and runs/s on a warm cluster (start-up measured apart), and the overhead
-    per run in CPU time: all the CPU the campaign took (this process with the client and, for the
-    LocalCluster, the scheduler; the workers; the external scheduler) per run, against the CPU of
-    one run alone (``own_cpu_ms``): independent of how busy the machine is, unlike wall times."""
-    import logging
+def _row(engine, workers, runs, wall, cpu, s, startup, idle=0.0) -> dict:
+    """One engine: the measured overhead, and the same with the idle part (``idle`` CPU s per s of
+    the cluster, times the wall time) taken at the wall time the runs need when each worker has a
+    core to itself (own cost / workers): what the overhead is on a machine that is not shared."""
+    cost = s["cost"]
+    own, whole = cost["sim_cpu_s"], cost["run_cpu_s"]
+    busy = max(1, workers)
+    unshared = (cpu - idle * wall + idle * whole / busy) / own - 1.0
+    return {"engine": engine, "workers": workers, "runs": runs,
+            "runs_per_task": ", ".join(map(str, cost["runs_per_task"].values())) or "-",
+            "tasks": cost["tasks"], "wall_s": wall, "startup_s": startup, "runs_per_s": runs / wall,
+            "own_cpu_ms_per_run": own / runs * 1e3, "cpu_ms_per_run": cpu / runs * 1e3,
+            "overhead": cpu / own - 1.0, "in_task": (whole - own) / own,
+            "engine_part": (cpu - whole) / own, "idle_cpu_ms_per_s": idle * 1e3,
+            "idle_part": idle * wall / own, "overhead_unshared": unshared,
+            "wall_per_worker_cpu": wall * busy / whole,
+            "load_average_1min": os.getloadavg()[0]}
 
-    from distributed import Client, LocalCluster
 
+def engines(runs: int = 200) -> list[dict]:
     c = campaign(runs)
     warm = campaign(4, seed=99)
-    own_wall, own_cpu = own_cost(c)
     rows = []
-
-    def row(engine, workers, wall, cpu, startup):
-        rows.append({"engine": engine, "workers": workers, "runs": runs, "wall_s": wall,
-                     "startup_s": startup, "runs_per_s": runs / wall,
-                     "own_wall_ms": own_wall * 1e3, "own_cpu_ms": own_cpu * 1e3,
-                     "cpu_per_run_ms": cpu / runs * 1e3, "overhead_per_run_cpu": cpu / runs / own_cpu - 1.0,
-                     "load_average_1min": os.getloadavg()[0]})
-
     with tempfile.TemporaryDirectory(prefix="cartpend_bench_eval_") as out:
-        cpu0, started = _cpu([]), time.perf_counter()
-        evaluate.run_campaign(c, out, workers=0, progress=False, figures=False, log=lambda m: None)
-        row("in process (no Dask)", 1, time.perf_counter() - started, _cpu([]) - cpu0, 0.0)
-    for w in (1, 2):
-        started = time.perf_counter()
-        with LocalCluster(n_workers=w, threads_per_worker=1, processes=True, host="127.0.0.1",
-                          dashboard_address=None, silence_logs=logging.ERROR) as cluster, \
-                Client(cluster) as client:
-            startup = time.perf_counter() - started
-            pids = list(client.run(os.getpid).values())
-            if w == 2:
-                wall, cpu = _measure(c, warm, cluster.scheduler_address, pids, batch=1)
-                row(f"LocalCluster {w}, 1 run per task", w, wall, cpu, startup)
-            wall, cpu = _measure(c, warm, cluster.scheduler_address, pids)
-        row(f"LocalCluster {w}, {evaluate.auto_batch(runs, w)} runs per task", w, wall, cpu, startup)
+        evaluate.run_campaign(warm, out, workers=0, progress=False, figures=False, log=lambda m: None)
+    with tempfile.TemporaryDirectory(prefix="cartpend_bench_eval_") as out:
+        cpu0, started = _cpu(), time.perf_counter()
+        s = evaluate.run_campaign(c, out, workers=0, progress=False, figures=False, log=lambda m: None)
+        rows.append(_row("in process (no Dask)", 0, runs, time.perf_counter() - started, _cpu() - cpu0,
+                         s, 0.0))
+        print(rows[-1], flush=True)
+    for w, lean, batch, name in ((1, True, None, "LocalCluster 1"),
+                                 (2, True, None, "LocalCluster 2"),
+                                 (2, True, 1, "LocalCluster 2, 1 run per task"),
+                                 (2, False, None, "LocalCluster 2, Dask's default settings")):
+        with _local_cluster(w, lean) as (cluster, client, pids, startup):
+            wall, cpu, s, idle = _measure(c, warm, cluster.scheduler_address, pids, batch)
+        rows.append(_row(name, w, runs, wall, cpu, s, startup, idle))
+        print(rows[-1], flush=True)
     if shutil.which("dask"):
         with ExternalCluster(2) as ext:
-            wall, cpu = _measure(c, warm, ext.address, [p.pid for p in ext.procs])
-        row(f"dask scheduler + 2 dask worker (CLI), {evaluate.auto_batch(runs, 2)} runs per task", 2, wall,
-            cpu, ext.startup)
-    return rows, own_cpu
+            wall, cpu, s, idle = _measure(c, warm, ext.address, ext.pids)
+            rows.append(_row("dask scheduler + 2 dask worker (CLI)", 2, runs, wall, cpu, s, ext.startup,
+                             idle))
+            print(rows[-1], flush=True)
+    return rows
 
 
-def big(runs: int, rows: list[dict], own: float, workers: int = 2) -> list[dict]:
+def big(runs: int, workers: int, rows: list[dict]) -> list[dict]:
+    """``runs`` runs on ``workers`` local workers through run_campaign (cluster start-up included),
+    and the estimate for 64 cores."""
+    import psutil
+
     c = campaign(runs, seed=2)
+    me = psutil.Process()
     with tempfile.TemporaryDirectory(prefix="cartpend_bench_eval_") as out:
-        started = time.perf_counter()
+        cpu0, started = _cpu(), time.perf_counter()
+        kids0 = me.cpu_times().children_user + me.cpu_times().children_system
         s = evaluate.run_campaign(c, out, workers=workers, progress=False, figures=False,
-                                  log=lambda m: None, batch=20)
+                                  log=lambda m: None)
         wall = time.perf_counter() - started
+        t = me.cpu_times()
+        cpu = _cpu() - cpu0 + (t.children_user + t.children_system - kids0)  # the reaped workers
     e = s["controllers"]["lqr_upright"]
-    # 64 cores: the CPU one run costs with Dask (LocalCluster 2 row: client, scheduler and workers
-    # per run, which includes the per-task overhead) spread over 64 workers; wall time on a busy
-    # machine says how busy it was, CPU time what the work costs
-    cpu = {r["workers"]: r["cpu_per_run_ms"] / 1e3 for r in rows
-           if r["engine"].startswith("LocalCluster 2,") and "1 run per task" not in r["engine"]}
-    per_run_cpu = cpu.get(2, own)
-    est64 = runs * per_run_cpu / 64
-    return [{"runs": runs, "workers": workers, "batch": 20, "wall_s": wall,
-             "load_average_1min": os.getloadavg()[0],
-             "runs_per_s": runs / wall, "success_rate": e["success_rate"],
+    cost = s["cost"]
+    per_run = cpu / runs
+    # 64 cores: the CPU a run costs here with everything (own cost and overhead, this campaign),
+    # over 64 single-thread workers, plus the start-up of a cluster and the tail (one task)
+    task_s = per_run * cost["runs"] / max(1, cost["tasks"])
+    scaling = {r["workers"]: r["runs_per_s"] for r in rows if r["engine"] in ("LocalCluster 1",
+                                                                               "LocalCluster 2")}
+    return [{"runs": runs, "workers": workers, "runs_per_task": cost["runs_per_task"]["lqr_upright"],
+             "tasks": cost["tasks"], "wall_s": wall, "runs_per_s": runs / wall,
+             "success_rate": e["success_rate"],
              "success_wilson95": "%.4f-%.4f" % tuple(e["success_rate_wilson95"]),
-             "worker_wall_s_per_run": workers * wall / runs, "own_cpu_ms": own * 1e3,
-             "dask_cpu_ms_per_run": per_run_cpu * 1e3,
-             "estimate_64_cores_s": est64,
-             "estimate_10000_runs_64_cores_s": 10000 * per_run_cpu / 64}]
+             "own_cpu_ms_per_run": cost["sim_cpu_s"] / runs * 1e3, "cpu_ms_per_run": per_run * 1e3,
+             "overhead": cpu / cost["sim_cpu_s"] - 1.0,
+             "worker_wall_s_per_cpu_s": workers * wall / cpu,
+             "scaling_1_to_2_workers": (scaling[2] / scaling[1]) if len(scaling) == 2 else math.nan,
+             "task_cpu_s": task_s,
+             "estimate_64_cores_s": runs * per_run / 64 + task_s,
+             "tasks_per_s_at_64_cores": 64 / task_s if task_s > 0 else math.nan,
+             "load_average_1min": os.getloadavg()[0]}]
 
 
-def run(runs: int = 200, big_runs: int = 1000) -> dict:
+def run(runs: int = 200, big_runs: int = 1000, big_workers: int = 2, tables=("components", "engines",
+                                                                              "big")) -> dict:
     started = time.perf_counter()
-    rows, own = engines(runs)
-    out = {"engines": rows, "cores": os.cpu_count()}
-    if big_runs:
-        out["big"] = big(big_runs, rows, own)
+    out = {"cores": os.cpu_count()}
+    if "components" in tables:
+        out["components"], _ = components()
+    rows = engines(runs) if "engines" in tables else []
+    if rows:
+        out["engines"] = rows
+    if big_runs and "big" in tables:
+        out["big"] = big(big_runs, big_workers, rows)
     out["load_average_1min"] = os.getloadavg()[0]
     out["bench_seconds"] = time.perf_counter() - started
     return out
@@ -229,5 +395,14 @@ if __name__ == "__main__":
     ap.add_argument("--runs", type=int, default=200, help="runs per engine (default 200)")
     ap.add_argument("--big", type=int, default=10000,
                     help="runs of the big campaign (default 10,000; 0: none)")
+    ap.add_argument("--big-workers", type=int, default=2, help="local workers of the big campaign")
+    ap.add_argument("--tables", default="components,engines,big",
+                    help="comma separated: components, engines, big (default all)")
+    ap.add_argument("--json", type=Path, default=_ROOT / "bench" / "results" / "bench_evaluate.json",
+                    help="also write the tables here (default bench/results/bench_evaluate.json)")
     a = ap.parse_args()
-    print_result("bench_evaluate", run(a.runs, a.big))
+    result = run(a.runs, a.big, a.big_workers, tuple(a.tables.split(",")))
+    print_result("bench_evaluate", result)
+    a.json.parent.mkdir(parents=True, exist_ok=True)
+    a.json.write_text(json.dumps(result, indent=1, default=str) + "\n")
+    print(f"wrote {a.json}")
