@@ -236,7 +236,7 @@ def tracking_mc(lab, ctrl, runs: int, seed: int = 20251213) -> dict:
 #: (label, replan_swingup parameters) of the trade-off's points; "trajopt_swingup" is the reference:
 #: that controller itself (fixed 2 s, minimum effort, the same TVLQR law) in the same loop
 TRADEOFF_POINTS = [(f"force_fraction {ff:g}", {"replan_swingup.force_fraction": ff})
-                   for ff in (1.0, 0.9, 0.8, 0.7, 0.6, 0.5, 0.45, 0.4)] + [
+                   for ff in (1.0, 0.9, 0.8, 0.7, 0.6, 0.5, 0.45, 0.4, 0.35)] + [
     ("force_fraction 0.8, cart_end free", {"replan_swingup.cart_end": "free"}),
     ("trajopt_swingup", None),
     ("force_fraction 0.8, rail_margin 0.2", {"replan_swingup.rail_margin": 0.2}),
