@@ -787,6 +787,7 @@ def _run_dask(c, todo, specs, collect, cost, n_workers, scheduler, scheduler_fil
     local = not (scheduler or scheduler_file)
     with dask.config.set(DASK_CONFIG), (_slow_heartbeats() if local else contextlib.nullcontext()):
         client, cluster = _connect(scheduler, scheduler_file, n_workers, timeout)
+        pids = list(client.run(os.getpid).values()) if cluster is not None else []
         try:
             n = n_workers if cluster is not None else len(client.scheduler_info().get("workers", {}))
             groups: list[tuple[dict, list]] = []
@@ -811,9 +812,37 @@ def _run_dask(c, todo, specs, collect, cost, n_workers, scheduler, scheduler_fil
                 fut.release()
             return engine
         finally:
-            client.close()
-            if cluster is not None:
-                cluster.close()
+            _close(client, cluster, pids)
+
+
+def _close(client, cluster, pids) -> None:
+    """Close the client and the LocalCluster; on a loaded machine a worker can take longer to exit
+    than the nanny waits (TimeoutError after a finished campaign): then its process is killed."""
+    quiet = [logging.getLogger(n) for n in ("tornado.application", "distributed")]
+    levels = [q.level for q in quiet]
+    for q in quiet:             # the same timeout, logged with its traceback by the event loop
+        q.setLevel(logging.CRITICAL)
+    try:
+        for closing in (client, cluster):
+            if closing is None:
+                continue
+            try:
+                closing.close()
+            except Exception:  # noqa: BLE001 - the runs are on disk: a slow shutdown fails nothing
+                pass
+    finally:
+        for q, level in zip(quiet, levels):
+            q.setLevel(level)
+    if pids:
+        import psutil
+
+        for pid in pids:
+            try:
+                proc = psutil.Process(pid)
+                if proc.ppid() == os.getpid():        # a worker this process started, still there
+                    proc.kill()
+            except psutil.Error:
+                pass
 
 
 # ---- replay ---------------------------------------------------------------------------------------
