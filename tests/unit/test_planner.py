@@ -359,7 +359,7 @@ def test_rest_plan_at_16_newtons_is_found_is_slower_than_the_20_newton_limit_and
                       dt=DT, force_limit=FORCE, rail_length=RAIL)
     sol, rep = c.rest_solution, c.rest_solution.settings["report"]
     assert rep["force_bound"] == pytest.approx(16.0) and rep["rail_bound"] == pytest.approx(0.4)
-    assert 1.106 < sol.duration < 4.0                               # measured 1.74 s
+    assert 1.106 < sol.duration < 4.0                               # measured 2.18 s
     assert np.max(np.abs(np.r_[sol.u, sol.u_mid])) <= 16.0 + 1e-6
     # (open loop the 40-interval mesh of a 1.7 s plan is too coarse to follow: DOP853 with its force
     # is 0.18 rad off within the first half; the plan is tracked in closed loop)

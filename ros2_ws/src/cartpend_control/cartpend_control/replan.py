@@ -343,7 +343,8 @@ class ReplanSwingup(Controller):
                 best = sol
 
         # the guesses' duration: 1 s first; a small force bound needs more pumps and a longer
-        # swing-up (16 N: 1.74 s), which the 1 s guesses do not reach (IPOPT: not converged)
+        # swing-up, which the 1 s guesses do not reach (IPOPT: not converged); the first longer
+        # guess that converges is kept (16 N: 1.5 s gives 2.18 s; 2 s guesses would give 1.76 s)
         for time_guess in (1.0, 1.5, 2.0, 3.0):
             try:
                 keep(self.planner.solve(x0, ends=[(math.pi, 0.0)], time_guess=time_guess,
