@@ -12,7 +12,9 @@ import pytest
 
 from _support.topic import lab_flat, parameter_overrides
 
-pytestmark = pytest.mark.ros
+# bounded by work, not time: building the nodes (imports, the numba kernels on a cold cache, the design of
+# the controller) took over 120 s at a load of 20 on the 2 cores
+pytestmark = [pytest.mark.ros, pytest.mark.timeout(600)]
 
 SIM_PRIVATE = {"status": "cartpend_msgs/msg/SimulatorStatus", "reset": "cartpend_msgs/srv/Reset",
                "pause": "std_srvs/srv/SetBool", "step": "cartpend_msgs/srv/Step"}
