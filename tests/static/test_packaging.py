@@ -37,6 +37,7 @@ MODULE_TO_ROSDEP = {
     "dask": "python3-dask",
     "distributed": "python3-distributed",
     "tqdm": "python3-tqdm",
+    "psutil": "python3-psutil",
     "rclpy": "rclpy",
     "ament_index_python": "ament_index_python",
     "launch": "launch",
