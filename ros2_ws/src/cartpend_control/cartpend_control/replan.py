@@ -232,25 +232,22 @@ class ReplanSwingup(Controller):
         self._t0 = None
         self._reset_state()
 
+    def _built_planner(self, key: str, intervals: int, max_iter: int) -> MinTimePlanner:
+        if key not in self._planners:
+            self._planners[key] = MinTimePlanner(
+                self.plant, force_limit=self.force_limit, intervals=intervals,
+                effort_weight=self.params["effort_weight"], max_iter=max_iter)
+        return self._planners[key]
+
     @property
     def planner(self) -> MinTimePlanner:
         """The planner of the rest plan (used on a cache miss)."""
-        if "rest" not in self._planners:
-            p = self.params
-            self._planners["rest"] = MinTimePlanner(
-                self.plant, force_limit=self.force_limit, intervals=p["intervals"],
-                effort_weight=p["effort_weight"], max_iter=300)
-        return self._planners["rest"]
+        return self._built_planner("rest", self.params["intervals"], 300)
 
     @property
     def replanner(self) -> MinTimePlanner:
         """The planner of re-plans (the worker's: a thread offline, a process in real time)."""
-        if "replan" not in self._planners:
-            p = self.params
-            self._planners["replan"] = MinTimePlanner(
-                self.plant, force_limit=self.force_limit, intervals=p["replan_intervals"],
-                effort_weight=p["effort_weight"], max_iter=p["replan_max_iter"])
-        return self._planners["replan"]
+        return self._built_planner("replan", self.params["replan_intervals"], self.params["replan_max_iter"])
 
     # -- the hook for the node -------------------------------------------------------------
     def set_realtime(self, flag: bool, priority: int = 0) -> None:
