@@ -50,7 +50,7 @@ def test_non_positive_mass_or_length_is_rejected(name, value):
     with pytest.raises(ParameterError) as err:
         PlantParams(**{name: value})
     msg = str(err.value)
-    assert f"plant.{name}" in msg and "> 0" in msg and repr(value) in msg
+    assert f"plant.{name}" in msg and "> 0" in msg and msg.endswith(f"got {value:g}")
 
 
 NONNEG = ["bob_inertia", "gravity", "cart_friction", "joint1_friction", "joint2_friction",
