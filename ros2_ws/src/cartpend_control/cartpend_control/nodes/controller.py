@@ -434,8 +434,12 @@ def _make_node_class():
             """Publish; a publisher whose context a signal has just shut down is the shutdown, not an error."""
             try:
                 pub.publish(msg)
-            except Exception:
+            except Exception as exc:
                 # the signal handler invalidates the publisher a moment before the context reports it
+                # (under load, seen in the soak, more than the 0.2 s waited below): an invalid context
+                # is the shutdown whatever the context says yet
+                if "context is invalid" in str(exc):
+                    return False
                 for _ in range(20):
                     if not self.context.ok():
                         return False
