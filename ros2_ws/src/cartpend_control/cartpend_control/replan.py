@@ -493,9 +493,7 @@ class ReplanSwingup(Controller):
             # arms already calm (within twice rest_entry) and only the cart away from the centre: the
             # gentle centring PD, not the LQR's hard cart action, which swings the arms up again (seen:
             # from q1 = 0.43 m with the arms hanging still, the LQR ran the cart into the far rail guard)
-            _, da, _, dw = p["rest_entry"]
-            damp = not (abs(_wrap(x[1])) < 2.0 * da and abs(_wrap(x[2])) < 2.0 * da
-                        and abs(x[4]) < 2.0 * dw and abs(x[5]) < 2.0 * dw)
+            damp = not self._arms_calm(x, 2.0)
         if damp:
             K = self.K_hold
             u = -(K[0] * x[0] + K[1] * _wrap(x[1]) + K[2] * _wrap(x[2])
@@ -575,9 +573,14 @@ class ReplanSwingup(Controller):
 
     def _at_rest(self, x: np.ndarray) -> bool:
         """Is x within ``rest_entry`` of hanging at rest (where the cached rest plan starts)?"""
-        dq1, da, dv, dw = self.params["rest_entry"]
-        return (abs(x[0]) < dq1 and abs(_wrap(x[1])) < da and abs(_wrap(x[2])) < da
-                and abs(x[3]) < dv and abs(x[4]) < dw and abs(x[5]) < dw)
+        dq1, _, dv, _ = self.params["rest_entry"]
+        return abs(x[0]) < dq1 and abs(x[3]) < dv and self._arms_calm(x, 1.0)
+
+    def _arms_calm(self, x: np.ndarray, scale: float) -> bool:
+        """Are both arm angles and rates within ``scale`` x their ``rest_entry`` bounds?"""
+        _, da, _, dw = self.params["rest_entry"]
+        da, dw = scale * da, scale * dw
+        return abs(_wrap(x[1])) < da and abs(_wrap(x[2])) < da and abs(x[4]) < dw and abs(x[5]) < dw
 
     def _adopt(self, k_from: int, sol: SwingupSolution, plan: TVLQRPlan) -> None:
         self._mode = "track"
