@@ -5,7 +5,9 @@
 #     (LOCALHOST discovery), as a user's running system would be,
 #   * a fresh clone (git clone of this repository's HEAD into a temporary directory), so that only what is
 #     committed is tested and `make test` starts with `make setup` from nothing, as CI does.
-# Everything it starts is stopped at the end (trap on EXIT, INT and TERM), by PID / process group.
+# Everything it starts is stopped at the end (trap on EXIT, INT and TERM), by PID / process group: the
+# suite itself runs in the background in a session of its own and the script waits for it, so a SIGTERM or
+# Ctrl-C of the script stops the suite at once (bash runs a trap only after a foreground command ends).
 #
 #   tools/ci_neighbours.sh [--keep] [--repo DIR] [--command CMD]
 #
@@ -63,6 +65,11 @@ start() { # start "$@" in a session (process group) of its own, output to the lo
     setsid "$@" >"$WORK/$LOGNAME_.log" 2>&1 < /dev/null &
     PIDS+=("$!")
 }
+wait_for() { # wait for the background process $1 (a trapped signal interrupts `wait` at once)
+    local rc=0
+    wait "$1" || rc=$?
+    return "$rc"
+}
 
 # ---- two CPU-bound processes ------------------------------------------------------------------------
 for i in 1 2; do
@@ -80,7 +87,7 @@ LAB="$REPO/ros2_ws/src/cartpend_bringup/config/lab.yaml"
 LOGNAME_=neighbour_simulator start bash -c "$(declare -f neighbour); REPO='$REPO'; neighbour simulator --ros-args --params-file '$LAB'"
 LOGNAME_=neighbour_controller start bash -c "$(declare -f neighbour); REPO='$REPO'; neighbour controller --ros-args --params-file '$LAB' -p controller:=lqr_hanging"
 # wait until the graph runs: joint_states published and subscribed in domain 0
-neighbour python - <<'EOF' || { say "the domain-0 neighbour graph did not come up (logs: $WORK/neighbour_*.log)"; exit 3; }
+cat >"$WORK/neighbour_check.py" <<'EOF'
 import time, rclpy
 rclpy.init()
 node = rclpy.create_node("ci_neighbours_check")
@@ -91,6 +98,8 @@ ok = bool(node.count_publishers("/joint_states") and node.count_subscribers("/jo
 node.destroy_node(); rclpy.shutdown()
 raise SystemExit(0 if ok else 1)
 EOF
+LOGNAME_=neighbour_check start bash -c "$(declare -f neighbour); REPO='$REPO'; neighbour python '$WORK/neighbour_check.py'"
+wait_for "${PIDS[-1]}" || { say "the domain-0 neighbour graph did not come up (logs: $WORK/neighbour_*.log)"; exit 3; }
 say "domain-0 graph up: simulator and controller (logs in $WORK)"
 
 # ---- load average, every 30 s -----------------------------------------------------------------------
@@ -102,13 +111,16 @@ git clone --quiet "$REPO" "$WORK/clone"
 say "fresh clone of $(git -C "$WORK/clone" log --oneline -1) in $WORK/clone"
 say "running '$CMD' there (log: $WORK/make_test.log) ..."
 t0=$(date +%s)
-set +e
-# a clean environment, as a CI job or a new shell has (nothing of this checkout's env.sh)
-(cd "$WORK/clone" && env -i HOME="$HOME" PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin \
-    LANG=C.UTF-8 TERM=dumb TMPDIR="${TMPDIR:-/tmp}" ${ROS_DOMAIN_ID:+ROS_DOMAIN_ID="$ROS_DOMAIN_ID"} bash -c "$CMD") \
-    >"$WORK/make_test.log" 2>&1
-RC=$?
-set -e
+# a clean environment, as a CI job or a new shell has (nothing of this checkout's env.sh); in the background
+# in a session of its own (stopped with the rest by cleanup), so that this script's traps run at once
+cd "$WORK/clone"
+LOGNAME_=make_test start env -i HOME="$HOME" PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin \
+    LANG=C.UTF-8 TERM=dumb TMPDIR="${TMPDIR:-/tmp}" ${ROS_DOMAIN_ID:+ROS_DOMAIN_ID="$ROS_DOMAIN_ID"} bash -c "$CMD"
+cd "$HERE"
+SUITE=${PIDS[-1]}
+say "the suite runs as PID $SUITE (a session of its own)"
+RC=0
+wait_for "$SUITE" || RC=$?
 t1=$(date +%s)
 
 # ---- were the neighbours still there? ---------------------------------------------------------------
