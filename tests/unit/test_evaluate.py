@@ -287,3 +287,54 @@ def test_dask_env_gives_dask_the_campaign_settings():
         for part in key.split("."):
             node = node[part.replace("-", "_")] if part.replace("-", "_") in node else node[part]
         assert node == value, key
+
+
+def test_a_lost_scheduler_connection_runs_the_rest_again(campaign_file, tmp_path, monkeypatch):
+    """The client loses its scheduler after 2 of 4 runs (Dask's CommClosedError, as a process starved
+    past a comm timeout sees it): run_campaign starts the engine again on exactly the 2 runs left,
+    and the table equals an uninterrupted campaign; a connection lost every time is one clear error."""
+    from distributed.comm.core import CommClosedError
+
+    c = ev.load_campaign(campaign_file, runs=4, t_final=0.8)
+    ev.run_campaign(c, tmp_path / "full", workers=0, progress=False, figures=False)
+    asked = []
+
+    def engine(c, todo, specs, collect, cost, *args):
+        asked.append([i for _, i in todo])
+        cost["tasks"] += len(todo)
+        for n, (ctl, i) in enumerate(todo):
+            if len(asked) == 1 and n == 2:
+                raise CommClosedError("in <TCP (closed) ConnectionPool.gather local=... remote=...>")
+            collect([ev.run_one(c, ctl, specs[i])])
+        return "fake dask"
+
+    monkeypatch.setattr(ev, "_run_dask", engine)
+    said = []
+    s = ev.run_campaign(c, tmp_path / "lost", workers=1, progress=False, figures=False, log=said.append)
+    assert asked == [[0, 1, 2, 3], [2, 3]]
+    assert s["cost"]["reconnects"] == 1 and s["cost"]["runs"] == 4
+    assert any("lost the connection" in m for m in said)
+    assert _rows(tmp_path / "lost" / "runs.csv") == _rows(tmp_path / "full" / "runs.csv")
+
+    def never(c, todo, specs, collect, cost, *args):
+        raise CommClosedError("gone")
+
+    monkeypatch.setattr(ev, "_run_dask", never)
+    with pytest.raises(ev.CampaignError, match="lost the connection to the Dask scheduler .* --resume"):
+        ev.run_campaign(c, tmp_path / "never", workers=1, progress=False, figures=False,
+                        log=lambda m: None)
+
+    def broken(c, todo, specs, collect, cost, *args):
+        raise ValueError("not a connection")
+
+    monkeypatch.setattr(ev, "_run_dask", broken)      # any other error is not retried
+    with pytest.raises(ValueError, match="not a connection"):
+        ev.run_campaign(c, tmp_path / "broken", workers=1, progress=False, figures=False,
+                        log=lambda m: None)
+
+
+def test_replans_column_only_for_controllers_that_plan(campaign_file):
+    c = ev.load_campaign(campaign_file)
+    assert "replans" not in ev.columns(c)
+    row = ev.run_one(c, c["controllers"][0], draw_runs(c, ev._nominal(c), [0])[0])
+    assert math.isnan(row["replans"])

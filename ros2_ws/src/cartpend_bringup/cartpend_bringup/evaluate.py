@@ -292,6 +292,7 @@ def run_one(c: dict, ctl: dict, spec: RunSpec, t_min: float | None = None) -> di
     try:
         ctrl = make_controller(c, ctl)
         before = getattr(ctrl, "solver_failures", 0)
+        plans_before = len(ctrl.plans) if hasattr(ctrl, "plans") else None
         started = time.thread_time()
         x, f = simulate_spec(c, spec, ctrl, timing=timing)
         sim_cpu = time.thread_time() - started
@@ -301,12 +302,13 @@ def run_one(c: dict, ctl: dict, spec: RunSpec, t_min: float | None = None) -> di
                                        within=s["within"], criterion=s["criterion"]))
         row["solver_failures"] = getattr(ctrl, "solver_failures", 0) - before
         row["catch_attempts"] = getattr(ctrl, "catch_attempts", math.nan)   # since the reset
+        row["replans"] = math.nan if plans_before is None else len(ctrl.plans) - plans_before
         row["error"] = ""
     except Exception as exc:  # noqa: BLE001 - a failing run is a failed run, reported in its row
         from cartpend_control.metrics import METRICS
 
         row.update({k: (False if METRICS[k] == "-" else math.nan) for k in METRICS})
-        row.update({"solver_failures": math.nan, "catch_attempts": math.nan,
+        row.update({"solver_failures": math.nan, "catch_attempts": math.nan, "replans": math.nan,
                     "error": f"{type(exc).__name__}: {exc}"[:300]})
     t = np.asarray(timing) * 1e3
     row["call_ms_mean"] = float(t.mean()) if t.size else math.nan
@@ -374,14 +376,19 @@ def minimum_time(c: dict, log=None) -> float | None:
 # ---- runs.csv -------------------------------------------------------------------------------------
 
 def columns(c: dict) -> list[str]:
+    """The runs.csv header of campaign ``c``; ``replans`` (plans requested in the run) only when a
+    controller keeps a list of its plans (``replan_swingup``), so that other campaigns' tables keep
+    their columns (and --resume its directories)."""
     from cartpend_control.metrics import METRICS
     from cartpend_sim.model.params import PlantParams
 
     pert = ["scale", "delay_periods", "force_scale", "push_time_s", "push_impulse_Ns"] + \
         [f"x0_{n}" for n in ("q1", "q2", "q3", "q1d", "q2d", "q3d")] + \
         [f"rel_{n}" for n in PlantParams.names()]
+    extra = ["replans"] if any(hasattr(make_controller(c, ctl), "plans") for ctl in c["controllers"]) else []
     return ["controller", "run", "seed", "stream"] + pert + list(METRICS) + \
-        ["solver_failures", "catch_attempts", "t_min_ratio", "call_ms_mean", "call_ms_max", "error"]
+        ["solver_failures", "catch_attempts"] + extra + \
+        ["t_min_ratio", "call_ms_mean", "call_ms_max", "error"]
 
 
 def _cell(v) -> str:
@@ -642,8 +649,8 @@ def run_campaign(c: dict, out, *, workers: int | None = None, scheduler: str | N
                 cost["tasks"] = len(todo)
                 engine = "in process"
             else:
-                engine = _run_dask(c, todo, specs, collect, cost, n_workers, scheduler,
-                                   scheduler_file, timeout, t_min, batch)
+                engine = _run_dask_retrying(c, todo, specs, collect, cost, n_workers, scheduler,
+                                            scheduler_file, timeout, t_min, batch, runs_file, say)
         finally:
             bar.close()
         rows = runs_file.finish([ctl["label"] for ctl in c["controllers"]])
@@ -693,7 +700,13 @@ DASK_CONFIG = {
     "distributed.scheduler.work-stealing": False,
     "distributed.scheduler.active-memory-manager.start": False,
     "distributed.client.scheduler-info-interval": "10s",
+    # a process starved on a loaded machine is not a dead peer: Dask's 30 s are minutes here
+    "distributed.comm.timeouts.connect": "120s",
+    "distributed.comm.timeouts.tcp": "300s",
 }
+#: times :func:`run_campaign` starts again (a new LocalCluster or connection) on the runs not yet
+#: done when the connection to the scheduler is lost
+RECONNECTS = 3
 #: heartbeat period (s) of the workers of a LocalCluster: Dask's scheduler asks for 0.5 s up to 10
 #: workers, 2 s from 50 (its ``heartbeat_interval``, which has no setting); 2 s halves the idle
 #: CPU of a small cluster again (bench_evaluate). A dead worker is noticed by its closed connection,
@@ -799,7 +812,7 @@ def _run_dask(c, todo, specs, collect, cost, n_workers, scheduler, scheduler_fil
                 cost["runs_per_task"][ctl["label"]] = b
                 for j in range(0, len(idx), b):
                     groups.append((ctl, [specs[i] for i in idx[j:j + b]]))
-            cost["tasks"] = len(groups)
+            cost["tasks"] += len(groups)
             engine = (f"dask LocalCluster, {n_workers} worker processes" if cluster is not None
                       else f"dask scheduler {scheduler or scheduler_file}, {n} workers")
             engine += ", runs per task " + ", ".join(f"{k} {v}" for k, v in cost["runs_per_task"].items())
@@ -813,6 +826,45 @@ def _run_dask(c, todo, specs, collect, cost, n_workers, scheduler, scheduler_fil
             return engine
         finally:
             _close(client, cluster, pids)
+
+
+def _lost_connection(exc: BaseException) -> bool:
+    """Is ``exc`` the client's connection to the scheduler lost (its futures cancelled, a closed
+    comm), rather than an error of the campaign?"""
+    try:
+        from distributed.client import FutureCancelledError
+        from distributed.comm.core import CommClosedError
+    except ImportError:  # pragma: no cover
+        return False
+    if isinstance(exc, CommClosedError):
+        return True
+    return isinstance(exc, FutureCancelledError) and "connection" in str(exc)
+
+
+def _run_dask_retrying(c, todo, specs, collect, cost, n_workers, scheduler, scheduler_file, timeout,
+                       t_min, batch, runs_file, say) -> str:
+    """:func:`_run_dask`, again on the runs not yet in ``runs_file`` (a new LocalCluster, or a new
+    connection to the scheduler) when the connection to the scheduler is lost, up to
+    :data:`RECONNECTS` times. On a loaded machine (other processes at real-time priority, a paused
+    VM) a process can be starved longer than a comm timeout; the finished runs are on disk."""
+    for attempt in range(RECONNECTS + 1):
+        left = [(ctl, i) for ctl, i in todo if (ctl["label"], i) not in runs_file.done]
+        if not left:
+            return "dask (reconnected)"
+        try:
+            return _run_dask(c, left, specs, collect, cost, n_workers, scheduler, scheduler_file,
+                             timeout, t_min, batch)
+        except Exception as exc:  # noqa: BLE001 - only a lost connection is retried
+            if not _lost_connection(exc):
+                raise
+            if attempt == RECONNECTS:
+                raise CampaignError(f"lost the connection to the Dask scheduler {RECONNECTS + 1} times "
+                                    f"({type(exc).__name__}); the {len(runs_file.done)} finished runs "
+                                    f"are in runs.csv: --resume continues") from None
+            cost["reconnects"] = cost.get("reconnects", 0) + 1
+            say(f"cartpend evaluate: lost the connection to the Dask scheduler ({type(exc).__name__}); "
+                f"{len(runs_file.done)} runs on disk, starting again on the others")
+    raise AssertionError("unreachable")  # pragma: no cover
 
 
 def _close(client, cluster, pids) -> None:
