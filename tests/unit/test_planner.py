@@ -252,7 +252,7 @@ def test_realtime_mode_never_waits_for_the_planner(ctrl, mid_swing, monkeypatch)
 
     gate = threading.Event()
 
-    def gated_worker(spec, x_start):
+    def gated_worker(spec, x_start, budget=None):
         if x_start is None:
             return ("ready", None, None, 0.0)
         gate.wait(120.0)
@@ -276,6 +276,8 @@ def test_realtime_mode_never_waits_for_the_planner(ctrl, mid_swing, monkeypatch)
                 u = ctrl(k * DT, x)
                 assert u == pytest.approx(ctrl._hold_force(x))
             assert ctrl.plans == [] and ctrl.status().phase == "swingup"
+            # a plan overdue by more than late_drop will be dropped: the hold damps the arms meanwhile
+            assert ctrl._damping is dropped
             gate.set()
             fut = ctrl._future
             getattr(fut, "_future", fut).result(timeout=300.0)   # synchronisation, not a timing assertion
@@ -294,6 +296,14 @@ def test_realtime_mode_never_waits_for_the_planner(ctrl, mid_swing, monkeypatch)
         gate.set()
         ctrl._realtime = False
         pool.shutdown(wait=True)
+
+
+def test_a_realtime_replan_stops_trying_once_its_budget_is_spent(ctrl, mid_swing):
+    """In real time the worker gets the wall time after which its plan could only be dropped: with
+    that budget spent no try starts, the failure says so, and it reports the time it took."""
+    with pytest.raises(TrajectoryOptimizationError, match="budget 0.000 s spent") as info:
+        ctrl._work(mid_swing, 0.0)
+    assert info.value.status == "no_convergence" and info.value.wall >= 0.0
 
 
 def test_the_damping_hold_brings_swinging_arms_to_where_the_rest_plan_starts():

@@ -378,14 +378,16 @@ class ReplanSwingup(Controller):
                                               + " | ".join(errors), "no_convergence")
         return best
 
-    def solve_from(self, x0) -> SwingupSolution:
+    def solve_from(self, x0, budget: float | None = None) -> SwingupSolution:
         """A minimum-time plan from an arbitrary state x0 (what the worker runs).
 
         Tries, in order, until ``plan_tries`` have converged: the straight-line guess to each
         upright end (:func:`upright_ends`, the nearest first), then a bang-bang rollout guess
         to each end (``replan_max_iter`` IPOPT iterations each); the least T of the converged plans
         is kept.  A start outside the usable rail (a cart already in the margin) widens the
-        plan's rail to the start's |q1| + 1 cm.  Deterministic (seeded rollouts).
+        plan's rail to the start's |q1| + 1 cm.  Deterministic (seeded rollouts).  ``budget`` (s of
+        wall time, real time only): no further try starts once it is spent, since a plan that late
+        would be dropped anyway (a try already running finishes).
 
         Raises
         ------
@@ -407,8 +409,12 @@ class ReplanSwingup(Controller):
         found, tried = [], []
         tries = [(end, "straight") for end in ends] + [(end, "rollout") for end in ends]
         rolled = None
+        started = time.perf_counter()
         for end, kind in tries:
             if len(found) >= p["plan_tries"]:
+                break
+            if budget is not None and time.perf_counter() - started > budget:
+                tried.append(f"wall-time budget {budget:.3f} s spent")
                 break
             if kind == "rollout" and rolled is None:
                 rolled = self.replanner.rollout_guesses(x0, ends, vmax=p["force_fraction"],
@@ -431,12 +437,15 @@ class ReplanSwingup(Controller):
         return design_tvlqr(self.plant, sol.state, sol.force, sol.duration, self.dt, self._Q,
                             self._R, x_final=sol.x[-1])
 
-    def _work(self, x_start):
+    def _work(self, x_start, budget: float | None = None):
         started = time.perf_counter()
         try:
-            sol = self.solve_from(x_start)
+            sol = self.solve_from(x_start, budget)
         except ValueError as exc:     # a start the planner refuses (e.g. non-finite prediction)
             raise TrajectoryOptimizationError(f"replan_swingup: {exc}", "bad_start") from None
+        except TrajectoryOptimizationError as exc:
+            exc.wall = time.perf_counter() - started
+            raise
         plan = self._design(sol)
         return sol, plan, time.perf_counter() - started
 
@@ -451,11 +460,13 @@ class ReplanSwingup(Controller):
                                    int(math.ceil(self.params["planning_latency_max"] / self.dt - 1e-9))))
         x_start = self._predict_hold(x, n_lat)
         if self._realtime:
+            # the worker stops trying once the plan could only be late (it would be dropped)
+            budget = n_lat * self.dt + self.params["late_drop"]
             try:
-                fut = self._process_pool().submit(_worker_solve, self._spec(), x_start.copy())
+                fut = self._process_pool().submit(_worker_solve, self._spec(), x_start.copy(), budget)
             except concurrent.futures.process.BrokenProcessPool:
                 self._pool = None
-                fut = self._process_pool().submit(_worker_solve, self._spec(), x_start.copy())
+                fut = self._process_pool().submit(_worker_solve, self._spec(), x_start.copy(), budget)
             self._future = _ProcessPlan(fut)
         else:
             if self._executor is None:
@@ -659,6 +670,11 @@ class ReplanSwingup(Controller):
             self._message = (f"{self._why}: at rest hanging at t = {t - self._t0:.3f} s: the cached "
                              f"minimum-time plan ({self.rest_solution.duration:.3f} s)")
             return None
+        if self._realtime and self._future is not None and not self._damping and \
+                (k - self._k_adopt) * self.dt > self.params["late_drop"]:
+            # the pending plan is overdue, so it will be dropped: calm the arms meanwhile (the
+            # cart-centring PD lets them swing on, and the next plan starts from where they are)
+            self._damping = True
         if k >= self._k_adopt and self._future is not None and \
                 (not self._realtime or self._future.done()):
             fut, self._future = self._future, None
@@ -669,6 +685,8 @@ class ReplanSwingup(Controller):
             except TrajectoryOptimizationError as exc:
                 self.plans.append(PlanRecord(t_req, t_ad, self._x_start, math.nan, math.nan,
                                              math.nan, f"failed: {exc.status}"))
+                if self._realtime and getattr(exc, "wall", 0.0) > 0.0:
+                    self._solve_wall = exc.wall     # plan the next one for the time this one took
                 self._damping = True
                 self._request(k, x, "re-plan after a failed plan")
                 self._message = (f"plan from t = {t_req - self._t0:.3f} s failed "
@@ -727,7 +745,7 @@ def _worker_init(priority: int = 0) -> None:
     threading.Thread(target=orphaned, name="parent-watch", daemon=True).start()
 
 
-def _worker_solve(spec: tuple, x_start):
+def _worker_solve(spec: tuple, x_start, budget: float | None = None):
     """In the worker process: ``("ok", solution, plan, wall)`` or ``("failed", message, status, 0)``;
     ``x_start`` None only builds (and keeps) the controller."""
     ctrl = _WORKER.get(spec)
@@ -742,9 +760,9 @@ def _worker_solve(spec: tuple, x_start):
         ctrl.replanner                  # the warm-up builds the re-planner's NLP (seconds) now
         return ("ready", None, None, 0.0)
     try:
-        return ("ok", *ctrl._work(np.asarray(x_start, dtype=float)))
+        return ("ok", *ctrl._work(np.asarray(x_start, dtype=float), budget))
     except TrajectoryOptimizationError as exc:
-        return ("failed", str(exc), exc.status, 0.0)
+        return ("failed", str(exc), exc.status, getattr(exc, "wall", 0.0))
 
 
 class _ProcessPlan:
@@ -764,5 +782,7 @@ class _ProcessPlan:
             raise TrajectoryOptimizationError(f"replan_swingup: the planner process died ({exc})",
                                               "worker_died") from None
         if kind == "failed":
-            raise TrajectoryOptimizationError(a, b)
+            exc = TrajectoryOptimizationError(a, b)
+            exc.wall = c
+            raise exc
         return a, b, c
