@@ -88,6 +88,42 @@ def _cpu_s(pid: int) -> float:
         return math.nan
 
 
+def _udp_socket_drops(pid: int) -> int:
+    """Datagrams the kernel dropped at the UDP sockets of process ``pid`` because their receive buffer was
+    full (the ``drops`` column of /proc/net/udp for the socket inodes in /proc/PID/fd); -1 if unreadable."""
+    try:
+        inodes = set()
+        for fd in pathlib.Path(f"/proc/{pid}/fd").iterdir():
+            try:
+                target = os.readlink(fd)
+            except OSError:
+                continue
+            if target.startswith("socket:["):
+                inodes.add(target[8:-1])
+        drops = 0
+        for table in ("/proc/net/udp", "/proc/net/udp6"):
+            try:
+                lines = pathlib.Path(table).read_text().splitlines()[1:]
+            except OSError:
+                continue
+            for line in lines:
+                f = line.split()
+                if len(f) >= 13 and f[9] in inodes:
+                    drops += int(f[12])
+        return drops
+    except OSError:
+        return -1
+
+
+def _udp_rcvbuf_errors() -> int:
+    """The machine's UDP RcvbufErrors counter (/proc/net/snmp): datagrams dropped at full receive buffers."""
+    try:
+        rows = [ln.split() for ln in pathlib.Path("/proc/net/snmp").read_text().splitlines() if ln.startswith("Udp:")]
+        return int(rows[1][rows[0].index("RcvbufErrors")])
+    except (OSError, IndexError, ValueError):
+        return -1
+
+
 def _die_with_parent():
     """preexec_fn of every process the soak starts: SIGINT when the soak process dies, however it dies
     (prctl PR_SET_PDEATHSIG), so that a soak killed or crashed leaves nothing running."""
@@ -410,6 +446,7 @@ def _soak(seconds: float, seed: int, out_dir: pathlib.Path | None, procs: dict) 
     warmup = min(max(20.0, seconds / 5.0), seconds / 2.0)   # a short run keeps half for the RSS trend
     next_storm, next_sample = t0, t0
     died = {}
+    rcvbuf_errors_start = _udp_rcvbuf_errors()
     try:
         while time.monotonic() - t0 < seconds:
             executor.spin_once(timeout_sec=0.005)
@@ -459,6 +496,9 @@ def _soak(seconds: float, seed: int, out_dir: pathlib.Path | None, procs: dict) 
     finally:
         elapsed = time.monotonic() - t0
         cpu = {name: _cpu_s(p.pid) for name, p in procs.items()}
+        udp_drops = {name: _udp_socket_drops(p.pid) for name, p in procs.items()}
+        probe_drops = _udp_socket_drops(os.getpid())
+        rcvbuf_errors = _udp_rcvbuf_errors() - rcvbuf_errors_start
         flood = _stop_flood(procs["flood"])
     codes = {"flood": flood["exit"]}
     load = os.getloadavg()[0]
@@ -557,7 +597,7 @@ def _soak(seconds: float, seed: int, out_dir: pathlib.Path | None, procs: dict) 
                                                   else math.nan),
                           "rss_end_MB": round(statistics.median(after[-3:]), 2) if len(after) >= 3 else math.nan,
                           "growth_MB": round(growth, 3), "cpu_percent": round(100 * cpu[name] / elapsed, 1),
-                          "exit": codes.get(name),
+                          "udp_drops": udp_drops.get(name), "exit": codes.get(name),
                           "traceback": "Traceback" in outputs[name], "fatal": "[FATAL]" in outputs[name]})
     alive = not died and all(codes[n] == 0 for n in codes)
     checks = {
@@ -575,6 +615,10 @@ def _soak(seconds: float, seed: int, out_dir: pathlib.Path | None, procs: dict) 
         "load_average_1min_at_end": round(load, 2),
         "flood_rate_Hz": round(flood["sent"] / elapsed, 1),
         "flood_nonfinite": flood["nonfinite"],
+        # kernel drops at full UDP receive buffers during the run: the machine's (every process's) and, per
+        # process, at its own sockets (udp_drops in the process rows)
+        "udp_rcvbuf_errors_machine": rcvbuf_errors,
+        "probe_udp_drops": probe_drops,
         "processes": proc_rows,
         "topics": topic_rows,
         "storm": dict(storm, rate_Hz=round(storm["sent"] / elapsed, 1)),
