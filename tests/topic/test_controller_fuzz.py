@@ -17,10 +17,13 @@ import pytest
 
 from _support.topic import lab_flat, parameter_overrides
 
-pytestmark = [pytest.mark.ros, pytest.mark.slow]
+# lockstep: bounded by work (10,100 inputs), not by time; 20 s at a load of 12, once 124 s at a load of ~40,
+# beyond the suite's default 120 s per test
+pytestmark = [pytest.mark.ros, pytest.mark.slow, pytest.mark.timeout(600)]
 
 NAMES = ["cart_slider", "shoulder", "elbow"]
 N_STATES, N_PARAMS, N_SELECT = 8000, 1500, 600
+assert N_STATES + N_PARAMS + N_SELECT >= 10000   # issue 12: at least 10,000 inputs per node
 
 
 def _time(t: float):
@@ -77,7 +80,9 @@ def test_random_inputs_never_crash_the_node_nor_leak_non_finite_forces(ros_conte
     from cartpend_control import registry
     from cartpend_control.nodes.controller import NODE_PARAMS, node_class
 
-    flat = dict(lab_flat(), controller="lqr_upright", use_sim_time=True)
+    # status and diagnostics run on wall-time timers: at their defaults (50 Hz, 1 s) a slow machine does more
+    # of that work per input; they are read-only, so the fuzz cannot change them
+    flat = dict(lab_flat(), controller="lqr_upright", use_sim_time=True, status_rate=5.0, diagnostics_period=2.0)
     node = node_class()(context=ros_context.context, parameter_overrides=parameter_overrides(flat))
     probe = ros_context.make_node("fuzz_probe")
     forces = []
