@@ -245,12 +245,14 @@ def test_realtime_mode_never_waits_for_the_planner(ctrl, mid_swing, monkeypatch)
     """set_realtime(True): while the worker is busy the call returns the hold at once.  A plan ready
     within late_drop of its adoption time is adopted, indexed from that time; one ready later is
     dropped (the plant has followed the hold past the plan's start) and re-planned for 1.5 times the
-    solve time it showed.  (In real time the worker is a process; here a thread stands in for it,
-    gated by the test.)"""
+    solve time it showed.  The first plan is planned planning_latency_rt ahead, and the worker's
+    budget is the time after which its plan could only be dropped.  (In real time the worker is a
+    process; here a thread stands in for it, gated by the test.)"""
     import concurrent.futures
     from cartpend_control import replan
 
     gate = threading.Event()
+    budgets = []
 
     def gated_worker(spec, x_start, budget=None):
         if x_start is None:
@@ -261,37 +263,47 @@ def test_realtime_mode_never_waits_for_the_planner(ctrl, mid_swing, monkeypatch)
 
     pool = concurrent.futures.ThreadPoolExecutor(max_workers=1)
     monkeypatch.setattr(replan, "_worker_solve", gated_worker)
-    monkeypatch.setattr(ctrl, "_process_pool", lambda: pool)
+
+    class Pool:                                       # records each request's budget as it is made
+        def submit(self, fn, spec, x_start, budget=None):
+            budgets.append(budget)
+            return pool.submit(fn, spec, x_start, budget)
+
+    monkeypatch.setattr(ctrl, "_process_pool", Pool)
     late_drop = ctrl.params["late_drop"]
     try:
         ctrl.set_realtime(True)
         for late_steps, dropped in ((int(round(late_drop / DT)), False), (40, True)):
-            ctrl._solve_wall = None     # no measured solve time yet: the latency is planning_latency
+            ctrl._solve_wall = None     # no solve time shown yet: the latency is planning_latency_rt
             ctrl.plans.clear()
+            budgets.clear()
             gate.clear()
             ctrl.reset(0.0, mid_swing)
             x = mid_swing
-            k_ready = 60 + late_steps                 # t_a = 0.3 s, then late_steps periods late
+            n_rt = int(round(ctrl.params["planning_latency_rt"] / DT))
+            k_ready = n_rt + late_steps               # t_a = planning_latency_rt, then late_steps late
             for k in range(k_ready):
                 u = ctrl(k * DT, x)
                 assert u == pytest.approx(ctrl._hold_force(x))
             assert ctrl.plans == [] and ctrl.status().phase == "swingup"
-            # a plan overdue by more than late_drop will be dropped: the hold damps the arms meanwhile
-            assert ctrl._damping is dropped
+            # in real time the hold damps the arms while a plan is awaited (hold_law auto)
+            assert ctrl._damping
             gate.set()
             fut = ctrl._future
             getattr(fut, "_future", fut).result(timeout=300.0)   # synchronisation, not a timing assertion
             ctrl(k_ready * DT, x)
             rec = ctrl.plans[-1]
-            assert rec.adopt_at == pytest.approx(0.3)
+            assert rec.adopt_at == pytest.approx(n_rt * DT)
+            assert budgets[0] == pytest.approx(n_rt * DT + late_drop)
             if dropped:
                 assert rec.status.startswith("dropped") and math.isnan(rec.adopted)
                 assert ctrl._mode == "hold" and ctrl._future is not None
                 # re-planned from now, for the latency the worker has shown
                 assert ctrl._k_request == k_ready and ctrl._k_adopt == k_ready + int(math.ceil(1.5 * 0.4 / DT))
+                assert budgets[1] == pytest.approx(int(math.ceil(1.5 * 0.4 / DT)) * DT + late_drop)
             else:
                 assert rec.status == "ok" and rec.adopted == pytest.approx(k_ready * DT)
-                assert ctrl._k_plan == 60                 # indexed from t_a = 0.3 s
+                assert ctrl._k_plan == n_rt               # indexed from t_a
     finally:
         gate.set()
         ctrl._realtime = False

@@ -12,16 +12,17 @@ What it does (docs/planner.md has the figures)
   from the state x(t_r) predicted ``planning_latency`` ahead with the nominal model under
   the hold law, solved off the control path by a worker thread, and adopted at
   t_a = t_r + planning_latency (rounded up to the control grid), time-indexed from t_a.
-  Meanwhile the *hold* acts (``hold_law``): a cart-centring PD within ``hold_force`` x
-  force_limit (the arms swing freely) while the first plan is awaited; once a plan came too late
-  or failed, a discrete LQR about hanging at rest within the same bound, which takes energy out of
-  the arms, so that the state a plan starts from is predicted better however long the solve
-  takes (offline every plan is on time, so there the hold stays the PD).  Both keep the cart off
-  the rail ends.  Should the hold bring the plant within
-  ``rest_entry`` of hanging at rest before a plan is ready, the cached rest plan starts at once.
-  In real time a plan ready more than ``late_drop`` after its adoption time is dropped and
-  re-planned for the latency the planner has shown; the planner process runs at the SCHED_FIFO
-  priority the node gives (below its control path), so CPU-bound neighbours do not slow it.
+  Meanwhile the *hold* acts (``hold_law``): offline, a cart-centring PD within ``hold_force`` x
+  force_limit (the arms swing freely) while the first plan is awaited, and after a failed plan a
+  discrete LQR about hanging at rest within the same bound, which takes energy out of the arms;
+  in real time always the damping LQR, so that the state a plan starts from is predicted better
+  however long the solve takes.  Both keep the cart off the rail ends.  Should the hold bring
+  the plant within ``rest_entry`` of hanging at rest before a plan is ready, the cached rest plan
+  starts at once.  In real time the first plan is planned ``planning_latency_rt`` ahead, the
+  worker stops trying once its plan could only be late, and a plan ready more than ``late_drop``
+  after its adoption time is dropped and re-planned for 1.5 x the time the planner took; the
+  planner process runs at the SCHED_FIFO priority the node gives (below its control path), so
+  CPU-bound neighbours do not slow it.
 * If the state is in the upright LQR's catch region (predicted: the saturated discrete
   closed loop on the nominal model, ``catch_horizon`` s, ends upright within the rail) it
   catches and balances at once, without a plan.
@@ -169,8 +170,9 @@ class ReplanSwingup(Controller):
         "hold_law": Param("auto", "", "the hold while a plan is pending: damp (the discrete LQR about "
                           "hanging at rest, within hold_force: the arms calm down, so the state a plan "
                           "starts from is predicted well however long the solve), centre (a cart-"
-                          "centring PD; the arms swing freely), or auto (centre while the first plan "
-                          "after a disturbance is awaited, damp once a plan came too late or failed)",
+                          "centring PD; the arms swing freely), or auto (damp in real time; offline, "
+                          "centre while the first plan after a disturbance is awaited, damp once a "
+                          "plan failed)",
                           kind="str", choices=("auto", "damp", "centre")),
         "hold_q": Param(_hold_q, "", "damping hold: LQR state weights diag(Q) about hanging, SI units",
                         kind="vector", length=6, low=0.0),
@@ -181,6 +183,9 @@ class ReplanSwingup(Controller):
         "planning_latency_max": Param(1.5, "s", "in real time, the longest latency a re-plan is "
                                       "planned for (1.5 x the last solve time, at least "
                                       "planning_latency)", low=0.0),
+        "planning_latency_rt": Param(1.0, "s", "in real time, the latency a re-plan is planned for "
+                                     "before the planner has shown a solve time (the first after "
+                                     "start-up)", low=0.0),
         "late_drop": Param(0.05, "s", "in real time, a plan ready more than this after its adoption time "
                            "is dropped (its start is stale) and re-planned with the latency the planner "
                            "has shown", low=0.0),
@@ -452,12 +457,19 @@ class ReplanSwingup(Controller):
     def _request(self, k: int, x: np.ndarray, why: str) -> None:
         """Request a plan at step k from state x; hold until step k + n_latency."""
         n_lat = self._n_latency
-        if self._realtime and self._solve_wall is not None:
+        if self._realtime and self._solve_wall is None:
+            n_lat = max(n_lat, int(math.ceil(self.params["planning_latency_rt"] / self.dt - 1e-9)))
+        elif self._realtime:
             # in real time, plan for the latency the worker has shown (1.5 x its last solve), up to
             # planning_latency_max: further ahead the prediction of swinging arms is worth little (the
             # damping hold and rest_entry take over), and predicting costs the state path time
             n_lat = max(n_lat, min(int(math.ceil(1.5 * self._solve_wall / self.dt)),
                                    int(math.ceil(self.params["planning_latency_max"] / self.dt - 1e-9))))
+        if self._realtime and self.params["hold_law"] == "auto":
+            # in real time the plan takes long enough for the arms' swing to matter: damp it from
+            # the start (measured in an emulation of real-time plans from 24 restart and random
+            # states: 17/24 upright within 5 s with the centring hold first, 21/24 with damping)
+            self._damping = True
         x_start = self._predict_hold(x, n_lat)
         if self._realtime:
             # the worker stops trying once the plan could only be late (it would be dropped)
