@@ -60,8 +60,10 @@ def test_a_params_file_that_is_not_yaml_gives_one_error_line(multiproc_env, tmp_
     assert lines[0].startswith("[simulator] error: ") and "params file" in lines[0], lines
 
 
-@pytest.mark.parametrize("max_rtf", [0.0, 1.0])   # 1.0: paced to the wall clock, with its pacing thread
-def test_lockstep_across_two_processes_and_a_clean_exit_on_sigint(multiproc_env, max_rtf):
+# 1.0: paced to the wall clock, with its pacing thread; SIGINT (Ctrl-C) and SIGTERM (what launch and
+# systemd send) both end the process cleanly, with exit status 0
+@pytest.mark.parametrize("max_rtf, stop_signal", [(0.0, signal.SIGINT), (1.0, signal.SIGTERM)])
+def test_lockstep_across_two_processes_and_a_clean_exit_on_a_stop_signal(multiproc_env, max_rtf, stop_signal):
     import rclpy
     import rclpy.context
     from cartpend_msgs.msg import ForceCommand
@@ -96,12 +98,12 @@ def test_lockstep_across_two_processes_and_a_clean_exit_on_sigint(multiproc_env,
         executor.shutdown()
         node.destroy_node()
         ctx.try_shutdown()
-        sim.send_signal(signal.SIGINT)
+        sim.send_signal(stop_signal)
         try:
             out, _ = sim.communicate(timeout=20)
         except subprocess.TimeoutExpired:
             sim.kill()
             out, _ = sim.communicate()
-            pytest.fail(f"the simulator did not exit on SIGINT:\n{out}")
+            pytest.fail(f"the simulator did not exit on {stop_signal.name}:\n{out}")
     assert sim.returncode == 0, out
     assert "Traceback" not in out

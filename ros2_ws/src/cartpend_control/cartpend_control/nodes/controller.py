@@ -596,21 +596,7 @@ def main(args: list[str] | None = None) -> int:
     import rclpy
     from rclpy.executors import ExternalShutdownException
 
-    from cartpend_sim.nodes.simulator import _init_holding_back_rcl_errors, make_executor
-
-    def spin(executor) -> None:
-        # spin_once, not spin(): the EventsExecutor's spin() does not return on SIGINT in this build; and
-        # a signal that shuts the context down while it dispatches a message surfaces as a RuntimeError
-        # a moment before rclpy.ok() turns false: that is the shutdown we asked for, not an error
-        while rclpy.ok():
-            try:
-                executor.spin_once(timeout_sec=0.25)
-            except RuntimeError:
-                for _ in range(20):
-                    if not rclpy.ok():
-                        return
-                    time.sleep(0.01)
-                raise
+    from cartpend_sim.nodes.simulator import _init_holding_back_rcl_errors, make_executor, spin
 
     try:
         _init_holding_back_rcl_errors(args)      # rcl's own error line is dropped: ours says it
@@ -640,10 +626,6 @@ def main(args: list[str] | None = None) -> int:
         if "Parameter" in name:
             print(f"controller: error: {exc}", file=sys.stderr)
             code = 2
-        elif node is not None and not rclpy.ok():
-            # Ctrl-C / SIGTERM shut the context down while the executor was taking a message: rclpy
-            # then raises from inside the executor; that is the shutdown we asked for, not an error
-            pass
         else:
             raise
     finally:

@@ -787,22 +787,41 @@ def make_executor(context=None):
     return EventsExecutor(context=context)
 
 
-def spin(executor, context=None) -> None:
-    """Spin until the context shuts down (Ctrl-C, SIGTERM, rclpy.shutdown()).
+_STOP = threading.Event()          # set by the first SIGINT / SIGTERM of a node's main()
 
-    A loop of ``spin_once`` rather than ``spin()``: in this Jazzy build ``EventsExecutor.spin()`` does not
-    return when a signal shuts the context down, ``spin_once`` does (it raises ExternalShutdownException).
+
+def _on_stop_signal(signum, frame) -> None:
+    import signal
+
+    if _STOP.is_set():                 # the second one: stop now, whatever is running
+        signal.signal(signum, signal.SIG_DFL)
+        raise KeyboardInterrupt
+    _STOP.set()
+
+
+def spin(executor, context=None) -> None:
+    """Spin until the first SIGINT / SIGTERM (or rclpy.shutdown()).
+
+    A loop of ``spin_once`` (it returns after each event, or within 0.25 s) that checks the stop flag the
+    signal handlers of :func:`_init_holding_back_rcl_errors` set.  The context is shut down only after the
+    loop, by main(): rclpy's own handlers would shut it down from the signal, in the middle of whatever
+    callback runs, and the node's publishers, clock and timers then raise (seen at Ctrl-C: tracebacks from
+    publish(), from clock.now() and from a timer callback).
     """
-    while rclpy.ok(context=context):
+    while rclpy.ok(context=context) and not _STOP.is_set():
         executor.spin_once(timeout_sec=0.25)
 
 
 def _init_holding_back_rcl_errors(args) -> None:
-    """``rclpy.init(args=args)`` with what rcl writes to stderr meanwhile held back: if init fails (a params
-    file that is not YAML, malformed --ros-args), rcl's own "[ERROR] [rcl]: Failed to parse ..." line is
-    dropped, since the exception carries the same message and main() prints it as the one error line; if
-    init succeeds, anything held back is written out."""
+    """``rclpy.init(args=args)`` for a node's main(), with what rcl writes to stderr meanwhile held back: if
+    init fails (a params file that is not YAML, malformed --ros-args), rcl's own "[ERROR] [rcl]: Failed to
+    parse ..." line is dropped, since the exception carries the same message and main() prints it as the one
+    error line; if init succeeds, anything held back is written out.  SIGINT and SIGTERM are this module's
+    (they end :func:`spin`), not rclpy's."""
+    import signal
     import tempfile
+
+    from rclpy.signals import SignalHandlerOptions
 
     sys.stderr.flush()
     saved = os.dup(2)
@@ -810,7 +829,7 @@ def _init_holding_back_rcl_errors(args) -> None:
         os.dup2(held.fileno(), 2)
         ok = False
         try:
-            rclpy.init(args=args)
+            rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
             ok = True
         finally:
             os.dup2(saved, 2)
@@ -821,6 +840,9 @@ def _init_holding_back_rcl_errors(args) -> None:
                 if text:
                     sys.stderr.buffer.write(text)
                     sys.stderr.flush()
+    _STOP.clear()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, _on_stop_signal)
 
 
 def _prioritise_threads(node) -> None:
