@@ -194,7 +194,7 @@ def closed_loop(controller_cmd: list[str], *, driver_seed: int | None, hogs: int
     from rclpy.experimental import EventsExecutor
 
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-               FASTDDS_BUILTIN_TRANSPORTS="UDPv4", PYTHONUNBUFFERED="1")
+               PYTHONUNBUFFERED="1")
     env.pop("ROS_STATIC_PEERS", None)
     sim_args = ["--ros-args", "--params-file", str(PRESET), "-p", "mode:=realtime"]
     if driver_seed is not None:

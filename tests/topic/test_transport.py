@@ -94,7 +94,7 @@ def test_in_process_contexts_are_unreachable_from_other_processes(ros_context, t
     assert domain != 0
     inside = ros_context.make_node("insider_off")
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=str(domain),
-               FASTDDS_BUILTIN_TRANSPORTS="UDPv4", PYTHONUNBUFFERED="1")
+               PYTHONUNBUFFERED="1")
     outsider = subprocess.Popen([sys.executable, "-c", _OUTSIDER, "60"], env=env, stdout=subprocess.PIPE,
                                 stderr=subprocess.STDOUT, text=True)
     names_off = set()

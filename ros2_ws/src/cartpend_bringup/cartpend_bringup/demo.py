@@ -53,12 +53,11 @@ def node_command(package: str, executable: str) -> list[str]:
 
 
 def child_env(domain_id: int) -> dict:
-    """Environment of the demo's ROS processes: its own domain, LOCALHOST discovery, UDP only."""
+    """Environment of the demo's ROS processes: its own domain, LOCALHOST discovery."""
     env = dict(os.environ)
     env.pop("ROS_STATIC_PEERS", None)
     env["ROS_DOMAIN_ID"] = str(domain_id)
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    env["FASTDDS_BUILTIN_TRANSPORTS"] = "UDPv4"   # no shared-memory segments left behind
     env["PYTHONUNBUFFERED"] = "1"
     return env
 
@@ -321,8 +320,7 @@ def main(argv: list[str]) -> int:
     controller = choose_controller(args.controller, params_file, args.duration)
     domain_id = demo_domain_id(args.domain_id, os.environ.get("ROS_DOMAIN_ID"))
     env = child_env(domain_id)
-    os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE",
-                                           "FASTDDS_BUILTIN_TRANSPORTS")})
+    os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
     log(f"demo: {controller} on {preset_name}, {args.mode} mode, ROS_DOMAIN_ID={domain_id}, "
         f"LOCALHOST discovery; output in {out}/")
     if args.mode == "realtime":
