@@ -1,8 +1,10 @@
-"""Analytic linearisation against finite differences, equilibria, stability and controllability.
+"""The linearisation (CasADi automatic differentiation) against finite differences and the
+hand-derived Jacobians; equilibria, stability and controllability.
 
-Independent references: central finite differences of the state equation, the reference model's
-Euler-Lagrange solution, and at equilibria the textbook form A = [[0, I], [-H^-1 d2V/dq2, -H^-1 B]]
-with H and V from ``reference_model``.
+Independent references: central finite differences of the state equation, the Jacobians derived
+by hand (``hand_derived_linearize``), the reference model's Euler-Lagrange solution, and at
+equilibria the textbook form A = [[0, I], [-H^-1 d2V/dq2, -H^-1 B]] with H and V from
+``reference_model``.
 """
 from __future__ import annotations
 
@@ -87,6 +89,69 @@ def test_linearisation_batch_agrees_with_single_states():
         Ai, Bi = linearize(p, x[idx], f[idx])
         np.testing.assert_allclose(A[idx], Ai, rtol=1e-13, atol=1e-13)
         np.testing.assert_allclose(B[idx], Bi, rtol=1e-13, atol=1e-13)
+
+
+def hand_derived_linearize(p, x, force):
+    """The Jacobians derived by hand (the model's own before it used automatic differentiation).
+
+    With r(q, q', u) = [u, 0, 0] + f(q) - C(q, q') q' - B q' - K q and q'' = H^-1 r:
+    dq''/dq = H^-1 (dr/dq - sum_k (dH/dq_k) q'' e_k^T), dq''/dq' = H^-1 dr/dq', dq''/du = H^-1 e_1.
+    """
+    x = np.asarray(x, dtype=float)
+    q, qd = x[..., :3], x[..., 3:]
+    m, g = p.mass, p.gravity
+    s2, c2 = np.sin(q[..., 1]), np.cos(q[..., 1])
+    s3, c3 = np.sin(q[..., 2]), np.cos(q[..., 2])
+    s23, c23 = np.sin(q[..., 1] + q[..., 2]), np.cos(q[..., 1] + q[..., 2])
+    w2, w3 = qd[..., 1], qd[..., 2]
+    w23 = w2 + w3
+    qdd = dyn.forward_dynamics(p, q, qd, force)
+    a0, a1, a2 = qdd[..., 0], qdd[..., 1], qdd[..., 2]
+    shape = x.shape[:-1]
+    R = np.zeros(shape + (3, 3))            # dr/dq minus (dH/dq_k) q''
+    R[..., 0, 1] = (m.P1 * c2 * w2**2 + m.P2 * c23 * w23**2) \
+        - (-(m.P1 * s2 + m.P2 * s23) * a1 - m.P2 * s23 * a2)
+    R[..., 1, 1] = -g * (m.P1 * c2 + m.P2 * c23) - p.joint1_stiffness - (-(m.P1 * s2 + m.P2 * s23) * a0)
+    R[..., 2, 1] = -g * m.P2 * c23 - (-m.P2 * s23 * a0)
+    R[..., 0, 2] = m.P2 * c23 * w23**2 - (-m.P2 * s23 * (a1 + a2))
+    R[..., 1, 2] = -g * m.P2 * c23 + m.X * c3 * w3 * (2 * w2 + w3) \
+        - (-m.P2 * s23 * a0 - 2 * m.X * s3 * a1 - m.X * s3 * a2)
+    R[..., 2, 2] = -g * m.P2 * c23 - p.joint2_stiffness - m.X * c3 * w2**2 \
+        - (-m.P2 * s23 * a0 - m.X * s3 * a1)
+    D = np.zeros(shape + (3, 3))            # dr/dq'
+    D[..., 0, 0] = -p.cart_friction
+    D[..., 0, 1] = 2 * (m.P1 * s2 * w2 + m.P2 * s23 * w23)
+    D[..., 0, 2] = 2 * m.P2 * s23 * w23
+    D[..., 1, 1] = 2 * m.X * s3 * w3 - p.joint1_friction
+    D[..., 1, 2] = 2 * m.X * s3 * w23
+    D[..., 2, 1] = -2 * m.X * s3 * w2
+    D[..., 2, 2] = -p.joint2_friction
+    rhs = np.concatenate([R, D, np.zeros(shape + (3, 1))], axis=-1)
+    rhs[..., 0, 6] = 1.0
+    sol = dyn.solve_mass_matrix(p, q, rhs)  # (..., 3, 7)
+    A = np.zeros(shape + (6, 6))
+    A[..., 0, 3] = A[..., 1, 4] = A[..., 2, 5] = 1.0
+    A[..., 3:, :] = sol[..., :6]
+    B = np.zeros(shape + (6, 1))
+    B[..., 3:, 0] = sol[..., 6]
+    return A, B
+
+
+@params_all
+def test_automatic_differentiation_matches_the_hand_derived_jacobians(p):
+    rng = np.random.default_rng(3)
+    x = np.concatenate([rng.uniform(-1, 1, (40, 1)), rng.uniform(-2 * np.pi, 2 * np.pi, (40, 2)),
+                        rng.normal(scale=3.0, size=(40, 3))], axis=-1)
+    f = rng.normal(scale=5.0, size=40)
+    A, B = linearize(p, x, f)
+    A_hand, B_hand = hand_derived_linearize(p, x, f)
+    for J, J_hand in ((A, A_hand), (B, B_hand)):
+        scale = np.abs(J_hand).max(axis=0)  # per entry, over the sample: rounding, not physics
+        err = np.abs(J - J_hand)
+        assert np.all(err <= 1e-12 * (np.abs(J_hand) + scale)), f"largest difference {err.max():.3e}"
+    # the structure the derivation states: dq/dt = q' exactly, and the force acts on q'' only
+    np.testing.assert_array_equal(A[:, :3, :], np.broadcast_to(np.eye(6, k=3)[:3], (40, 3, 6)))
+    np.testing.assert_array_equal(B[:, :3, 0], 0.0)
 
 
 def _hessian_fd(fun, q, h=1e-4):

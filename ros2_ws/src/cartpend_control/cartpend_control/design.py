@@ -1,8 +1,9 @@
 r"""Design helpers shared by the controllers: LQR, discretisation, energy, PFL, ROA.
 
 Everything here is computed from the plant library's own model
-(``cartpend_sim.model``): its analytic linearisation, its mass matrix and its
-energy.  Plain numpy/scipy (python-control for ``lqr`` / ``dlqr``); no rclpy.
+(``cartpend_sim.model``): its linearisation and the one body of its equations
+(``cartpend_sim.model.equations``: mass matrix, applied forces, energy).  Plain
+numpy/scipy (python-control for ``lqr`` / ``dlqr``); no rclpy.
 
 Contents
 --------
@@ -25,7 +26,7 @@ from typing import Callable
 import numpy as np
 import scipy.linalg
 
-from cartpend_sim.model import dynamics as dyn
+from cartpend_sim.model import equations as eq
 from cartpend_sim.model.params import PlantParams
 
 __all__ = [
@@ -145,10 +146,8 @@ def pendulum_energy(p: PlantParams, x) -> np.ndarray:
     swing-up law is built on this.  Batched over leading dims.
     """
     x = np.asarray(x, dtype=float)
-    H = dyn.mass_matrix(p, x[..., :3])
-    w2, w3 = x[..., 4], x[..., 5]
-    T = 0.5 * (H[..., 1, 1] * w2 * w2 + 2.0 * H[..., 1, 2] * w2 * w3 + H[..., 2, 2] * w3 * w3)
-    return T + dyn.potential_energy(p, x)
+    q2, q3 = x[..., 1], x[..., 2]
+    return eq.arm_energy(p.lumped, q2, q3, np.cos(q2), np.cos(q3), np.cos(q2 + q3), x[..., 4], x[..., 5])
 
 
 def upright_energy(p: PlantParams) -> float:
@@ -157,30 +156,21 @@ def upright_energy(p: PlantParams) -> float:
     return float(pendulum_energy(p, x))
 
 
+def _arm_terms(k, q2, q3, v1, w2, w3, s2, c2, s3, c3, s23, c23):
+    """(E_p, w, alpha, beta) from the one body of the equations (any arithmetic)."""
+    h11, h12, h13, h22, h23, h33 = eq.mass_matrix(k, c2, c3, c23)
+    r1, r2, r3 = eq.applied_force(k, q2, q3, s2, s3, s23, v1, w2, w3)
+    alpha, beta = eq.collocated(h11, h12, h13, h22, h23, h33, r1, r2, r3)
+    return eq.arm_energy(k, q2, q3, c2, c3, c23, w2, w3), h12 * w2 + h13 * w3, alpha, beta
+
+
 def _force_affine(p: PlantParams, x):
     """alpha, beta with f = alpha a + beta the force giving cart acceleration a."""
     x = np.asarray(x, dtype=float)
-    q, qd = x[..., :3], x[..., 3:]
-    H = dyn.mass_matrix(p, q)
-    # r = f(q) - C q' - B q' - K q (without the actuator): the applied generalised force
-    r = dyn.gravity_vector(p, q) - dyn.coriolis_vector(p, q, qd) \
-        - np.stack([p.cart_friction * qd[..., 0],
-                    p.joint1_friction * qd[..., 1] + p.joint1_stiffness * q[..., 1],
-                    p.joint2_friction * qd[..., 2] + p.joint2_stiffness * q[..., 2]], axis=-1)
-    Hpp = H[..., 1:, 1:]
-    hp1 = H[..., 1:, 0]
-    det = Hpp[..., 0, 0] * Hpp[..., 1, 1] - Hpp[..., 0, 1] * Hpp[..., 1, 0]
-
-    def solve2(v):  # Hpp^-1 v (2x2, closed form; Hpp is SPD)
-        return np.stack([(Hpp[..., 1, 1] * v[..., 0] - Hpp[..., 0, 1] * v[..., 1]) / det,
-                         (-Hpp[..., 1, 0] * v[..., 0] + Hpp[..., 0, 0] * v[..., 1]) / det], axis=-1)
-
-    # arm rows: hp1 a + Hpp qdd_p = r_p  ->  qdd_p = Hpp^-1 (r_p - hp1 a)
-    # cart row: f = M a + h1p qdd_p - r_1
-    u = solve2(hp1)
-    v = solve2(r[..., 1:])
-    alpha = H[..., 0, 0] - np.einsum("...i,...i->...", hp1, u)
-    beta = np.einsum("...i,...i->...", hp1, v) - r[..., 0]
+    q2, q3 = x[..., 1], x[..., 2]
+    _, _, alpha, beta = _arm_terms(p.lumped, q2, q3, x[..., 3], x[..., 4], x[..., 5],
+                                   np.sin(q2), np.cos(q2), np.sin(q3), np.cos(q3),
+                                   np.sin(q2 + q3), np.cos(q2 + q3))
     return alpha, beta
 
 
@@ -214,36 +204,13 @@ def arm_terms(p: PlantParams, x) -> tuple[float, float, float, float]:
     E_p is :func:`pendulum_energy` (J), w = H12 q2' + H13 q3' the arms'
     horizontal momentum relative to the cart (kg m/s), and f = alpha a + beta
     the collocated force law of :func:`collocated_force` (kg, N).  The same
-    formulas written out with ``math`` (about 10x faster than the batched
+    equations on Python floats with ``math`` (about 10x faster than the batched
     numpy functions on a single state); tests check it against them.
     """
-    m = p.mass
-    q2, q3, v1, w2, w3 = float(x[1]), float(x[2]), float(x[3]), float(x[4]), float(x[5])
-    s2, c2 = math.sin(q2), math.cos(q2)
-    s3, c3 = math.sin(q3), math.cos(q3)
-    s23, c23 = math.sin(q2 + q3), math.cos(q2 + q3)
-    w23 = w2 + w3
-    g = p.gravity
-    h12 = m.P1 * c2 + m.P2 * c23
-    h13 = m.P2 * c23
-    h22 = m.J1 + m.J2 + 2.0 * m.X * c3
-    h23 = m.J2 + m.X * c3
-    h33 = m.J2
-    energy = 0.5 * (h22 * w2 * w2 + 2.0 * h23 * w2 * w3 + h33 * w3 * w3) \
-        - g * (m.P1 * c2 + m.P2 * c23) \
-        + 0.5 * (p.joint1_stiffness * q2 * q2 + p.joint2_stiffness * q3 * q3)
-    r1 = m.P1 * s2 * w2 * w2 + m.P2 * s23 * w23 * w23 - p.cart_friction * v1
-    r2 = -g * (m.P1 * s2 + m.P2 * s23) + m.X * s3 * w3 * (2.0 * w2 + w3) \
-        - p.joint1_friction * w2 - p.joint1_stiffness * q2
-    r3 = -g * m.P2 * s23 - m.X * s3 * w2 * w2 - p.joint2_friction * w3 - p.joint2_stiffness * q3
-    det = h22 * h33 - h23 * h23
-    u2 = (h33 * h12 - h23 * h13) / det      # Hpp^-1 h_p1
-    u3 = (-h23 * h12 + h22 * h13) / det
-    v2 = (h33 * r2 - h23 * r3) / det        # Hpp^-1 r_p
-    v3 = (-h23 * r2 + h22 * r3) / det
-    alpha = m.M - (h12 * u2 + h13 * u3)
-    beta = h12 * v2 + h13 * v3 - r1
-    return energy, h12 * w2 + h13 * w3, alpha, beta
+    q2, q3 = float(x[1]), float(x[2])
+    return _arm_terms(p.lumped, q2, q3, float(x[3]), float(x[4]), float(x[5]),
+                      math.sin(q2), math.cos(q2), math.sin(q3), math.cos(q3),
+                      math.sin(q2 + q3), math.cos(q2 + q3))
 
 
 # ---- batched closed-loop simulation and region of attraction ------------------------------------

@@ -7,8 +7,8 @@ Kelly, *An Introduction to Trajectory Optimization*, SIAM Review 59, 2017) on
 N equal intervals of h = T / N.  Decision variables: the knot states x_k
 (k = 0..N), the knot forces u_k and the interval-midpoint forces u_{k+1/2},
 the forces scaled by u_max = force_fraction * force_limit.  With f the plant's
-state derivative written in CasADi symbols from the same closed-form H, C q',
-gravity, friction and spring terms as :mod:`cartpend_sim.model.dynamics`::
+state derivative written in CasADi symbols from the one body of the equations
+(:mod:`cartpend_sim.model.equations`, shared with :mod:`cartpend_sim.model.dynamics`)::
 
     x_{k+1/2} = (x_k + x_{k+1}) / 2 + h (f_k - f_{k+1}) / 8
     0 = x_{k+1} - x_k - h (f_k + 4 f_{k+1/2} + f_{k+1}) / 6          (defects)
@@ -54,6 +54,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from cartpend_sim.model import dynamics as dyn
+from cartpend_sim.model import equations as eq
 from cartpend_sim.model.params import PlantParams
 
 from .base import Controller, Param
@@ -102,9 +103,9 @@ class TrajectoryOptimizationError(RuntimeError):
 def casadi_model(plant: PlantParams):
     """The plant's equations of motion as CasADi functions (SX).
 
-    Same closed-form expressions as :mod:`cartpend_sim.model.dynamics`
-    (lumped mass properties, Christoffel Coriolis vector, LDL^T solve of
-    H q'' = rhs, no inverse).
+    Built from the one body of the equations (:mod:`cartpend_sim.model.equations`, the same
+    expressions as :mod:`cartpend_sim.model.dynamics` and the compiled kernels) on SX symbols:
+    lumped mass properties, Christoffel Coriolis vector, LDL^T solve of H q'' = rhs, no inverse.
 
     Returns
     -------
@@ -115,46 +116,18 @@ def casadi_model(plant: PlantParams):
     """
     import casadi as ca
 
-    m = plant.mass
+    k = plant.lumped
     q = ca.SX.sym("q", 3)
     qd = ca.SX.sym("qd", 3)
     u = ca.SX.sym("u")
-    s2, c2 = ca.sin(q[1]), ca.cos(q[1])
-    s3, c3 = ca.sin(q[2]), ca.cos(q[2])
+    s2, c2, s3, c3 = ca.sin(q[1]), ca.cos(q[1]), ca.sin(q[2]), ca.cos(q[2])
     s23, c23 = ca.sin(q[1] + q[2]), ca.cos(q[1] + q[2])
-    w1, w2, w3 = qd[0], qd[1], qd[2]
-    w23 = w2 + w3
-
-    h11 = m.M
-    h12 = m.P1 * c2 + m.P2 * c23
-    h13 = m.P2 * c23
-    h22 = m.J1 + m.J2 + 2.0 * m.X * c3
-    h23 = m.J2 + m.X * c3
-    h33 = m.J2
+    h11, h12, h13, h22, h23, h33 = eq.mass_matrix(k, c2, c3, c23)
     H = ca.vertcat(ca.horzcat(h11, h12, h13), ca.horzcat(h12, h22, h23), ca.horzcat(h13, h23, h33))
-
-    hx = m.X * s3
-    cor = ca.vertcat(-m.P1 * s2 * w2 * w2 - m.P2 * s23 * w23 * w23,
-                     -hx * w3 * (2.0 * w2 + w3),
-                     hx * w2 * w2)
-    grav = ca.vertcat(0.0, -plant.gravity * (m.P1 * s2 + m.P2 * s23), -plant.gravity * m.P2 * s23)
-    fric = ca.vertcat(plant.cart_friction * w1,
-                      plant.joint1_friction * w2 + plant.joint1_stiffness * q[1],
-                      plant.joint2_friction * w3 + plant.joint2_stiffness * q[2])
-    r = grav - cor - fric + ca.vertcat(u, 0.0, 0.0)
-    # H z = r by the closed-form LDL^T factorisation (as dynamics.solve_mass_matrix)
-    d1 = h11
-    l21 = h12 / d1
-    l31 = h13 / d1
-    d2 = h22 - l21 * h12
-    l32 = (h23 - l31 * h12) / d2
-    d3 = h33 - l31 * h13 - l32 * l32 * d2
-    y2 = r[1] - l21 * r[0]
-    y3 = r[2] - l31 * r[0] - l32 * y2
-    z3 = y3 / d3
-    z2 = y2 / d2 - l32 * z3
-    z1 = r[0] / d1 - l21 * z2 - l31 * z3
-    qdd = ca.vertcat(z1, z2, z3)
+    cor = ca.vertcat(*eq.coriolis_vector(k, s2, s3, s23, qd[1], qd[2]))
+    grav = ca.vertcat(*eq.gravity_vector(k, s2, s23))
+    fric = ca.vertcat(*eq.friction_spring(k, q[1], q[2], qd[0], qd[1], qd[2]))
+    qdd = ca.vertcat(*eq.accel(k, q[1], q[2], s2, c2, s3, c3, s23, c23, qd[0], qd[1], qd[2], u))
 
     x = ca.SX.sym("x", 6)
     fd = ca.Function("forward_dynamics", [q, qd, u], [qdd], ["q", "qd", "u"], ["qdd"])
@@ -541,6 +514,11 @@ _SOLVE_PARAMS = ("horizon", "intervals", "objective", "force_fraction", "rail_ma
                  "effort_weight", "warm_starts", "max_iter")
 
 
+#: a start further than this from the nominal's first state (m, rad, rad, m/s, rad/s, rad/s) goes to the
+#: recovery at once (recovery: replan): the cart may sit off centre, the arms must be near hanging at rest
+_START_TOLERANCE = np.array([0.1, 0.2, 0.2, 0.3, 1.0, 1.0])
+
+
 class TrajoptSwingup(Controller):
     """Swing-up along an optimal trajectory, tracked by TVLQR, then upright LQR.
 
@@ -550,9 +528,15 @@ class TrajoptSwingup(Controller):
     and after the nominal's end the upright discrete LQR balances (its P is
     the TVLQR's terminal cost).
 
-    Phases: ``swingup`` (tracking), ``balance``, ``fault`` (an angle more than
-    ``max_deviation`` from the nominal or from upright: zero force, latched
-    until ``reset``).
+    Phases: ``swingup`` (tracking), ``balance``, ``fault``.  When the swing-up
+    cannot continue (an arm more than ``max_deviation`` from the nominal, or
+    from upright while balancing; a start neither near the nominal's nor near
+    upright, as after a restart mid-swing), ``recovery: replan`` (the default)
+    hands over to :class:`cartpend_control.replan.ReplanSwingup`, which holds,
+    plans from the state the plant is in, catches and balances (its parameters:
+    ``replan_swingup.*``), until ``reset``; ``recovery: latch`` gives zero force,
+    phase ``fault``, until ``reset``.  The recovery's own latched stop (the cart
+    at a rail end) is the only one left with ``replan``.
 
     Attributes
     ----------
@@ -591,12 +575,21 @@ class TrajoptSwingup(Controller):
                              "counter-swing); the converged one of least cost is kept",
                              kind="int", low=1, high=2),
         "max_iter": Param(1000, "", "IPOPT iteration limit", kind="int", low=1),
+        "recovery": Param("replan", "", "when the swing-up cannot continue (an arm beyond "
+                          "max_deviation, a start away from the nominal's): replan (hand over to "
+                          "replan_swingup, configured by replan_swingup.*: hold, plan from the state, "
+                          "catch and balance) or latch (0 N, phase fault, until reset)",
+                          kind="str", choices=("replan", "latch")),
     }
 
     def __init__(self, plant: PlantParams, params: Mapping[str, Any], *, dt: float,
                  force_limit: float, rail_length: float | None = None):
         super().__init__(plant, params, dt=dt, force_limit=force_limit, rail_length=rail_length)
         p = self.params
+        self._all_params = dict(params)          # the recovery's (replan_swingup.*) among them
+        self._recovery = None                    # the ReplanSwingup, built at the first need
+        self._recovering = False
+        self._realtime = (False, 0)
         self.loaded_from_cache = False
         self.cache_path = None
         key = cache_key(plant, self.force_limit, self.rail_length, self.dt,
@@ -642,6 +635,7 @@ class TrajoptSwingup(Controller):
         x0 = np.asarray(x0, dtype=float)
         self._t0 = float(t0)
         self._message = ""
+        self._recovering = False
         e_up = state_error(x0, self.x_final)
         if np.all(np.abs(e_up[1:3]) < 0.2) and np.all(np.abs(e_up[3:]) < 0.5):
             self._phase = "balance"
@@ -649,14 +643,64 @@ class TrajoptSwingup(Controller):
             return
         self._phase = "swingup"
         e0 = state_error(x0, self.plan.x[0])
+        if self.params["recovery"] == "replan" and np.any(np.abs(e0) > _START_TOLERANCE):
+            # a start the nominal cannot be tracked from (a controller restarted mid-swing, a reset
+            # to a swinging state): the recovery plans from it (measured: tracking from arms 0.3 rad
+            # or 1 rad/s off faulted in most tries)
+            self._recover(t0, x0, "start away from the nominal's (up to "
+                          f"{np.max(np.abs(e0)):.3g} m, rad, m/s, rad/s)")
+            return
         if np.max(np.abs(e0)) > 0.05:
             self._message = (f"x0 differs from the nominal start by up to {np.max(np.abs(e0)):.3g} "
                              "(m, rad, m/s, rad/s)")
+
+    def set_realtime(self, flag: bool, priority: int = 0) -> None:
+        """In real time the recovery is built now (its planner process started and warmed up), so that
+        a recovery never waits for it on the control path."""
+        self._realtime = (bool(flag), int(priority))
+        if flag and self.params["recovery"] == "replan":
+            self._recovery_controller().set_realtime(True, priority)
+        elif self._recovery is not None:
+            self._recovery.set_realtime(bool(flag), priority)
+
+    def _recovery_controller(self):
+        if self._recovery is None:
+            from .replan import ReplanSwingup        # replan imports this module
+            self._recovery = ReplanSwingup(self.plant, self._all_params, dt=self.dt,
+                                           force_limit=self.force_limit, rail_length=self.rail_length)
+            if self._realtime[0]:
+                self._recovery.set_realtime(*self._realtime)
+        return self._recovery
+
+    def _recover(self, t: float, x: np.ndarray, why: str) -> float:
+        """Hand over to the recovery (replan_swingup) from state x at time t."""
+        rec = self._recovery_controller()
+        rec.reset(t, x)
+        self._recovering = True
+        self._why = why
+        return self._recovered(t, x)
+
+    def _recovered(self, t: float, x: np.ndarray) -> float:
+        rec = self._recovery
+        u = rec._control(t, x)
+        st = rec.status()
+        self._phase = st.phase
+        self._message = f"recovering ({self._why}): {st.message}"
+        return u
+
+    def status(self):
+        st = super().status()
+        if self._recovering:
+            rec = self._recovery.status()
+            return type(st)(st.controller, self._phase, rec.energy_error, st.saturated, self._message)
+        return st
 
     def _control(self, t: float, x: np.ndarray) -> float:
         if self._t0 is None:
             self.reset(t, x)
         self._energy_error = float(dyn.total_energy(self.plant, x)) - self._target_energy
+        if self._recovering:
+            return self._recovered(t, x)
         if self._phase == "fault":
             return 0.0
         s = (t - self._t0) / self.dt
@@ -672,6 +716,19 @@ class TrajoptSwingup(Controller):
         compared with the nominal of the nearest step instead, the state is up to dt/2 out of time with
         it, which the large swing-up gains turn into force chatter (+-4 N seen over topics)."""
         lim = self.params["max_deviation"]
+        if self.params["recovery"] == "replan":
+            # hand over before the cart reaches a rail end (the recovery's rail_guard), not only on an
+            # arm error: after a kick mid-swing the TVLQR ran the cart into the end stop before the
+            # arms were max_deviation off (4 of 6 kicks tried), and at the end stop nothing recovers
+            from .replan import ReplanSwingup, rail_danger
+            guard = self._all_params.get(f"{ReplanSwingup.name}.rail_guard",
+                                         ReplanSwingup.PARAMS["rail_guard"].default)
+            swinging = self._phase == "swingup" and k < self.plan.n_steps
+            rail_half = math.inf if self.rail_length is None else 0.5 * self.rail_length
+            why = rail_danger(x, rail_half, float(guard),
+                              (0.9 if swinging else 0.6) * self.force_limit / self.plant.mass.M)
+            if why:
+                return self._fault(f"{why} at t = {t - self._t0:.3f} s", t, x)
         if self._phase == "swingup" and k < self.plan.n_steps:
             k = max(k, 0)
             x_nom, u_nom = self.plan.x[k], self.plan.u[k]
@@ -681,16 +738,18 @@ class TrajoptSwingup(Controller):
             e = state_error(x, x_nom)
             if np.max(np.abs(e[1:3])) > lim:
                 return self._fault(f"tracking error {np.max(np.abs(e[1:3])):.3g} rad exceeds "
-                                   f"max_deviation {lim:g} rad at t = {t - self._t0:.3f} s")
+                                   f"max_deviation {lim:g} rad at t = {t - self._t0:.3f} s", t, x)
             return float(u_nom - (self.plan.K[k] @ e)[0])
         self._phase = "balance"
         e = state_error(x, self.x_final)
         if np.max(np.abs(e[1:3])) > lim:
             return self._fault(f"arm angle {np.max(np.abs(e[1:3])):.3g} rad from upright exceeds "
-                               f"max_deviation {lim:g} rad")
+                               f"max_deviation {lim:g} rad at t = {t - self._t0:.3f} s", t, x)
         return float(-(self.plan.K_final @ e)[0])
 
-    def _fault(self, message: str) -> float:
+    def _fault(self, message: str, t: float, x: np.ndarray) -> float:
+        if self.params["recovery"] == "replan":
+            return self._recover(t, x, message)
         self._phase = "fault"
         self._message = message + "; zero force until reset"
         return 0.0

@@ -26,11 +26,15 @@ skew-symmetric); with h = X sin q3::
 C[1, 2] (the handout's C(2,3)) is -m_B L1 L2 sin q3 (q2' + q3') for massless
 arms; the handout's MATLAB has L2 L2 there, a typo.  Gravity:
 f = [0, -G (P1 s2 + P2 s23), -G P2 s23].  Derivation: docs/model.md.
+
+The expressions themselves are written once, in :mod:`.equations` (shared with the compiled
+kernels, the CasADi model and the controllers); this module is their numpy, batched front.
 """
 from __future__ import annotations
 
 import numpy as np
 
+from . import equations as eq
 from .params import PlantParams
 
 __all__ = [
@@ -78,19 +82,15 @@ def mass_matrix(p: PlantParams, q) -> np.ndarray:
     Units: kg (row/col 1), kg m (coupling), kg m^2 (angles).
     """
     q = _split_q(q)
-    m = p.mass
     _, c2, _, c3, _, c23 = _trig(q)
-    h12 = m.P1 * c2 + m.P2 * c23
-    h13 = m.P2 * c23
-    h22 = m.J1 + m.J2 + 2.0 * m.X * c3
-    h23 = m.J2 + m.X * c3
+    h11, h12, h13, h22, h23, h33 = eq.mass_matrix(p.lumped, c2, c3, c23)
     H = np.empty(q.shape[:-1] + (3, 3))
-    H[..., 0, 0] = m.M
+    H[..., 0, 0] = h11
     H[..., 0, 1] = H[..., 1, 0] = h12
     H[..., 0, 2] = H[..., 2, 0] = h13
     H[..., 1, 1] = h22
     H[..., 1, 2] = H[..., 2, 1] = h23
-    H[..., 2, 2] = m.J2
+    H[..., 2, 2] = h33
     return H
 
 
@@ -114,30 +114,25 @@ def coriolis_matrix(p: PlantParams, q, qd) -> np.ndarray:
     return C
 
 
+def _vector(shape, entries) -> np.ndarray:
+    out = np.empty(shape)
+    out[..., 0], out[..., 1], out[..., 2] = entries
+    return out
+
+
 def coriolis_vector(p: PlantParams, q, qd) -> np.ndarray:
     """C(q, q') q', shape (..., 3), without forming C."""
     q, qd = _split_q(q), _split_q(qd)
-    m = p.mass
     s2, _, s3, _, s23, _ = _trig(q)
-    w2, w3 = qd[..., 1], qd[..., 2]
-    w23 = w2 + w3
-    h = m.X * s3
-    out = np.empty(np.broadcast_shapes(q.shape, qd.shape))
-    out[..., 0] = -m.P1 * s2 * w2 * w2 - m.P2 * s23 * w23 * w23
-    out[..., 1] = -h * w3 * (2.0 * w2 + w3)
-    out[..., 2] = h * w2 * w2
-    return out
+    return _vector(np.broadcast_shapes(q.shape, qd.shape),
+                   eq.coriolis_vector(p.lumped, s2, s3, s23, qd[..., 1], qd[..., 2]))
 
 
 def gravity_vector(p: PlantParams, q) -> np.ndarray:
     """Generalised gravity force f(q) = -dV_g/dq, shape (..., 3) [N, N m, N m]."""
     q = _split_q(q)
-    m = p.mass
     s2, _, _, _, s23, _ = _trig(q)
-    out = np.zeros(q.shape)
-    out[..., 1] = -p.gravity * (m.P1 * s2 + m.P2 * s23)
-    out[..., 2] = -p.gravity * m.P2 * s23
-    return out
+    return _vector(q.shape, eq.gravity_vector(p.lumped, s2, s23))
 
 
 def friction_matrix(p: PlantParams) -> np.ndarray:
@@ -151,11 +146,8 @@ def stiffness_matrix(p: PlantParams) -> np.ndarray:
 
 
 def _friction_spring(p: PlantParams, q, qd) -> np.ndarray:
-    out = np.empty(np.broadcast_shapes(q.shape, qd.shape))
-    out[..., 0] = p.cart_friction * qd[..., 0]
-    out[..., 1] = p.joint1_friction * qd[..., 1] + p.joint1_stiffness * q[..., 1]
-    out[..., 2] = p.joint2_friction * qd[..., 2] + p.joint2_stiffness * q[..., 2]
-    return out
+    return _vector(np.broadcast_shapes(q.shape, qd.shape),
+                   eq.friction_spring(p.lumped, q[..., 1], q[..., 2], qd[..., 0], qd[..., 1], qd[..., 2]))
 
 
 def solve_mass_matrix(p: PlantParams, q, rhs) -> np.ndarray:
@@ -166,35 +158,15 @@ def solve_mass_matrix(p: PlantParams, q, rhs) -> np.ndarray:
     """
     q = _split_q(q)
     rhs = np.asarray(rhs, dtype=float)
-    H = mass_matrix(p, q)
+    _, c2, _, c3, _, c23 = _trig(q)
+    h = eq.mass_matrix(p.lumped, c2, c3, c23)
     multi = rhs.ndim == q.ndim + 1
-
-    def g(i, j):
-        return H[..., i, j][..., None] if multi else H[..., i, j]
-
-    h11, h12, h13, h22, h23, h33 = g(0, 0), g(0, 1), g(0, 2), g(1, 1), g(1, 2), g(2, 2)
-    d1 = h11
-    l21 = h12 / d1
-    l31 = h13 / d1
-    d2 = h22 - l21 * h12
-    l32 = (h23 - l31 * h12) / d2
-    d3 = h33 - l31 * h13 - l32 * l32 * d2
-    r1, r2, r3 = (rhs[..., 0, :], rhs[..., 1, :], rhs[..., 2, :]) if multi else \
-        (rhs[..., 0], rhs[..., 1], rhs[..., 2])
-    y2 = r2 - l21 * r1
-    y3 = r3 - l31 * r1 - l32 * y2
-    z3 = y3 / d3
-    z2 = y2 / d2 - l32 * z3
-    z1 = r1 / d1 - l21 * z2 - l31 * z3
-    return np.stack([z1, z2, z3], axis=-2 if multi else -1)
-
-
-def _applied(p, q, qd, force):
-    """Right-hand side tau - C q' - B q' - K q + f(q), shape (..., 3)."""
-    rhs = gravity_vector(p, q) - coriolis_vector(p, q, qd) - _friction_spring(p, q, qd)
-    rhs = np.broadcast_to(rhs, np.broadcast_shapes(rhs.shape, np.shape(force) + (3,))).copy()
-    rhs[..., 0] += force
-    return rhs
+    if multi:
+        h = [np.asarray(v)[..., None] for v in h]
+        r = rhs[..., 0, :], rhs[..., 1, :], rhs[..., 2, :]
+    else:
+        r = rhs[..., 0], rhs[..., 1], rhs[..., 2]
+    return np.stack(np.broadcast_arrays(*eq.ldl_solve(*h, *r)), axis=-2 if multi else -1)
 
 
 def forward_dynamics(p: PlantParams, q, qd, force=0.0) -> np.ndarray:
@@ -203,7 +175,10 @@ def forward_dynamics(p: PlantParams, q, qd, force=0.0) -> np.ndarray:
     ``force`` is the horizontal force on the cart, N (scalar or shape (...)).
     """
     q, qd = _split_q(q), _split_q(qd)
-    return solve_mass_matrix(p, q, _applied(p, q, qd, np.asarray(force, dtype=float)))
+    s2, c2, s3, c3, s23, c23 = _trig(q)
+    qdd = eq.accel(p.lumped, q[..., 1], q[..., 2], s2, c2, s3, c3, s23, c23,
+                   qd[..., 0], qd[..., 1], qd[..., 2], np.asarray(force, dtype=float))
+    return np.stack(np.broadcast_arrays(*qdd), axis=-1)
 
 
 def inverse_dynamics(p: PlantParams, q, qd, qdd) -> np.ndarray:
@@ -235,10 +210,8 @@ def kinetic_energy(p: PlantParams, x) -> np.ndarray:
 def potential_energy(p: PlantParams, x) -> np.ndarray:
     """V = gravity (zero at the pivot height) + springs, J."""
     q, _ = _split_state(x)
-    m = p.mass
     _, c2, _, _, _, c23 = _trig(q)
-    return -p.gravity * (m.P1 * c2 + m.P2 * c23) \
-        + 0.5 * (p.joint1_stiffness * q[..., 1] ** 2 + p.joint2_stiffness * q[..., 2] ** 2)
+    return eq.potential(p.lumped, q[..., 1], q[..., 2], c2, c23)
 
 
 def total_energy(p: PlantParams, x) -> np.ndarray:

@@ -1,12 +1,12 @@
 r"""Compiled (numba) fast path of the plant: right-hand side and RK4 stepping.
 
-The same equations as :mod:`cartpend_sim.model.dynamics` (closed-form H,
-Coriolis vector C(q, q') q', gravity, viscous friction, joint springs,
-H q'' solved by a closed-form LDL^T factorisation, no inverse) and the same
-RK4 step and rail end-stop law as :mod:`cartpend_sim.integrate.stepper`,
-written with scalar arithmetic so that the hot loops allocate nothing.  The
-numpy modules stay the reference: nothing in the project needs this module,
-and ``tests/unit/test_fast.py`` checks it against them to ~1e-12 (the
+The equations are the one body of :mod:`cartpend_sim.model.equations` (closed-form H,
+Coriolis vector C(q, q') q', gravity, viscous friction, joint springs, H q'' solved by a
+closed-form LDL^T factorisation, no inverse), the same functions the numpy model
+:mod:`cartpend_sim.model.dynamics` evaluates, registered with numba and inlined here into scalar
+code so that the hot loops allocate nothing; the RK4 step and rail end-stop law are those of
+:mod:`cartpend_sim.integrate.stepper`.  The numpy modules stay the reference: nothing in the
+project needs this module, and ``tests/unit/test_fast.py`` checks it against them to ~1e-12 (the
 differences are ~1e-15: rounding).
 
 Kernels for one state use libm's sin and cos.  The batch kernels copy blocks
@@ -44,17 +44,20 @@ ImportError
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 
 try:
     from numba import njit, prange
+    from numba.extending import register_jitable
 except ImportError as exc:  # pragma: no cover - numba is pinned in requirements.txt
     raise ImportError(
         "cartpend_sim.model.fast needs numba (pinned in requirements.txt as numba==0.68.1; "
         "pip install numba); the numpy reference path (cartpend_sim.model.dynamics, "
         "cartpend_sim.integrate.stepper) works without it") from exc
 
+from . import equations as eq
 from .params import PlantParams
 
 __all__ = [
@@ -71,6 +74,27 @@ __all__ = [
     "TRIG_LIMIT",
     "FastPlant",
 ]
+
+# The kernels inline the one body of the equations (equations.py): registered here so that
+# compiled code can call those plain-Python functions.
+for _name in ("mass_matrix", "coriolis_vector", "gravity_vector", "friction_spring",
+              "applied_force", "ldl_solve", "accel"):
+    register_jitable(inline="always")(getattr(eq, _name))
+
+
+def _cache_follows_equations():
+    """numba's disk cache is keyed by this file's time stamp only, not by the equations it
+    inlines: when equations.py is newer than this file, touch this file so that the cached kernels
+    are recompiled instead of silently keeping the old equations."""
+    here, body = os.path.realpath(__file__), os.path.realpath(eq.__file__)
+    try:
+        if os.stat(body).st_mtime > os.stat(here).st_mtime:
+            os.utime(here)
+    except OSError:          # a read-only install: its cache was made from the installed files
+        pass
+
+
+_cache_follows_equations()
 
 # Layout of the packed constants (indices into the vector made by ``pack``).
 _M, _P1, _P2, _J1, _J2, _X = 0, 1, 2, 3, 4, 5      # lumped mass properties (see MassProperties)
@@ -101,12 +125,8 @@ def pack(p: PlantParams, end_stops=None) -> np.ndarray:
     """
     if not isinstance(p, PlantParams):
         raise TypeError(f"pack needs a PlantParams, got {type(p).__name__}")
-    m = p.mass
     out = np.zeros(PACKED_SIZE)
-    out[[_M, _P1, _P2, _J1, _J2, _X]] = m.M, m.P1, m.P2, m.J1, m.J2, m.X
-    out[_G] = p.gravity
-    out[[_BC, _BA, _BB]] = p.cart_friction, p.joint1_friction, p.joint2_friction
-    out[[_KA, _KB]] = p.joint1_stiffness, p.joint2_stiffness
+    out[:_STOPS] = p.lumped                        # the order of equations.constants
     if end_stops is not None:
         vals = []
         for name in ("half_length", "stiffness", "damping"):
@@ -208,9 +228,9 @@ def _accel(c, q1, q2, q3, v1, v2, v3, f, own_trig):
     """q'' (3 scalars) for one state and actuator force f (N), end stops included.
 
     ``own_trig``: use ``_sincos`` (True) or libm.  Branch-free apart from that flag, so that the
-    batch loops vectorise.
+    batch loops vectorise.  The equations are :func:`.equations.accel`, inlined.
     """
-    M, P1, P2, J1, J2, X, G, bC, bA, bB, kA, kB, stops, half, kstop, cstop = c
+    stops, half, kstop, cstop = c[12], c[13], c[14], c[15]
     # EndStops.force: F = -sign(q1) max(0, k d + c sign(q1) q1') when d = |q1| - half > 0
     d = abs(q1) - half
     s = 1.0 if q1 > 0.0 else -1.0
@@ -224,31 +244,7 @@ def _accel(c, q1, q2, q3, v1, v2, v3, f, own_trig):
     # sin/cos of q2 + q3 by the addition theorems (a few ulp from sin(q2 + q3))
     s23 = s2 * c3 + c2 * s3
     c23 = c2 * c3 - s2 * s3
-    w23 = v2 + v3
-    h = X * s3
-    # applied generalised force: f(q) - C q' - B q' - K q + [f_x, 0, 0]
-    r1 = (0.0 - (-P1 * s2 * v2 * v2 - P2 * s23 * w23 * w23)) - bC * v1 + f
-    r2 = -G * (P1 * s2 + P2 * s23) - (-h * v3 * (2.0 * v2 + v3)) - (bA * v2 + kA * q2)
-    r3 = -G * P2 * s23 - h * v2 * v2 - (bB * v3 + kB * q3)
-    # H (symmetric) and its LDL^T factorisation
-    h11 = M
-    h12 = P1 * c2 + P2 * c23
-    h13 = P2 * c23
-    h22 = J1 + J2 + 2.0 * X * c3
-    h23 = J2 + X * c3
-    h33 = J2
-    d1 = h11
-    l21 = h12 / d1
-    l31 = h13 / d1
-    d2 = h22 - l21 * h12
-    l32 = (h23 - l31 * h12) / d2
-    d3 = h33 - l31 * h13 - l32 * l32 * d2
-    y2 = r2 - l21 * r1
-    y3 = r3 - l31 * r1 - l32 * y2
-    z3 = y3 / d3
-    z2 = y2 / d2 - l32 * z3
-    z1 = r1 / d1 - l21 * z2 - l31 * z3
-    return z1, z2, z3
+    return eq.accel(c, q2, q3, s2, c2, s3, c3, s23, c23, v1, v2, v3, f)
 
 
 @njit(cache=True, error_model="numpy")

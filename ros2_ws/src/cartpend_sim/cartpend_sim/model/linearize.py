@@ -1,22 +1,21 @@
-r"""Equilibria and analytic linearisation of x' = F(x, f_x).
+r"""Equilibria and linearisation of x' = F(x, f_x).
 
-With r(q, q', u) = [u, 0, 0] + f(q) - C(q, q') q' - B q' - K q and
-q'' = H(q)^-1 r, the Jacobians are
-
-    dq''/dq  = H^-1 (dr/dq - sum_k (dH/dq_k) q'' e_k^T)
-    dq''/dq' = H^-1 dr/dq'
-    dq''/du  = H^-1 e_1
-
-so that A = [[0, I], [dq''/dq, dq''/dq']] and B = [[0], [dq''/du]].  At an
-equilibrium (q' = 0, q'' = 0) this reduces to the textbook
-A = [[0, I], [H^-1 (df/dq - K), -H^-1 B]], B = [[0], [H^-1 e_1]].  The
-expressions hold at any state (for time-varying LQR along a trajectory).
+The Jacobians A = dF/dx and B = dF/df_x come from CasADi's automatic differentiation of the one
+body of the equations (:mod:`.equations`: q'' = H(q)^-1 (f(q) - C q' - B q' - K q + [f_x, 0, 0])
+by the closed-form LDL^T solve), at any state (for time-varying LQR along a trajectory), not
+only at equilibria.  At an equilibrium (q' = 0, q'' = 0) they reduce to the textbook
+A = [[0, I], [H^-1 (df/dq - K), -H^-1 B]], B = [[0], [H^-1 e_1]].  The hand-derived Jacobians
+(dq''/dq = H^-1 (dr/dq - sum_k (dH/dq_k) q'' e_k^T), dq''/dq' = H^-1 dr/dq') are kept in
+tests/unit/test_linearize.py as a check of these, beside finite differences and the sympy model.
 """
 from __future__ import annotations
+
+from functools import lru_cache
 
 import numpy as np
 
 from . import dynamics as dyn
+from . import equations as eq
 from .params import PlantParams
 
 __all__ = ["linearize", "equilibria", "is_equilibrium", "HANGING", "UPRIGHT"]
@@ -27,8 +26,21 @@ HANGING = np.array([0.0, 0.0, 0.0])
 UPRIGHT = np.array([0.0, np.pi, 0.0])
 
 
+@lru_cache(maxsize=64)
+def _jacobians(k: tuple):
+    """casadi.Function (x (6), u) -> (dF/dx (6x6), dF/du (6x1)) for the constants k."""
+    import casadi as ca
+
+    x, u = ca.SX.sym("x", 6), ca.SX.sym("u")
+    q2, q3 = x[1], x[2]
+    qdd = eq.accel(k, q2, q3, ca.sin(q2), ca.cos(q2), ca.sin(q3), ca.cos(q3), ca.sin(q2 + q3),
+                   ca.cos(q2 + q3), x[3], x[4], x[5], u)
+    xdot = ca.vertcat(x[3:], *qdd)
+    return ca.Function("linearize", [x, u], [ca.jacobian(xdot, x), ca.jacobian(xdot, u)])
+
+
 def linearize(p: PlantParams, x, force=0.0):
-    """Analytic Jacobians of the state derivative at (x, force).
+    """Jacobians of the state derivative at (x, force), by automatic differentiation.
 
     Parameters
     ----------
@@ -41,52 +53,16 @@ def linearize(p: PlantParams, x, force=0.0):
     B : ndarray (..., 6, 1)   dF/df_x
     """
     x = np.asarray(x, dtype=float)
-    q, qd = x[..., :3], x[..., 3:]
-    m = p.mass
-    g = p.gravity
-    s2, c2 = np.sin(q[..., 1]), np.cos(q[..., 1])
-    s3, c3 = np.sin(q[..., 2]), np.cos(q[..., 2])
-    s23, c23 = np.sin(q[..., 1] + q[..., 2]), np.cos(q[..., 1] + q[..., 2])
-    w2, w3 = qd[..., 1], qd[..., 2]
-    w23 = w2 + w3
-    qdd = dyn.forward_dynamics(p, q, qd, force)
-    a0, a1, a2 = qdd[..., 0], qdd[..., 1], qdd[..., 2]
-    shape = x.shape[:-1]
-
-    # dr/dq (gravity - Coriolis - springs) minus (dH/dq_k) q''
-    R = np.zeros(shape + (3, 3))
-    # column a = q2
-    R[..., 0, 1] = (m.P1 * c2 * w2**2 + m.P2 * c23 * w23**2) \
-        - (-(m.P1 * s2 + m.P2 * s23) * a1 - m.P2 * s23 * a2)
-    R[..., 1, 1] = -g * (m.P1 * c2 + m.P2 * c23) - p.joint1_stiffness \
-        - (-(m.P1 * s2 + m.P2 * s23) * a0)
-    R[..., 2, 1] = -g * m.P2 * c23 - (-m.P2 * s23 * a0)
-    # column b = q3
-    R[..., 0, 2] = m.P2 * c23 * w23**2 - (-m.P2 * s23 * (a1 + a2))
-    R[..., 1, 2] = -g * m.P2 * c23 + m.X * c3 * w3 * (2 * w2 + w3) \
-        - (-m.P2 * s23 * a0 - 2 * m.X * s3 * a1 - m.X * s3 * a2)
-    R[..., 2, 2] = -g * m.P2 * c23 - p.joint2_stiffness - m.X * c3 * w2**2 \
-        - (-m.P2 * s23 * a0 - m.X * s3 * a1)
-
-    # dr/dq'
-    D = np.zeros(shape + (3, 3))
-    D[..., 0, 0] = -p.cart_friction
-    D[..., 0, 1] = 2 * (m.P1 * s2 * w2 + m.P2 * s23 * w23)
-    D[..., 0, 2] = 2 * m.P2 * s23 * w23
-    D[..., 1, 1] = 2 * m.X * s3 * w3 - p.joint1_friction
-    D[..., 1, 2] = 2 * m.X * s3 * w23
-    D[..., 2, 1] = -2 * m.X * s3 * w2
-    D[..., 2, 2] = -p.joint2_friction
-
-    rhs = np.concatenate([R, D, np.zeros(shape + (3, 1))], axis=-1)
-    rhs[..., 0, 6] = 1.0
-    sol = dyn.solve_mass_matrix(p, q, rhs)  # (..., 3, 7)
-    A = np.zeros(shape + (6, 6))
-    A[..., 0, 3] = A[..., 1, 4] = A[..., 2, 5] = 1.0
-    A[..., 3:, :] = sol[..., :6]
-    B = np.zeros(shape + (6, 1))
-    B[..., 3:, 0] = sol[..., 6]
-    return A, B
+    if x.shape[-1:] != (6,):
+        raise ValueError(f"state must have shape (..., 6) = [q1 q2 q3 q1' q2' q3'], got {x.shape}")
+    shape = np.broadcast_shapes(x.shape[:-1], np.shape(force))
+    X = np.broadcast_to(x, shape + (6,)).reshape(-1, 6)
+    U = np.broadcast_to(np.asarray(force, dtype=float), shape).reshape(1, -1)
+    A, B = _jacobians(p.lumped)(X.T, U)       # n states at once: (6, 6 n) and (6, n)
+    n = X.shape[0]
+    A = np.asarray(A).reshape(6, n, 6).transpose(1, 0, 2)
+    B = np.asarray(B).T.reshape(n, 6, 1)
+    return A.reshape(shape + (6, 6)), B.reshape(shape + (6, 1))
 
 
 def is_equilibrium(p: PlantParams, x, force=0.0, tol=1e-9) -> bool:

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any, Iterable, Mapping
 
 from ..schema import Param, ParameterError
+from .equations import constants
 
 __all__ = [
     "ParameterError",
@@ -137,6 +138,12 @@ class _PlantParamsBase:
     def mass(self) -> MassProperties:
         """Lumped mass properties (M, P1, P2, J1, J2, X); see MassProperties."""
         return MassProperties(self)
+
+    @cached_property
+    def lumped(self) -> tuple:
+        """The twelve constants the equations take (equations.constants): M, P1, P2, J1, J2, X,
+        G, beta_C, beta_A, beta_B, k_A, k_B."""
+        return constants(self)
 
     @property
     def massless_arms(self) -> bool:
