@@ -205,15 +205,61 @@ def test_phases_and_fault(ctrl):
     assert ctrl.status().phase == "swingup"
     ctrl(0.0, np.zeros(6))
     assert ctrl.status().phase == "swingup"
-    # an arm 1.2 rad away from the nominal (max_deviation 1 rad): fault, zero force, latched
-    assert ctrl(0.1, np.array([0.0, 1.2, 0.0, 0.0, 0.0, 0.0]) + ctrl.plan.x[20]) == 0.0
-    st = ctrl.status()
+    # with recovery: latch, an arm 1.2 rad away from the nominal (max_deviation 1 rad): fault, zero
+    # force, latched until reset
+    latch = TrajoptSwingup(LAB, {"trajopt_swingup.recovery": "latch"}, dt=DT, force_limit=FORCE,
+                           rail_length=RAIL)
+    assert latch.loaded_from_cache               # the recovery setting is not part of the plan
+    latch.reset(0.0, np.zeros(6))
+    assert latch(0.1, np.array([0.0, 1.2, 0.0, 0.0, 0.0, 0.0]) + latch.plan.x[20]) == 0.0
+    st = latch.status()
     assert st.phase == "fault" and "max_deviation" in st.message
-    assert ctrl(0.105, ctrl.plan.x[21]) == 0.0 and ctrl.status().phase == "fault"
+    assert latch(0.105, latch.plan.x[21]) == 0.0 and latch.status().phase == "fault"
     # reset near upright: balance directly, a force that pushes back under the arm
     ctrl.reset(0.0, np.array([0.0, math.pi + 0.05, 0.0, 0.0, 0.0, 0.0]))
     assert ctrl.status().phase == "balance"
     ctrl.reset(0.0, np.zeros(6))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", ["restart", "push"])
+def test_a_swing_up_that_cannot_continue_recovers_and_balances(ctrl, case):
+    """recovery: replan (the default).  A controller started on swinging arms (as after a restart
+    mid-swing) and a kick that takes the arms more than max_deviation off the nominal mid-swing both
+    hand over to replan_swingup, which plans from the state, swings up and balances: upright for the
+    last 2 s, within the rail and the force limit, never phase fault (lab, RK4 1 kHz with the end
+    stops, 200 Hz)."""
+    c = TrajoptSwingup(LAB, {}, dt=DT, force_limit=FORCE, rail_length=RAIL)
+    phases, messages = [], []
+    t0 = [0.0]
+
+    def law(t, x):                       # a plain function: simulate() does not reset it
+        u = c(t + t0[0], x)
+        phases.append(c.status().phase)
+        messages.append(c.status().message)
+        return u
+
+    def run(x0, t_final):
+        return simulate(LAB, x0, t_final, dt_out=DT, controller=law, control_period=DT, force_limit=FORCE,
+                        method="rk4", dt=1e-3, end_stops=EndStops.for_plant(LAB, RAIL))
+
+    if case == "restart":
+        x0 = np.array([0.05, 1.0, -0.6, 0.0, 1.5, -1.0])
+        c.reset(0.0, x0)
+        assert c.status().message.startswith("recovering (start away")
+    else:
+        c.reset(0.0, np.zeros(6))
+        before = run(np.zeros(6), 0.6)
+        assert set(phases) == {"swingup"}
+        x0 = before.x[-1] + np.array([0.0, 0.0, 0.0, 0.0, 6.0, -6.0])     # the kick, on the plant
+        t0[0] = float(before.t[-1])
+    tr = run(x0, 9.0)
+    assert any(m.startswith("recovering") for m in messages)
+    assert "fault" not in phases, messages[phases.index("fault")] if "fault" in phases else ""
+    final = tr.t >= tr.t[-1] - 2.0
+    assert np.max(np.abs(state_error(tr.x[final], [0, math.pi, 0, 0, 0, 0])[:, 1:3])) < 0.05
+    assert np.max(np.abs(tr.x[:, 0])) < RAIL / 2 and np.max(np.abs(tr.force)) <= FORCE
+    assert c.status().phase == "balance"
 
 
 # ---- cache ----------------------------------------------------------------------------------------

@@ -76,6 +76,20 @@ _CATCH_ANGLE, _CATCH_RATE = 0.05, 0.3
 _BALANCED = 0.1
 
 
+def rail_danger(x, rail_half: float, rail_guard: float, decel: float) -> str:
+    """Why the cart at state x is in danger of a rail end ("" if it is not): within ``rail_guard`` of
+    it, or moving towards it too fast to stop before it (1 cm short) at the deceleration ``decel``
+    (m/s^2; a plan decelerates the cart itself at up to its force bound, 0.9 F / M is used for one, the
+    balancing LQR does not plan it, 0.6 F / M)."""
+    if not math.isfinite(rail_half):
+        return ""
+    room = rail_half - abs(x[0])
+    if room < rail_guard or (x[0] * x[3] > 0.0 and x[3] * x[3] >= 2.0 * decel * max(room - 0.01, 0.0)):
+        return (f"cart {x[0]:+.3f} m at {x[3]:+.2f} m/s: within rail_guard {rail_guard:g} m of the rail "
+                "end or unable to stop before it")
+    return ""
+
+
 def _wrap(a: float) -> float:
     """a (rad) wrapped into [-pi, pi) (a scalar: math, not numpy, on the hold's fast path)."""
     return (a + math.pi) % (2.0 * math.pi) - math.pi
@@ -626,16 +640,11 @@ class ReplanSwingup(Controller):
                              "zero force until reset")
             return 0.0
         k = int(round((t - self._t0) / self.dt))
-        if self._mode in ("track", "balance") and math.isfinite(self.rail_half):
-            room = self.rail_half - abs(x[0])
-            # braking deceleration assumed: a plan decelerates the cart itself, at up to its force
-            # bound (0.9 F / M); the balancing LQR does not plan it (the hold's 0.6 F / M)
-            a = (0.9 if self._mode == "track" else 0.6) * self.force_limit / self.plant.mass.M
-            if room < self.params["rail_guard"] or \
-                    (x[0] * x[3] > 0.0 and x[3] * x[3] >= 2.0 * a * max(room - 0.01, 0.0)):
-                return self._lost(k, x, f"cart {x[0]:+.3f} m at {x[3]:+.2f} m/s: within "
-                                  f"rail_guard {self.params['rail_guard']:g} m of the rail end "
-                                  f"or unable to stop before it at t = {t - self._t0:.3f} s")
+        if self._mode in ("track", "balance"):
+            why = rail_danger(x, self.rail_half, self.params["rail_guard"],
+                              (0.9 if self._mode == "track" else 0.6) * self.force_limit / self.plant.mass.M)
+            if why:
+                return self._lost(k, x, f"{why} at t = {t - self._t0:.3f} s")
         if self._mode == "hold":
             u = self._hold(k, t, x)
             if u is not None:
