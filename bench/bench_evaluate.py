@@ -108,12 +108,12 @@ def _free_port() -> int:
 def _local_cluster(workers: int, lean: bool = True):
     """A LocalCluster like evaluate's (127.0.0.1, one thread per worker, evaluate.DASK_CONFIG and its
     heartbeats: ``lean``) or with Dask's default settings; yields (cluster, client, worker pids,
-    start-up s)."""
+    start-up s, start-up CPU s of every process)."""
     import dask
     import warnings
     from distributed import Client, LocalCluster
 
-    started = time.perf_counter()
+    started, cpu0 = time.perf_counter(), _cpu()
     with dask.config.set(evaluate.DASK_CONFIG if lean else {}), \
             (evaluate._slow_heartbeats() if lean else contextlib.nullcontext()), \
             warnings.catch_warnings():
@@ -124,7 +124,7 @@ def _local_cluster(workers: int, lean: bool = True):
         client = Client(cluster)
         pids = list(client.run(os.getpid).values())
         try:
-            yield cluster, client, pids, time.perf_counter() - started
+            yield cluster, client, pids, time.perf_counter() - started, _cpu(pids) - cpu0
         finally:
             evaluate._close(client, cluster, pids)
 
@@ -141,7 +141,7 @@ class ExternalCluster:
         self.address = f"tcp://127.0.0.1:{port}"
         self.log = open(os.devnull, "w")
         env = dict(os.environ, **evaluate.dask_env())
-        started = time.perf_counter()
+        started, cpu0 = time.perf_counter(), _cpu()
         self.procs.append(subprocess.Popen(["dask", "scheduler", "--host", "127.0.0.1", "--port",
                                             str(port), "--no-dashboard"], stdout=self.log,
                                            stderr=subprocess.STDOUT, env=env))
@@ -155,6 +155,7 @@ class ExternalCluster:
         with Client(self.address, timeout=60) as client:
             client.wait_for_workers(self.workers, timeout=120)
         self.startup = time.perf_counter() - started
+        self.startup_cpu = _cpu(self.pids) - cpu0      # every process since it was started
         return self
 
     @property
@@ -182,7 +183,7 @@ def _noop(i):
 def _dask_rates(lean: bool, tasks: int = 300, idle_s: float = 8.0) -> tuple[float, float]:
     """(CPU ms of every process per empty task, CPU ms per second of the idle cluster) on a warm
     LocalCluster of 1 worker."""
-    with _local_cluster(1, lean) as (cluster, client, pids, _):
+    with _local_cluster(1, lean) as (cluster, client, pids, _, _cpu_s):
         client.gather(client.map(_noop, range(20), pure=False))      # warm
         time.sleep(1.0)
         cpu0, t0 = _cpu(pids), time.perf_counter()
@@ -266,12 +267,15 @@ def components(n: int = 30) -> tuple[list[dict], dict]:
 
 # ---- engines -------------------------------------------------------------------------------------
 
-def _measure(c, warm, address, pids, batch=None, idle_s: float = 6.0) -> tuple[float, float, dict, float]:
-    """(wall s, CPU s of client + scheduler + workers, summary, idle CPU s per s) of campaign ``c`` on
-    a warm cluster; the idle rate measured for ``idle_s`` between the warm-up and the campaign."""
+def _measure(c, warm, address, pids, batch=None, idle_s: float = 6.0) -> tuple:
+    """(wall s, CPU s of client + scheduler + workers, summary, idle CPU s per s, CPU s of the
+    warm-up campaign) of campaign ``c`` on a warm cluster; the idle rate measured for ``idle_s``
+    between the warm-up and the campaign."""
+    cpu_w = _cpu(pids)
     with tempfile.TemporaryDirectory(prefix="cartpend_bench_eval_") as out:
         evaluate.run_campaign(warm, out, scheduler=address, progress=False, figures=False,
                               log=lambda m: None)   # imports, numba cache, controller design
+    warm_cpu = _cpu(pids) - cpu_w
     from distributed import Client
 
     with Client(address, timeout=60):                 # a client is connected during the campaign too
@@ -283,10 +287,10 @@ def _measure(c, warm, address, pids, batch=None, idle_s: float = 6.0) -> tuple[f
         cpu0, started = _cpu(pids), time.perf_counter()
         s = evaluate.run_campaign(c, out, scheduler=address, progress=False, figures=False,
                                   log=lambda m: None, batch=batch)
-        return time.perf_counter() - started, _cpu(pids) - cpu0, s, idle
+        return time.perf_counter() - started, _cpu(pids) - cpu0, s, idle, warm_cpu
 
 
-def _row(engine, workers, runs, wall, cpu, s, startup, idle=0.0) -> dict:
+def _row(engine, workers, runs, wall, cpu, s, startup, idle=0.0, startup_cpu=0.0) -> dict:
     """One engine: the measured overhead, and the same with the idle part (``idle`` CPU s per s of
     the cluster, times the wall time) taken at the wall time the runs need when each worker has a
     core to itself (own cost / workers): what the overhead is on a machine that is not shared."""
@@ -296,7 +300,9 @@ def _row(engine, workers, runs, wall, cpu, s, startup, idle=0.0) -> dict:
     unshared = (cpu - idle * wall + idle * whole / busy) / own - 1.0
     return {"engine": engine, "workers": workers, "runs": runs,
             "runs_per_task": ", ".join(map(str, cost["runs_per_task"].values())) or "-",
-            "tasks": cost["tasks"], "wall_s": wall, "startup_s": startup, "runs_per_s": runs / wall,
+            "tasks": cost["tasks"], "wall_s": wall, "startup_s": startup,
+            "startup_cpu_s": startup_cpu, "startup_pct_of_own": startup_cpu / own,
+            "runs_per_s": runs / wall,
             "own_cpu_ms_per_run": own / runs * 1e3, "cpu_ms_per_run": cpu / runs * 1e3,
             "overhead": cpu / own - 1.0, "in_task": (whole - own) / own,
             "engine_part": (cpu - whole) / own, "idle_cpu_ms_per_s": idle * 1e3,
@@ -305,32 +311,52 @@ def _row(engine, workers, runs, wall, cpu, s, startup, idle=0.0) -> dict:
             "load_average_1min": os.getloadavg()[0]}
 
 
-def engines(runs: int = 200) -> list[dict]:
+#: the rows of the engines table (``--engines``); the default: the issue's four
+ENGINES = {"inproc": (0, True, None, "in process (no Dask)"),
+           "local1": (1, True, None, "LocalCluster 1"),
+           "local2": (2, True, None, "LocalCluster 2"),
+           "local2_batch1": (2, True, 1, "LocalCluster 2, 1 run per task"),
+           "local2_defaults": (2, False, None, "LocalCluster 2, Dask's default settings"),
+           "cli2": (2, True, None, "dask scheduler + 2 dask worker (CLI)")}
+DEFAULT_ENGINES = ("inproc", "local1", "local2", "cli2")
+
+
+def engines(runs: int = 200, which=DEFAULT_ENGINES) -> list[dict]:
+    """The rows ``which`` (keys of :data:`ENGINES`), in that order. ``startup_cpu_s``: the CPU of
+    every process of the cluster from its start through the warm-up campaign (imports, numba,
+    design): the fixed cost a campaign pays once."""
+    unknown = set(which) - set(ENGINES)
+    if unknown:
+        raise SystemExit(f"bench_evaluate: unknown engines {sorted(unknown)}; valid: {', '.join(ENGINES)}")
     c = campaign(runs)
     warm = campaign(4, seed=99)
     rows = []
-    with tempfile.TemporaryDirectory(prefix="cartpend_bench_eval_") as out:
-        evaluate.run_campaign(warm, out, workers=0, progress=False, figures=False, log=lambda m: None)
-    with tempfile.TemporaryDirectory(prefix="cartpend_bench_eval_") as out:
-        cpu0, started = _cpu(), time.perf_counter()
-        s = evaluate.run_campaign(c, out, workers=0, progress=False, figures=False, log=lambda m: None)
-        rows.append(_row("in process (no Dask)", 0, runs, time.perf_counter() - started, _cpu() - cpu0,
-                         s, 0.0))
+    for key in which:
+        w, lean, batch, name = ENGINES[key]
+        if key == "inproc":
+            with tempfile.TemporaryDirectory(prefix="cartpend_bench_eval_") as out:
+                cpu_w = _cpu()
+                evaluate.run_campaign(warm, out, workers=0, progress=False, figures=False,
+                                      log=lambda m: None)
+                warm_cpu = _cpu() - cpu_w
+            with tempfile.TemporaryDirectory(prefix="cartpend_bench_eval_") as out:
+                cpu0, started = _cpu(), time.perf_counter()
+                s = evaluate.run_campaign(c, out, workers=0, progress=False, figures=False,
+                                          log=lambda m: None)
+                rows.append(_row(name, 0, runs, time.perf_counter() - started, _cpu() - cpu0, s, 0.0,
+                                 startup_cpu=warm_cpu))
+        elif key == "cli2":
+            if not shutil.which("dask"):
+                continue
+            with ExternalCluster(2) as ext:
+                wall, cpu, s, idle, warm_cpu = _measure(c, warm, ext.address, ext.pids)
+                rows.append(_row(name, 2, runs, wall, cpu, s, ext.startup, idle,
+                                 ext.startup_cpu + warm_cpu))
+        else:
+            with _local_cluster(w, lean) as (cluster, client, pids, startup, startup_cpu):
+                wall, cpu, s, idle, warm_cpu = _measure(c, warm, cluster.scheduler_address, pids, batch)
+            rows.append(_row(name, w, runs, wall, cpu, s, startup, idle, startup_cpu + warm_cpu))
         print(rows[-1], flush=True)
-    for w, lean, batch, name in ((1, True, None, "LocalCluster 1"),
-                                 (2, True, None, "LocalCluster 2"),
-                                 (2, True, 1, "LocalCluster 2, 1 run per task"),
-                                 (2, False, None, "LocalCluster 2, Dask's default settings")):
-        with _local_cluster(w, lean) as (cluster, client, pids, startup):
-            wall, cpu, s, idle = _measure(c, warm, cluster.scheduler_address, pids, batch)
-        rows.append(_row(name, w, runs, wall, cpu, s, startup, idle))
-        print(rows[-1], flush=True)
-    if shutil.which("dask"):
-        with ExternalCluster(2) as ext:
-            wall, cpu, s, idle = _measure(c, warm, ext.address, ext.pids)
-            rows.append(_row("dask scheduler + 2 dask worker (CLI)", 2, runs, wall, cpu, s, ext.startup,
-                             idle))
-            print(rows[-1], flush=True)
     return rows
 
 
@@ -372,12 +398,13 @@ def big(runs: int, workers: int, rows: list[dict]) -> list[dict]:
 
 
 def run(runs: int = 200, big_runs: int = 1000, big_workers: int = 2, tables=("components", "engines",
-                                                                              "big")) -> dict:
+                                                                              "big"),
+        which=DEFAULT_ENGINES) -> dict:
     started = time.perf_counter()
     out = {"cores": os.cpu_count()}
     if "components" in tables:
         out["components"], _ = components()
-    rows = engines(runs) if "engines" in tables else []
+    rows = engines(runs, which) if "engines" in tables else []
     if rows:
         out["engines"] = rows
     if big_runs and "big" in tables:
@@ -398,10 +425,13 @@ if __name__ == "__main__":
     ap.add_argument("--big-workers", type=int, default=2, help="local workers of the big campaign")
     ap.add_argument("--tables", default="components,engines,big",
                     help="comma separated: components, engines, big (default all)")
+    ap.add_argument("--engines", default=",".join(DEFAULT_ENGINES),
+                    help=f"rows of the engines table, comma separated, of {', '.join(ENGINES)} "
+                         f"(default {','.join(DEFAULT_ENGINES)})")
     ap.add_argument("--json", type=Path, default=_ROOT / "bench" / "results" / "bench_evaluate.json",
                     help="also write the tables here (default bench/results/bench_evaluate.json)")
     a = ap.parse_args()
-    result = run(a.runs, a.big, a.big_workers, tuple(a.tables.split(",")))
+    result = run(a.runs, a.big, a.big_workers, tuple(a.tables.split(",")), tuple(a.engines.split(",")))
     print_result("bench_evaluate", result)
     a.json.parent.mkdir(parents=True, exist_ok=True)
     a.json.write_text(json.dumps(result, indent=1, default=str) + "\n")
