@@ -318,8 +318,8 @@ def _summarise(rows, keys):
 
 def run(runs: int | None = None, hogs=(0, 2), which=("baseline", "current"), driver=(False, True),
         duration: float | None = None, extras: bool = True, recovery_tries: int | None = None,
-        controller: str = "trajopt_swingup", recovery_controller: str = "replan_swingup",
-        rt_priority: int = 0) -> dict:
+        controller: str = "trajopt_swingup", recovery_controller: str = "trajopt_swingup",
+        rt_priority: int = 0, position_runs: int | None = None) -> dict:
     """Rows: baseline vs current node (nominal plant and driver, idle and with hogs), then with the current
     node a position-only driver at 200 Hz, and the recovery tries (controller restart with SIGKILL
     mid-swing, simulator reset under a running controller) with two hogs."""
@@ -353,7 +353,7 @@ def run(runs: int | None = None, hogs=(0, 2), which=("baseline", "current"), dri
                     print(json.dumps(rows[-1]), flush=True)
     extra_rows = []
     if extras:
-        for i in range(runs):
+        for i in range(runs if position_runs is None else position_runs):
             row = one("current", driver_seed=2000 + i, hogs=2, duration=duration, controller=controller,
                       position_only=True, extra_sim=["-p", "publish_rate:=200.0"])
             extra_rows.append({"case": "position-only 200 Hz driver", "hogs": 2, "run": i, **row})
@@ -383,13 +383,16 @@ def main(argv=None) -> int:
     ap.add_argument("--no-extras", action="store_true", help="skip the position-only and recovery rows")
     ap.add_argument("--tries", type=int, default=None, help="recovery tries per kind (default 10)")
     ap.add_argument("--controller", default="trajopt_swingup")
-    ap.add_argument("--recovery-controller", default="replan_swingup")
+    ap.add_argument("--recovery-controller", default="trajopt_swingup",
+                    help="the controller restarted / reset under (default: the lab default, which recovers "
+                         "through replan_swingup)")
+    ap.add_argument("--position-runs", type=int, default=None, help="position-only runs (default --runs)")
     ap.add_argument("--rt-priority", type=int, default=0,
                     help="SCHED_FIFO priority for both nodes (realtime_priority; 0: normal scheduling)")
     a = ap.parse_args(argv)
     res = run(a.runs, tuple(int(h) for h in a.hogs.split(",")), tuple(a.which.split(",")),
               tuple(d == "yes" for d in a.driver.split(",")), a.duration, not a.no_extras, a.tries,
-              a.controller, a.recovery_controller, a.rt_priority)
+              a.controller, a.recovery_controller, a.rt_priority, a.position_runs)
     sys.path.insert(0, str(HERE))
     from run_all import format_table
     print(format_table(res["summary"]))

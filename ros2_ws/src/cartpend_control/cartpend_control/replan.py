@@ -606,7 +606,8 @@ class ReplanSwingup(Controller):
             return
         self._request(k, x, why)
         self._message = (f"{why}: planning from the state predicted at "
-                         f"t + {self._n_latency * self.dt:.3f} s; holding (cart centring)")
+                         f"t + {(self._k_adopt - self._k_request) * self.dt:.3f} s; holding "
+                         f"({'damping the arms' if self._damping else 'cart centring'})")
 
     def _at_rest(self, x: np.ndarray) -> bool:
         """Is x within ``rest_entry`` of hanging at rest (where the cached rest plan starts)?"""
