@@ -165,29 +165,31 @@ def random_states(lab, runs: int = 30, seed: int = 11, t_final: float = 6.0) -> 
 MC_T_FINAL = 4.6
 
 
-def monte_carlo(lab, runs: int = 40, seed: int = 20251213, params=None, label="default") -> dict:
-    c = ReplanSwingup(lab, dict(params or {}), dt=DT, force_limit=LAB_FORCE, rail_length=LAB_RAIL)
-    rng = np.random.default_rng(seed)
-    ts, on_rail, replans = [], [], []
-    for _ in range(runs):
-        p = perturbed(lab, rng, 0.10)
-        c.plans.clear()
-        # 4.6 s as cartpend evaluate: a swing-up by 2.5 s (after a re-plan) and its 2 s hold fit in
-        x, f = closed_loop(p, c, MC_T_FINAL, force_limit=LAB_FORCE, rail=LAB_RAIL,
-                           noise=NOISE_SIGMA, delay=1, rng=rng)
-        ts.append(swingup_time(x))
-        on_rail.append(np.max(np.abs(x[:, 0])) < LAB_RAIL / 2)
-        replans.append(len(c.plans))
-    ts, on_rail = np.array(ts), np.array(on_rail)
-    ok = (ts <= 2.5) & on_rail
-    fin = ts[np.isfinite(ts)]
-    lo, hi = metrics.wilson_interval(int(ok.sum()), runs)
+def monte_carlo(lab, runs: int = 40, seed: int = 20251213, params=None, label="default",
+                workers: int = 0) -> dict:
+    """replan_swingup from hanging at rest under the bench's perturbations, through cartpend
+    evaluate's library (``workers`` local Dask workers; 0: this process). Stream ``sequential``:
+    one generator, each run's plant then its 4.6 s of noise, i.e. the draws of this function's
+    former loop, run for run. ``lab`` is the lab preset's plant, which the campaign loads itself."""
+    from cartpend_bringup import evaluate
+    # 4.6 s as cartpend evaluate: a swing-up by 2.5 s (after a re-plan) and its 2 s hold fit in
+    camp = evaluate.load_campaign(None, preset="lab", runs=runs, seed=seed, stream="sequential",
+                                  controllers=[{"name": "replan_swingup", "params": dict(params or {})}],
+                                  t_final=MC_T_FINAL, plant=0.10, noise=1.0, delay=1, initial="hanging",
+                                  within=2.5)
+    with tempfile.TemporaryDirectory(prefix="cartpend_bench_mc_") as out:
+        s = evaluate.run_campaign(camp, out, workers=workers, progress=False, figures=False,
+                                  log=lambda m: None)
+        _, rows = evaluate.read_runs(Path(out) / "runs.csv")
+    e = s["controllers"]["replan_swingup"]
+    c = evaluate.make_controller(camp, camp["controllers"][0])       # the design the runs used
+    lo, hi = e["success_rate_wilson95"]
     return {"design": label, "force_fraction": c.params["force_fraction"],
-            "plan_T_s": c.rest_solution.duration, "runs": runs, "success_rate": float(ok.mean()),
+            "plan_T_s": c.rest_solution.duration, "runs": runs, "success_rate": e["success_rate"],
             "wilson95": f"[{lo:.3f}, {hi:.3f}]",
-            "swingup_median_s": float(np.median(fin)) if fin.size else math.nan,
-            "swingup_p95_s": float(np.percentile(fin, 95)) if fin.size else math.nan,
-            "runs_with_replans": int(np.sum(np.array(replans) > 0))}
+            "swingup_median_s": e["swingup_time_median_s"] or math.nan,
+            "swingup_p95_s": e["swingup_time_p95_s"] or math.nan,
+            "runs_with_replans": sum(1 for r in rows if r["replans"] not in ("", "0"))}
 
 
 class RestPlanTracker:
