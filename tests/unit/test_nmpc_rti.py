@@ -236,6 +236,53 @@ def test_a_failed_qp_uses_the_previous_solution_then_faults(rti):
     rti.solver_failures = 0
 
 
+def test_an_ill_posed_qp_is_a_failed_solve_not_an_exception(rti):
+    # a diverged linearisation point gives non-finite QP data, which the QP solver refuses with an
+    # exception (seen in the Monte Carlo): counted as a failed solve, the previous plan's force
+    plan = rti.reference.plan
+    rti.reset(0.0, np.zeros(6))
+    rti(100 * DT, plan.x[100])
+    previous = rti.plan.copy()
+    real = rti._feedback.call
+
+    def ill_posed():
+        raise RuntimeError("Ill-posed problem detected: LBA[8] <= UBA[8] was violated")
+
+    rti._feedback.call = ill_posed
+    failures = rti.solver_failures
+    try:
+        assert rti(101 * DT, plan.x[101]) == pytest.approx(previous[1])
+        assert rti.solver_failures == failures + 1 and "failed" in rti.status().message
+    finally:
+        rti._feedback.call = real
+    rti.solver_failures = failures
+
+
+def test_diverged_qp_data_never_reach_the_qp_solver(rti, monkeypatch):
+    # data beyond _DIVERGED (a blown-up prediction) fail the solve before the QP solver sees them
+    # (qpOASES stopped writing any result after 1e18, for the rest of the process); a feedback
+    # Function that writes nothing is replaced, and control resumes
+    plan = rti.reference.plan
+    rti.reset(0.0, np.zeros(6))
+    rti(100 * DT, plan.x[100])
+    previous = rti.plan.copy()
+    failures = rti.solver_failures
+    calls = []
+    real = rti._feedback.call
+    rti._feedback.call = lambda: calls.append(1) or real()
+    monkeypatch.setattr(rti_module, "_DIVERGED", 1.0)
+    assert rti(101 * DT, plan.x[101]) == pytest.approx(previous[1])
+    assert calls == [] and rti.solver_failures == failures + 1
+    monkeypatch.setattr(rti_module, "_DIVERGED", 1e12)
+    rti._feedback.call = lambda: None                       # a Function that no longer runs
+    rti(102 * DT, plan.x[102])
+    assert rti.solver_failures == failures + 2
+    assert rti._feedback.call is not None and rti._feedback.fn is not None
+    u = rti(103 * DT, plan.x[103])                            # the new Function: a good solve
+    assert rti.last_solve.ok and math.isfinite(u) and rti.solver_failures == failures + 2
+    rti.solver_failures = failures
+
+
 def test_deviation_fault_is_latched_until_reset(rti):
     rti.reset(0.0, np.zeros(6))
     x = rti.reference.plan.x[50] + [0.0, 1.5, 0.0, 0.0, 0.0, 0.0]

@@ -129,9 +129,15 @@ def test_planner_refuses_what_cannot_be_planned():
 # ---- replan_swingup ---------------------------------------------------------------------------
 
 @pytest.fixture(scope="module")
-def ctrl(tmp_path_factory):
+def rest_cache(tmp_path_factory):
+    """The cache directory that holds the default rest plan once ``ctrl`` is built."""
+    return tmp_path_factory.mktemp("replan_cache")
+
+
+@pytest.fixture(scope="module")
+def ctrl(rest_cache):
     with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("CARTPEND_CACHE_DIR", str(tmp_path_factory.mktemp("replan_cache")))
+        mp.setenv("CARTPEND_CACHE_DIR", str(rest_cache))
         c = ReplanSwingup(LAB, {}, dt=DT, force_limit=FORCE, rail_length=RAIL)
         assert not c.loaded_from_cache
         again = ReplanSwingup(LAB, {}, dt=DT, force_limit=FORCE, rail_length=RAIL)
@@ -166,6 +172,37 @@ def test_swing_up_from_rest_along_the_cached_minimum_time_plan(ctrl):
     assert ts <= T + 0.05                           # measured 0.90 s
     assert np.max(np.abs(tr.x[:, 0])) < 0.45 and np.max(np.abs(tr.force)) <= FORCE
     assert ctrl.status().phase == "balance" and ctrl.plans == []
+
+
+def test_nmpc_rti_tracks_the_minimum_time_rest_plan_within_the_force_limit(ctrl, rest_cache,
+                                                                          monkeypatch):
+    """nmpc_rti with ``reference: mintime``: its nominal is replan_swingup's rest plan (the same
+    TVLQR samples and cost-to-go), and on the nominal plant (RK4 1 kHz, end stops) it swings up
+    along it (criterion: swingup_criterion.py) within the hard force bound, one SQP step a period."""
+    from cartpend_control.nmpc_rti import NMPCRTI
+
+    monkeypatch.setenv("CARTPEND_CACHE_DIR", str(rest_cache))     # the rest plan ctrl solved
+    c = NMPCRTI(LAB, {"nmpc_rti.reference": "mintime", "nmpc_rti.compiled": False}, dt=DT,
+                force_limit=FORCE, rail_length=RAIL)
+    assert c.reference.loaded_from_cache
+    assert np.array_equal(c.reference.plan.x, ctrl.rest_plan.x)
+    assert np.array_equal(c.reference.plan.P, ctrl.rest_plan.P)
+    T = ctrl.rest_solution.duration
+    steps = []
+
+    def law(t, x):
+        u = c(t, x)
+        steps.append(c.last_solve.iterations)
+        return u
+
+    c.reset(0.0, np.zeros(6))
+    tr = closed_loop(law, np.zeros(6), T + 2.2)
+    assert swingup_time(tr.t, tr.x) <= T + 0.05                     # measured 0.905 s (T 0.925 s)
+    assert np.max(np.abs(tr.force)) <= FORCE and np.max(np.abs(tr.x[:, 0])) < 0.45
+    assert c.status().phase == "balance" and c.solver_failures == 0
+    assert set(steps[1:]) == {1}
+    with pytest.raises(ParameterError, match="nmpc_rti.reference must be one of trajopt.*mintime"):
+        NMPCRTI(LAB, {"nmpc_rti.reference": "plan"}, dt=DT, force_limit=FORCE, rail_length=RAIL)
 
 
 @pytest.fixture(scope="module")

@@ -68,7 +68,7 @@ from cartpend_sim.model.params import PlantParams
 from .base import Controller, Param, ParameterError
 from .tvlqr import state_error
 
-__all__ = ["NMPC", "PROBLEM_PARAMS", "SolveInfo", "TrackingMPC", "rk4_flow"]
+__all__ = ["MintimeReference", "NMPC", "PROBLEM_PARAMS", "SolveInfo", "TrackingMPC", "rk4_flow"]
 
 _ACCEPTED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 #: s, the longest RK4 step of the prediction (the fastest upright mode of lab is 16.7 1/s:
@@ -117,7 +117,46 @@ PROBLEM_PARAMS = {
                      "transport): the problem starts from the state predicted that far ahead "
                      "under the force already acting; 0 in lockstep; < the control period",
                      low=0.0),
+    "reference": Param("trajopt", "", "the nominal tracked: trajopt (trajopt_swingup's, configured by "
+                       "trajopt_swingup.*) or mintime (replan_swingup's minimum-time plan from hanging "
+                       "at rest, configured by replan_swingup.*: force_fraction, rail_margin, cart_end, "
+                       "...)", kind="str", choices=("trajopt", "mintime")),
 }
+
+
+class MintimeReference:
+    """The minimum-time plan from hanging at rest of ``replan_swingup`` (its cached rest plan and
+    TVLQR, :mod:`cartpend_control.replan`) with the interface of ``trajopt_swingup`` that
+    :class:`TrackingMPC` uses: ``plan``, ``solution``, ``params`` (``q``, ``r``), ``reset``,
+    ``status`` (phase ``balance`` when reset near upright, else ``swingup``)."""
+
+    def __init__(self, plant: PlantParams, params: Mapping[str, Any], *, dt: float,
+                 force_limit: float, rail_length: float | None = None):
+        from .replan import ReplanSwingup
+
+        self.source = ReplanSwingup(plant, params, dt=dt, force_limit=force_limit,
+                                    rail_length=rail_length)
+        self.params = self.source.params
+        self.solution = self.source.rest_solution
+        self.plan = self.source.rest_plan
+        self.loaded_from_cache = self.source.loaded_from_cache
+        self.x_final = self.solution.x[-1].copy()
+        self._phase, self._message = "swingup", ""
+
+    def reset(self, t0: float, x0: np.ndarray) -> None:
+        e_up = state_error(np.asarray(x0, dtype=float), self.x_final)
+        if np.all(np.abs(e_up[1:3]) < 0.2) and np.all(np.abs(e_up[3:]) < 0.5):
+            self._phase, self._message = "balance", "started near upright: balancing"
+            return
+        self._phase, self._message = "swingup", ""
+        e0 = state_error(x0, self.plan.x[0])
+        if np.max(np.abs(e0)) > 0.05:
+            self._message = (f"x0 differs from the minimum-time plan's start (hanging at rest) by up "
+                             f"to {np.max(np.abs(e0)):.3g} (m, rad, m/s, rad/s)")
+
+    def status(self):
+        from .base import ControllerStatus
+        return ControllerStatus("replan_swingup", self._phase, 0.0, False, self._message)
 
 
 class TrackingMPC(Controller):
@@ -158,8 +197,9 @@ class TrackingMPC(Controller):
             if not self.rail_half > 0:
                 raise ParameterError(f"{self.name}.rail_margin ({pr['rail_margin']:g} m) must be "
                                      f"< rail_length / 2 = {0.5 * self.rail_length:g} m")
-        self.reference = TrajoptSwingup(plant, params, dt=self.dt, force_limit=self.force_limit,
-                                        rail_length=self.rail_length)
+        source = MintimeReference if pr["reference"] == "mintime" else TrajoptSwingup
+        self.reference = source(plant, params, dt=self.dt, force_limit=self.force_limit,
+                                rail_length=self.rail_length)
         ref = self.reference
         self._Q = np.diag(ref.params["q"])
         self._R = float(ref.params["r"])

@@ -73,6 +73,11 @@ _SLACK_HESSIAN = 1e-3
 _FEASIBILITY_TOL = 1e-6
 #: cold start: SQP steps end once the largest step (N, m, rad, m/s, rad/s) is below this
 _CONVERGED_STEP = 1e-9
+#: QP data beyond this magnitude come from a diverged linearisation point (arms spinning far from
+#: the reference, the RK4 prediction blown up; measured largest entry along the nominal swing-up
+#: 2.8e6, in failed Monte Carlo runs 1.3e7): a failed solve, never handed to the QP solver
+#: (qpOASES stopped working for good after data of 1e18)
+_DIVERGED = 1e12
 #: bump when the generated code changes for reasons the source hash does not see
 CODE_VERSION = "nmpc_rti/1"
 
@@ -189,10 +194,13 @@ class NMPCRTI(TrackingMPC):
         self._dXr, self._dUr = F(6, N), F(N)
         self._prepare = _Buffered(prepare, [self._X, self._U, self._Xr, self._Ur, self._P,
                                             self._shift], [self._Xb, self._Ub] + self._qp)
-        self._feedback = _Buffered(feedback, [self._x0, self._Xb, self._Ub] + self._qp
-                                   + [self._dXr, self._dUr], [self._X, self._U, self._ok, self._step])
+        self._bind_feedback(feedback)
         self.reset(0.0, np.zeros(6))
         self._t0 = None          # until reset() is called, the first call resets at its own t and x
+
+    def _bind_feedback(self, feedback) -> None:
+        self._feedback = _Buffered(feedback, [self._x0, self._Xb, self._Ub] + self._qp
+                                   + [self._dXr, self._dUr], [self._X, self._U, self._ok, self._step])
 
     # -- the two Functions -----------------------------------------------
     def _build(self):
@@ -327,6 +335,13 @@ class NMPCRTI(TrackingMPC):
         self._s_prep = self._s_sol = None
         self.last_solve: RTIInfo | None = None
 
+    def _finite(self) -> bool:
+        """Are the state and the prepared QP's data finite?  The QP solver must never see a NaN: a
+        qpOASES that was handed one kept returning the linearisation point afterwards (seen: every
+        later run of a Monte Carlo at the feed-forward alone), so such a solve fails before it."""
+        return bool(np.isfinite(self._x0).all() and np.isfinite(self._Ub).all()
+                    and all(np.isfinite(a).all() and np.abs(a).max() < _DIVERGED for a in self._qp))
+
     def _prepare_at(self, s: float, shift: bool) -> None:
         j = int(math.floor(s + 1e-9))
         frac = s - j if s - j > 1e-6 else 0.0
@@ -375,7 +390,23 @@ class NMPCRTI(TrackingMPC):
                 self._prepare_at(s, shift=False)
                 self._dXr[...] = 0.0
                 self._dUr[...] = 0.0
-            self._feedback.call()
+            try:
+                if not self._finite():
+                    raise RuntimeError("non-finite or diverged QP data")
+                self._step[0] = math.nan
+                self._feedback.call()
+                if math.isnan(self._step[0]):
+                    # the Function wrote nothing: its QP solver's memory is broken (seen after
+                    # qpOASES met data of 1e18); a new QP solver and feedback Function
+                    self._bind_feedback(self._build()[1])
+                    raise RuntimeError("the feedback did not run")
+            except RuntimeError:
+                # the QP solver refuses ill-posed data (a non-finite bound or gradient: the
+                # linearisation point's RK4 prediction diverged, e.g. arms spinning far from the
+                # reference): a failed solve like any other
+                ok = False
+                done += 1
+                break
             done += 1
             step = float(self._step[0])
             if not self._ok[0]:
@@ -393,7 +424,8 @@ class NMPCRTI(TrackingMPC):
             self.solver_failures += 1
             self._failures_in_row += 1
             solver = self.params["qp_solver"]
-            if not self._warm or self._failures_in_row >= self.params["max_failures"]:
+            if not self._warm or self._failures_in_row >= self.params["max_failures"] \
+                    or not math.isfinite(float(self._Ub[0])):
                 self._phase = "fault"
                 self._message = (f"QP ({solver}) failed ({self._failures_in_row} failed solve(s) "
                                  f"in a row, {self.name}.max_failures = "
