@@ -362,6 +362,48 @@ def leaderboard(lab, t_min_s: float) -> list[dict]:
     return rows
 
 
+#: the rail assumed for the handout's minimum force (the issue's independent computation: +-2 m)
+HANDOUT_RAIL = 4.0
+
+
+def handout_min_force(forces=(10e3, 12e3, 15e3, 20e3, 30e3), rail_length: float = HANDOUT_RAIL,
+                      intervals: int = 60, time_guesses=(3.0, 5.0, 8.0), max_time: float = 12.0) -> list:
+    """The handout preset (200 kg cart, joint damping 10 N m s/rad): for each force limit, does the
+    minimum-time planner find a swing-up from hanging at rest with the rail at +-rail_length / 2
+    (no margins, cart free, both ends q3 = 0 and the elbow a turn round)?  Guesses: the straight
+    line, both counter-swings and 4 bang-bang rollouts, for each time guess in turn until one
+    converges.  The first force of the ladder that converges is the planner's minimum (to the
+    ladder's step)."""
+    from cartpend_sim.model.params import PlantParams
+    handout = PlantParams()
+    rows = []
+    for F in forces:
+        planner = MinTimePlanner(handout, force_limit=F, intervals=intervals, effort_weight=1e-3,
+                                 max_iter=500)
+        started = time.perf_counter()
+        sol, errors = None, []
+        for tg in time_guesses:
+            try:
+                sol = planner.solve(np.zeros(6), rail_length=rail_length,
+                                    ends=[(math.pi, 0.0), (math.pi, -2 * math.pi)],
+                                    guesses=("straight", "swing-", "swing+"), rollouts=4,
+                                    rollout_samples=512, seed=1, time_guess=tg, max_time=max_time)
+                break
+            except TrajectoryOptimizationError as exc:
+                errors.append(f"{tg:g} s: {exc.status}")
+        row = {"force_limit_N": F, "rail_m": f"+-{rail_length / 2:g}", "found": sol is not None,
+               "wall_s": time.perf_counter() - started, "intervals": intervals}
+        if sol is not None:
+            rep = sol.settings["report"]
+            row.update({"T_s": sol.duration, "end_q2_q3": str(np.round(rep["end"], 3)),
+                        "peak_force_N": rep["peak_force"], "peak_abs_q1_m": rep["peak_cart"]})
+        else:
+            row["tries"] = "; ".join(errors)
+        rows.append(row)
+        print(row, flush=True)
+    return rows
+
+
 def run(tables=None) -> dict:
     # make bench runs the tables of a few minutes; the Monte Carlo (about 70 s per run at a load of
     # 6-15 on the 2 cores: re-plans) and the trade-off only when named, or with
@@ -387,6 +429,8 @@ def run(tables=None) -> dict:
                 out["monte_carlo"] = [monte_carlo(lab)]
             if "tradeoff" in tables:
                 out["tradeoff"] = tradeoff(lab, png=_ROOT / "docs" / "planner_tradeoff.png", t_min_s=t_min_s)
+            if "handout" in tables:
+                out["handout_min_force"] = handout_min_force()
             if "leaderboard" in tables:
                 out["leaderboard"] = leaderboard(lab, t_min_s)
         finally:
