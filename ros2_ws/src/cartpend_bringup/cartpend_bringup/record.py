@@ -49,46 +49,6 @@ HANDOFF_PERIOD = 0.02
 FINAL_DRAIN = 5.0
 #: an MCAP message record's opcode, length, channel id, sequence, log time and publish time
 _MCAP_MESSAGE = struct.Struct("<BQHIQQ")
-#: bytes of UDP receive buffer `cartpend record` asks for (the kernel caps it at net.core.rmem_max): the
-#: default 208 KiB holds only about 150 datagrams, 40 ms of the soak's 3.7 kHz, and a datagram the kernel
-#: drops from a full buffer is lost for good once a keep-last-10 publisher has overwritten it
-RECEIVE_BUFFER = 4 * 2**20
-_FASTDDS_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
-<dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
-  <profiles>
-    <transport_descriptors>
-      <transport_descriptor>
-        <transport_id>cartpend_record_udp</transport_id>
-        <type>UDPv4</type>
-        <receiveBufferSize>{size}</receiveBufferSize>
-      </transport_descriptor>
-    </transport_descriptors>
-    <participant profile_name="cartpend_record" is_default_profile="true">
-      <rtps>
-        <userTransports><transport_id>cartpend_record_udp</transport_id></userTransports>
-        <useBuiltinTransports>false</useBuiltinTransports>
-      </rtps>
-    </participant>
-  </profiles>
-</dds>
-"""
-
-
-def deep_receive_buffer(size: int = RECEIVE_BUFFER, directory=None):
-    """Before rclpy.init: make this process's Fast DDS participant receive over UDPv4 with a ``size``-byte
-    socket buffer (a default XML profile); returns the profile's path, or None when nothing was changed
-    (another RMW than Fast DDS, or the user gave a Fast DDS profile file of their own)."""
-    if os.environ.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp") != "rmw_fastrtps_cpp":
-        return None
-    if os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE") or os.environ.get("FASTDDS_DEFAULT_PROFILES_FILE"):
-        return None
-    import tempfile
-
-    fd, name = tempfile.mkstemp(prefix="cartpend_record_", suffix=".xml", dir=directory)
-    with os.fdopen(fd, "w") as f:
-        f.write(_FASTDDS_PROFILE.format(size=int(size)))
-    os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = name
-    return name
 
 
 def _partial(path: pathlib.Path) -> pathlib.Path:
@@ -824,15 +784,6 @@ def main(argv: list[str]) -> int:
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
         parser.error(f"--duration must be > 0 s and finite, got {args.duration}")
     msgdefs.ensure_localhost_discovery()
-    profile = deep_receive_buffer()
-    try:
-        return _record_main(args)
-    finally:
-        if profile is not None:
-            os.unlink(profile)
-
-
-def _record_main(args) -> int:
     import rclpy
     from rclpy.signals import SignalHandlerOptions
 
