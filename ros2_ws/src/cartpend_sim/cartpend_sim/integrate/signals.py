@@ -36,6 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..schema import Param
+
 __all__ = [
     "ForceSignal",
     "Constant",
@@ -45,6 +47,7 @@ __all__ = [
     "Samples",
     "parse_force_spec",
     "FORCE_SPEC_HELP",
+    "SIGNAL_PARAMS",
 ]
 
 #: One-line summary of the SPEC grammar, for error messages and --help.
@@ -55,13 +58,24 @@ FORCE_SPEC_HELP = (
 )
 
 
-def _finite(name: str, value, unit: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise ValueError(f"{name} must be a number in {unit}, got {value!r}")
-    v = float(value)
-    if not math.isfinite(v):
-        raise ValueError(f"{name} must be a finite number in {unit}, got {value!r}")
-    return v
+#: The values of each kind of signal as entries of the parameter schema (unit, rule; the default None marks
+#: a required key): the constructors and ``parse_force_spec`` check them with its one validator.
+SIGNAL_PARAMS: dict[str, dict[str, Param]] = {
+    "constant": {"value": Param(None, "N", "the force")},
+    "step": {"value": Param(None, "N", "the force from the step on"), "time": Param(None, "s", "time of the step")},
+    "sine": {"amplitude": Param(None, "N", "amplitude"), "omega": Param(None, "rad/s", "angular frequency"),
+             "phase": Param(0.0, "rad", "phase at t = 0")},
+    "chirp": {"amplitude": Param(None, "N", "amplitude"),
+              "f0": Param(None, "Hz", "frequency at t = 0", low=0.0),
+              "f1": Param(None, "Hz", "frequency at t = duration", low=0.0),
+              "duration": Param(None, "s", "length of the sweep", low=0.0, low_open=True)},
+}
+
+
+def _check_fields(signal, kind: str) -> None:
+    """Replace each value of a (frozen) signal by its entry's checked value (ParameterError names it)."""
+    for name, spec in SIGNAL_PARAMS[kind].items():
+        object.__setattr__(signal, name, spec.check(f"{kind} {name}", getattr(signal, name)))
 
 
 class ForceSignal:
@@ -94,7 +108,7 @@ class Constant(ForceSignal):
     value: float
 
     def __post_init__(self):
-        object.__setattr__(self, "value", _finite("constant force value", self.value, "N"))
+        _check_fields(self, "constant")
 
     def _scalar(self, t):
         return self.value
@@ -112,8 +126,7 @@ class Step(ForceSignal):
     discontinuities: tuple[float, ...] = field(init=False, default=())
 
     def __post_init__(self):
-        object.__setattr__(self, "value", _finite("step force value", self.value, "N"))
-        object.__setattr__(self, "time", _finite("step time", self.time, "s"))
+        _check_fields(self, "step")
         object.__setattr__(self, "discontinuities", (self.time,))
 
     def _scalar(self, t):
@@ -132,9 +145,7 @@ class Sine(ForceSignal):
     phase: float = 0.0
 
     def __post_init__(self):
-        object.__setattr__(self, "amplitude", _finite("sine amplitude", self.amplitude, "N"))
-        object.__setattr__(self, "omega", _finite("sine omega", self.omega, "rad/s"))
-        object.__setattr__(self, "phase", _finite("sine phase", self.phase, "rad"))
+        _check_fields(self, "sine")
 
     def _scalar(self, t):
         return self.amplitude * math.sin(self.omega * t + self.phase)
@@ -159,17 +170,8 @@ class Chirp(ForceSignal):
     discontinuities: tuple[float, ...] = field(init=False, default=())
 
     def __post_init__(self):
-        object.__setattr__(self, "amplitude", _finite("chirp amplitude", self.amplitude, "N"))
-        for name in ("f0", "f1"):
-            v = _finite(f"chirp {name}", getattr(self, name), "Hz")
-            if v < 0:
-                raise ValueError(f"chirp {name} must be >= 0 Hz, got {v!r}")
-            object.__setattr__(self, name, v)
-        d = _finite("chirp duration", self.duration, "s")
-        if not d > 0:
-            raise ValueError(f"chirp duration must be > 0 s, got {d!r}")
-        object.__setattr__(self, "duration", d)
-        object.__setattr__(self, "discontinuities", (d,))
+        _check_fields(self, "chirp")
+        object.__setattr__(self, "discontinuities", (self.duration,))
 
     def phase(self, t):
         """phi(t) = 2 pi (f0 t + (f1 - f0) t^2 / (2 T)), rad."""
@@ -267,13 +269,7 @@ class Samples(ForceSignal):
         return cls(ts, fs, source=str(path))
 
 
-# name -> (class, required keys, optional keys with defaults)
-_KINDS = {
-    "constant": (Constant, ("value",), {}),
-    "step": (Step, ("value", "time"), {}),
-    "sine": (Sine, ("amplitude", "omega"), {"phase": 0.0}),
-    "chirp": (Chirp, ("amplitude", "f0", "f1", "duration"), {}),
-}
+_CLASSES = {"constant": Constant, "step": Step, "sine": Sine, "chirp": Chirp}
 
 
 def parse_force_spec(spec: str) -> ForceSignal:
@@ -301,9 +297,11 @@ def parse_force_spec(spec: str) -> ForceSignal:
         if not path:
             raise ValueError(f"force SPEC {spec!r}: csv needs a file name, as in csv:PATH")
         return Samples.from_csv(path)
-    if kind not in _KINDS:
+    if kind not in _CLASSES:
         raise ValueError(f"unknown force kind {kind!r} in SPEC {spec!r}; allowed: {FORCE_SPEC_HELP}")
-    cls, required, optional = _KINDS[kind]
+    entries = SIGNAL_PARAMS[kind]
+    required = [k for k, p in entries.items() if p.default is None]
+    optional = {k: p.default for k, p in entries.items() if p.default is not None}
     allowed = ", ".join(list(required) + [f"{k} (optional)" for k in optional])
     values: dict[str, float] = {}
     for item in rest.split(",") if rest.strip() else []:
@@ -325,6 +323,7 @@ def parse_force_spec(spec: str) -> ForceSignal:
     missing = [k for k in required if k not in values]
     if missing:
         raise ValueError(f"force SPEC {spec!r}: missing {', '.join(missing)}; {kind} takes {allowed}")
-    for k, v in optional.items():
-        values.setdefault(k, v)
-    return cls(**values)
+    try:
+        return _CLASSES[kind](**values)     # the entries' rules (f0 >= 0 Hz, duration > 0 s, ...)
+    except ValueError as exc:
+        raise ValueError(f"force SPEC {spec!r}: {exc}") from None
