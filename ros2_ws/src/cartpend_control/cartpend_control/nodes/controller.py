@@ -134,6 +134,9 @@ def _make_node_class():
         given_names : iterable of str
             Parameter names given on the command line (``main`` passes them): an unknown ``plant.*`` name
             among them, or among ``parameter_overrides``, is an error.
+        own_names : iterable of str
+            The names given to this node alone (``given_names(..., shared=False)``): any it does not have
+            is an error.
         **kwargs
             Passed to ``rclpy.node.Node`` (``context``, ``parameter_overrides``, ``namespace``, ...).
 
@@ -143,12 +146,15 @@ def _make_node_class():
             If a parameter is invalid (the message names it and the rule); the node is destroyed.
         """
 
-        def __init__(self, node_name: str = "controller", given_names=(), **kwargs):
+        def __init__(self, node_name: str = "controller", given_names=(), own_names=(), **kwargs):
             given = [*given_names, *(p.name for p in kwargs.get("parameter_overrides") or ())]
             super().__init__(node_name, **kwargs)
             try:
                 try:
                     self._declare_parameters(given)
+                    # names given to this node alone (its own params-file section): a typo there
+                    self._params.refuse_unknown([n for n in own_names if not self.has_parameter(n)], "",
+                                                "controller")
                 except ParameterError as exc:
                     raise ControllerConfigError(str(exc)) from None
                 self._configure()
@@ -611,7 +617,8 @@ def main(args: list[str] | None = None) -> int:
     sys.setswitchinterval(0.001)
     try:
         from cartpend_sim.nodes.ros_params import given_names
-        node = node_class()(given_names=given_names("controller", args))
+        node = node_class()(given_names=given_names("controller", args),
+                            own_names=given_names("controller", args, shared=False))
         node.apply_realtime_priority()
         executor = make_executor()
         executor.add_node(node)

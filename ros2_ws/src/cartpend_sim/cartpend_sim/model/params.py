@@ -225,7 +225,8 @@ def _flatten(d: Mapping[str, Any], base: str, out: dict[str, Any], where: str) -
             out[key] = v
 
 
-def load_ros_params(path: str | Path, node_names: Iterable[str] = (), *, missing_ok: bool = False) -> dict[str, Any]:
+def load_ros_params(path: str | Path, node_names: Iterable[str] = (), *, missing_ok: bool = False,
+                    shared: bool = True) -> dict[str, Any]:
     """Read a standard ROS 2 parameter YAML file into a flat dict.
 
     The file maps node names (or ``/**``; ``/**/name`` is read as ``name``) to
@@ -233,7 +234,8 @@ def load_ros_params(path: str | Path, node_names: Iterable[str] = (), *, missing
     nested dictionaries become dotted names (``plant: {cart_mass: 1}`` gives
     ``plant.cart_mass``).  The ``/**`` section is read first, then each name
     in ``node_names`` (with or without a leading ``/``) overrides it.  A file with none of these
-    sections is an error unless ``missing_ok`` (then the result is empty).
+    sections is an error unless ``missing_ok`` (then the result is empty).  ``shared=False`` leaves the
+    ``/**`` section out: the names a file gives these nodes alone.
 
     Raises
     ------
@@ -259,7 +261,7 @@ def load_ros_params(path: str | Path, node_names: Iterable[str] = (), *, missing
     for k, v in doc.items():    # "/simulator", "simulator" and "/**/simulator" all name the node simulator
         key = str(k).lstrip("/") or "**"
         sections[key[3:] if key.startswith("**/") else key] = v
-    wanted = ["**"] + [n.lstrip("/") for n in node_names]
+    wanted = ["**"] * shared + [n.lstrip("/") for n in node_names]
     out: dict[str, Any] = {}
     found = False
     for name in wanted:

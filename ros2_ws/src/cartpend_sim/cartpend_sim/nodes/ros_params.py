@@ -69,9 +69,10 @@ def descriptor(name: str, spec: Param) -> ParameterDescriptor:
     return d
 
 
-def given_names(node_name: str, args: list[str] | None = None) -> list[str]:
+def given_names(node_name: str, args: list[str] | None = None, *, shared: bool = True) -> list[str]:
     """The parameter names the command line gives node ``node_name``: ``-p name:=value`` (and
-    ``-p node_name:name:=value``) and the ``/**`` and ``node_name`` sections of each ``--params-file``.
+    ``-p node_name:name:=value``) and the ``/**`` and ``node_name`` sections of each ``--params-file``
+    (``shared=False``: without the ``/**`` sections, i.e. the names meant for this node alone).
 
     rclpy has no public accessor for a node's parameter overrides; the nodes use this (and their
     ``parameter_overrides`` argument) only to refuse names they do not know under their own prefixes
@@ -95,7 +96,7 @@ def given_names(node_name: str, args: list[str] | None = None) -> list[str]:
                 names.append(name)
         elif inside and tok == "--params-file" and i + 1 < len(argv):
             i += 1
-            names.extend(load_ros_params(argv[i], [node_name], missing_ok=True))
+            names.extend(load_ros_params(argv[i], [node_name], missing_ok=True, shared=shared))
         i += 1
     return names
 

@@ -96,6 +96,9 @@ class Simulator(Node):
     given_names : iterable of str
         Parameter names given on the command line (:func:`ros_params.given_names`; ``main`` passes
         them): an unknown ``plant.*`` name among them, or among ``parameter_overrides``, is an error.
+    own_names : iterable of str
+        The names given to this node alone (``given_names(..., shared=False)``: ``-p`` and its own section
+        of each params file, not ``/**``): any that the node does not have is an error.
     **kwargs
         Passed to ``rclpy.node.Node`` (e.g. ``context``, ``parameter_overrides``, ``namespace``).
 
@@ -105,7 +108,7 @@ class Simulator(Node):
         On invalid or unknown start-up parameters (the message says which and what is allowed).
     """
 
-    def __init__(self, given_names=(), **kwargs):
+    def __init__(self, given_names=(), own_names=(), **kwargs):
         given = [*given_names, *(p.name for p in kwargs.get("parameter_overrides") or ())]
         # Only the simulator's own parameters are declared (typed, from the schema); undeclared names reach
         # _on_set_parameters, which refuses them naming the valid ones (rclpy's own refusal would be
@@ -119,6 +122,8 @@ class Simulator(Node):
         self.sched_fifo_granted = False
         plant, config = self._declare_and_read_parameters()
         self._params.refuse_unknown(given, PLANT_PREFIX, "plant")
+        # own_names: the names given to this node alone (its own section of a params file: a typo there)
+        self._params.refuse_unknown([n for n in own_names if not self.has_parameter(n)], "", "simulator")
         self.core = SimCore(plant, config)
         c = config
         self._lockstep = c.mode == "lockstep"
@@ -873,7 +878,8 @@ def main(args=None) -> int:
         return 2
     node = executor = None
     try:
-        node = Simulator(given_names(NODE_NAME, args))   # first: the executor's threads inherit a realtime_priority
+        # first: the executor's threads inherit a realtime_priority
+        node = Simulator(given_names(NODE_NAME, args), given_names(NODE_NAME, args, shared=False))
         executor = make_executor()
         executor.add_node(node)
         _prioritise_threads(node)
