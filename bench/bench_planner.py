@@ -1,8 +1,8 @@
 """Figures of the minimum-time planner (mintime) and replan_swingup (issue 11 items 1, 2, 3, 5).
 
 Run through ``bench/run_all.py`` (``make bench``) or alone: ``python bench/bench_planner.py [TABLE ...]``
-(tables: t_min, nominal, random_states, monte_carlo, tradeoff, leaderboard; default all but
-monte_carlo and tradeoff, which take hours on the shared 2 cores: name them, or set
+(tables: t_min, nominal, random_states, monte_carlo, tradeoff, handout, leaderboard; default all but
+monte_carlo, tradeoff and handout, which take hours on the shared 2 cores: name them, or set
 CARTPEND_BENCH_PLANNER_FULL=1).
 Nothing here is a test.  Conventions of bench/bench_trajopt.py: RK4 at 1 kHz with the rail end stops,
 200 Hz control with the force held; Monte Carlo: every nonzero plant parameter within +-10 %, the
@@ -27,6 +27,9 @@ monte_carlo
 tradeoff
     Swing-up time (nominal) and Monte Carlo success against the force headroom (force_fraction);
     writes docs/planner_tradeoff.png.
+handout
+    The handout preset (200 kg cart, joint damping 10 N m s/rad), rail +-2 m: does the planner find a
+    swing-up from rest at each force limit of a ladder (handout_min_force; only when named: hours).
 leaderboard
     RealAIGym leaderboard figures (cartpend_control.metrics.run_metrics) of every swing-up
     controller on nominal lab from rest, with the ratio of the swing-up time to T_min.
