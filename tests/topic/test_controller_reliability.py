@@ -75,7 +75,8 @@ def test_missed_states_are_reported_in_controller_status_and_diagnostics(ros_con
                    and f"{missed} joint_states missed" in st.message
                    for d in diags for v, st in values(d))
     assert ros_context.spin_until(executor, lambda: any(s.states_missed == missed for s in status), timeout_sec=30.0)
-    assert ros_context.spin_until(executor, warned, timeout_sec=30.0), [st.message for d in diags for _, st in values(d)]
+    assert ros_context.spin_until(executor, warned, timeout_sec=30.0), [
+        st.message for d in diags for _, st in values(d)]
     assert all(s.states_missed in (0, missed) for s in status)
     # the level describes the time since the last report: a report with no new gap is not a WARN for it
     n = len(diags)
