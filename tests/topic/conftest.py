@@ -43,8 +43,9 @@ def multiproc_env(monkeypatch) -> dict:
 
     A copy of ``os.environ`` with ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` (processes on this machine
     find each other, nothing leaves loopback), a ``ROS_DOMAIN_ID`` reserved for this test (locked against
-    other test runs, empty of other nodes when reserved, never 0) and the session's ``CARTPEND_CACHE_DIR``.  For the test's duration this process too runs with LOCALHOST (a probe context
-    it initialises finds the subprocesses) and ``ROS_DOMAIN_ID`` set to the reserved id.
+    other test runs, empty of other nodes when reserved, never 0) and the session's ``CARTPEND_CACHE_DIR``.
+    For the test's duration this process too runs with LOCALHOST (a probe context it initialises finds the
+    subprocesses) and ``ROS_DOMAIN_ID`` set to the reserved id.
     All processes started with it share the domain; use ``isolation.next_domain_id(check_graph=True)``
     for another.
     """
