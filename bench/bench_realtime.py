@@ -307,7 +307,7 @@ def _summarise(rows, keys):
         row = dict(zip(keys, k))
         row["success"] = f"{sum(bool(r['success']) for r in sel)}/{len(sel)}"
         rec = [r["recovered_s"] for r in sel if r.get("recovered_s") is not None and r["recovered_s"] <= 5.0]
-        row["recovered_5s"] = f"{len(rec)}/{len(sel)}" if any("recovered_s" in r for r in rows) else None
+        row["recovered_5s"] = f"{len(rec)}/{len(sel)}" if any("recovered_s" in r for r in sel) else None
         for key, agg in (("cpu_ctrl", np.median), ("cpu_sim", np.median), ("lat_p50_ms", np.median),
                          ("lat_p99_ms", np.max), ("cmd_per_period", np.median)):
             vals = [r[key] for r in ok if r.get(key) is not None and np.isfinite(r[key])]
