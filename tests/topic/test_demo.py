@@ -62,3 +62,15 @@ def test_demo_in_lockstep_swings_up_and_balances_with_every_state_answered(multi
     assert abs(wrap(x[-1, 1] - math.pi)) < 0.05 and abs(wrap(x[-1, 2])) < 0.05   # upright at the end
     assert np.max(np.abs(x[:, 0])) < 0.5                                 # the lab rail: +-0.5 m
     assert np.max(np.abs(x[:, 6])) <= 40.0 + 1e-9                        # the lab force limit
+
+
+def test_a_demo_whose_simulator_never_publishes_fails_with_one_message(multiproc_env, tmp_path):
+    """A start-up that times out (here: 1 s for the simulator's first state, far too short) is a failed
+    demo: exit 1 and what failed, never a traceback from reading back the empty recording."""
+    out = tmp_path / "demo"
+    p = subprocess.run([sys.executable, "-m", "cartpend_bringup.cli", "demo", "--no-gif", "--startup-timeout", "1",
+                        "-o", str(out)], env=multiproc_env, capture_output=True, text=True, timeout=600)
+    text = p.stdout + p.stderr
+    assert p.returncode == 1, text[-3000:]
+    assert "FAILED: timed out after 1 s" in text
+    assert "Traceback" not in text, text[-3000:]

@@ -459,7 +459,15 @@ def main(argv: list[str]) -> int:
     from cartpend_sim.model.params import PlantParams, load_params_files
 
     log(f"demo: reading the bag back ({bag})")
-    run = load_bag(bag)
+    try:
+        run = load_bag(bag)
+    except ValueError as exc:
+        if not failure:
+            raise
+        # a run that failed before the simulator published (seen: 60 s without joint_states beside
+        # CPU-bound neighbours): nothing to plot; the failure above is what counts
+        log(f"demo: nothing to plot: {exc}")
+        return 1
     plant = PlantParams.from_ros_params(load_params_files(presets.files_of(params_file)))
     # control starts with the first status of the selected controller (a stamp of the same clock as the
     # states: sim time in lockstep, ROS time in realtime)
