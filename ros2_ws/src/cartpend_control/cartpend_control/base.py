@@ -98,6 +98,21 @@ def parse_params(prefix: str, specs: Mapping[str, Param], params: Mapping[str, A
     return validate(specs, params, prefix=prefix + ".", plant=plant, dt=dt, what=f"{prefix} ")
 
 
+def rail_danger(x, rail_half: float, rail_guard: float, accel_max: float, tracking: bool) -> str:
+    """Why the cart at state x is in danger of a rail end ("" if it is not): within ``rail_guard`` of
+    it, or moving towards it too fast to stop before it (1 cm short).  The braking deceleration assumed,
+    as a fraction of ``accel_max`` = force_limit / M: 0.9 while ``tracking`` a plan (which decelerates
+    the cart itself, at up to its force bound), 0.6 while balancing (the LQR does not plan it)."""
+    if not math.isfinite(rail_half):
+        return ""
+    decel = (0.9 if tracking else 0.6) * accel_max
+    room = rail_half - abs(x[0])
+    if room < rail_guard or (x[0] * x[3] > 0.0 and x[3] * x[3] >= 2.0 * decel * max(room - 0.01, 0.0)):
+        return (f"cart {x[0]:+.3f} m at {x[3]:+.2f} m/s: within rail_guard {rail_guard:g} m of the rail "
+                "end or unable to stop before it")
+    return ""
+
+
 def wrap_angle(a):
     """Wrap angle(s) a (rad) into [-pi, pi)."""
     return (np.asarray(a, dtype=float) + np.pi) % (2.0 * np.pi) - np.pi

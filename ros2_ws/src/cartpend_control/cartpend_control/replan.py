@@ -58,7 +58,7 @@ from cartpend_sim.model import dynamics as dyn
 from cartpend_sim.model import linearize as lin
 from cartpend_sim.model.params import PlantParams
 
-from .base import Controller, Param, ParameterError
+from .base import Controller, Param, ParameterError, rail_danger
 from .design import c2d_zoh, dlqr
 from .mintime import MinTimePlanner, upright_ends
 from .trajopt import (SwingupSolution, TrajectoryOptimizationError, _load, _save_atomic,
@@ -74,20 +74,6 @@ CODE_VERSION = "replan_swingup/1"
 _CATCH_ANGLE, _CATCH_RATE = 0.05, 0.3
 #: rad: "balance" rather than "catch" once both arms are this close to upright
 _BALANCED = 0.1
-
-
-def rail_danger(x, rail_half: float, rail_guard: float, decel: float) -> str:
-    """Why the cart at state x is in danger of a rail end ("" if it is not): within ``rail_guard`` of
-    it, or moving towards it too fast to stop before it (1 cm short) at the deceleration ``decel``
-    (m/s^2; a plan decelerates the cart itself at up to its force bound, 0.9 F / M is used for one, the
-    balancing LQR does not plan it, 0.6 F / M)."""
-    if not math.isfinite(rail_half):
-        return ""
-    room = rail_half - abs(x[0])
-    if room < rail_guard or (x[0] * x[3] > 0.0 and x[3] * x[3] >= 2.0 * decel * max(room - 0.01, 0.0)):
-        return (f"cart {x[0]:+.3f} m at {x[3]:+.2f} m/s: within rail_guard {rail_guard:g} m of the rail "
-                "end or unable to stop before it")
-    return ""
 
 
 def _wrap(a: float) -> float:
@@ -642,8 +628,8 @@ class ReplanSwingup(Controller):
             return 0.0
         k = int(round((t - self._t0) / self.dt))
         if self._mode in ("track", "balance"):
-            why = rail_danger(x, self.rail_half, self.params["rail_guard"],
-                              (0.9 if self._mode == "track" else 0.6) * self.force_limit / self.plant.mass.M)
+            why = rail_danger(x, self.rail_half, self.params["rail_guard"], self.force_limit / self.plant.mass.M,
+                              self._mode == "track")
             if why:
                 return self._lost(k, x, f"{why} at t = {t - self._t0:.3f} s")
         if self._mode == "hold":

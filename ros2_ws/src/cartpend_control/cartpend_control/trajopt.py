@@ -57,7 +57,7 @@ from cartpend_sim.model import dynamics as dyn
 from cartpend_sim.model import equations as eq
 from cartpend_sim.model.params import PlantParams
 
-from .base import Controller, Param
+from .base import Controller, Param, parse_params, rail_danger
 from .tvlqr import TVLQRPlan, design_tvlqr, state_error
 
 __all__ = [
@@ -590,6 +590,13 @@ class TrajoptSwingup(Controller):
         self._recovery = None                    # the ReplanSwingup, built at the first need
         self._recovering = False
         self._realtime = (False, 0)
+        self._rail_half = math.inf if self.rail_length is None else 0.5 * self.rail_length
+        if p["recovery"] == "replan":
+            # the recovery's settings are checked now (not at the first recovery, on the control path);
+            # its rail_guard is also when this controller hands over
+            from .replan import ReplanSwingup        # replan imports this module
+            self._rail_guard = parse_params(ReplanSwingup.name, ReplanSwingup.PARAMS, params, plant,
+                                            self.dt)["rail_guard"]
         self.loaded_from_cache = False
         self.cache_path = None
         key = cache_key(plant, self.force_limit, self.rail_length, self.dt,
@@ -681,19 +688,11 @@ class TrajoptSwingup(Controller):
         return self._recovered(t, x)
 
     def _recovered(self, t: float, x: np.ndarray) -> float:
-        rec = self._recovery
-        u = rec._control(t, x)
-        st = rec.status()
-        self._phase = st.phase
+        u = self._recovery._control(t, x)
+        st = self._recovery.status()
+        self._phase, self._energy_error = st.phase, st.energy_error
         self._message = f"recovering ({self._why}): {st.message}"
         return u
-
-    def status(self):
-        st = super().status()
-        if self._recovering:
-            rec = self._recovery.status()
-            return type(st)(st.controller, self._phase, rec.energy_error, st.saturated, self._message)
-        return st
 
     def _control(self, t: float, x: np.ndarray) -> float:
         if self._t0 is None:
@@ -720,13 +719,8 @@ class TrajoptSwingup(Controller):
             # hand over before the cart reaches a rail end (the recovery's rail_guard), not only on an
             # arm error: after a kick mid-swing the TVLQR ran the cart into the end stop before the
             # arms were max_deviation off (4 of 6 kicks tried), and at the end stop nothing recovers
-            from .replan import ReplanSwingup, rail_danger
-            guard = self._all_params.get(f"{ReplanSwingup.name}.rail_guard",
-                                         ReplanSwingup.PARAMS["rail_guard"].default)
-            swinging = self._phase == "swingup" and k < self.plan.n_steps
-            rail_half = math.inf if self.rail_length is None else 0.5 * self.rail_length
-            why = rail_danger(x, rail_half, float(guard),
-                              (0.9 if swinging else 0.6) * self.force_limit / self.plant.mass.M)
+            why = rail_danger(x, self._rail_half, self._rail_guard, self.force_limit / self.plant.mass.M,
+                              self._phase == "swingup" and k < self.plan.n_steps)
             if why:
                 return self._fault(f"{why} at t = {t - self._t0:.3f} s", t, x)
         if self._phase == "swingup" and k < self.plan.n_steps:
