@@ -209,19 +209,24 @@ def test_rail_is_a_constraint_where_the_upright_lqr_overruns_it():
     assert np.max(np.abs(state_error(tr.x[-1], UPRIGHT))) < 0.01
 
 
-def test_a_failed_qp_uses_the_previous_solution_then_faults(rti):
+def _at_step_100(rti):
+    """rti reset at hanging and run at step 100 of its nominal: (the nominal, the plan solved there)."""
     plan = rti.reference.plan
     rti.reset(0.0, np.zeros(6))
     rti(100 * DT, plan.x[100])
-    previous = rti.plan.copy()
+    return plan, rti.plan.copy()
+
+
+def test_a_failed_qp_uses_the_previous_solution_then_faults(rti, monkeypatch):
+    plan, previous = _at_step_100(rti)
     real = rti._feedback.call
 
     def failing():
         real()
         rti._ok[0] = 0.0                    # as a QP that returns no feasible point
 
-    rti._feedback.call = failing
-    try:
+    with monkeypatch.context() as m:
+        m.setattr(rti._feedback, "call", failing)
         u = rti(101 * DT, plan.x[101])
         assert u == pytest.approx(previous[1])  # the previous plan's force for this period
         assert "previous solution" in rti.status().message and rti.status().phase == "swingup"
@@ -229,32 +234,24 @@ def test_a_failed_qp_uses_the_previous_solution_then_faults(rti):
             u = rti((100 + k) * DT, plan.x[100 + k])
         assert u == 0.0 and rti.status().phase == "fault" and "QP" in rti.status().message
         assert rti.solver_failures == rti.params["max_failures"]
-    finally:
-        rti._feedback.call = real
     u = rti(106 * DT, plan.x[106])            # a cold start that succeeds: control resumes
     assert rti.status().phase == "swingup" and u != 0.0 and rti.last_solve.iterations > 1
     rti.solver_failures = 0
 
 
-def test_an_ill_posed_qp_is_a_failed_solve_not_an_exception(rti):
+def test_an_ill_posed_qp_is_a_failed_solve_not_an_exception(rti, monkeypatch):
     # a diverged linearisation point gives non-finite QP data, which the QP solver refuses with an
     # exception (seen in the Monte Carlo): counted as a failed solve, the previous plan's force
-    plan = rti.reference.plan
-    rti.reset(0.0, np.zeros(6))
-    rti(100 * DT, plan.x[100])
-    previous = rti.plan.copy()
-    real = rti._feedback.call
+    plan, previous = _at_step_100(rti)
 
     def ill_posed():
         raise RuntimeError("Ill-posed problem detected: LBA[8] <= UBA[8] was violated")
 
-    rti._feedback.call = ill_posed
     failures = rti.solver_failures
-    try:
+    with monkeypatch.context() as m:
+        m.setattr(rti._feedback, "call", ill_posed)
         assert rti(101 * DT, plan.x[101]) == pytest.approx(previous[1])
         assert rti.solver_failures == failures + 1 and "failed" in rti.status().message
-    finally:
-        rti._feedback.call = real
     rti.solver_failures = failures
 
 
@@ -262,10 +259,7 @@ def test_diverged_qp_data_never_reach_the_qp_solver(rti, monkeypatch):
     # data beyond _DIVERGED (a blown-up prediction) fail the solve before the QP solver sees them
     # (qpOASES stopped writing any result after 1e18, for the rest of the process); a feedback
     # Function that writes nothing is replaced, and control resumes
-    plan = rti.reference.plan
-    rti.reset(0.0, np.zeros(6))
-    rti(100 * DT, plan.x[100])
-    previous = rti.plan.copy()
+    plan, previous = _at_step_100(rti)
     failures = rti.solver_failures
     calls = []
     real = rti._feedback.call
