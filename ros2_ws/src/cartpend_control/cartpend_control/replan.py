@@ -678,11 +678,6 @@ class ReplanSwingup(Controller):
             self._message = (f"{self._why}: at rest hanging at t = {t - self._t0:.3f} s: the cached "
                              f"minimum-time plan ({self.rest_solution.duration:.3f} s)")
             return None
-        if self._realtime and self._future is not None and not self._damping and \
-                (k - self._k_adopt) * self.dt > self.params["late_drop"]:
-            # the pending plan is overdue, so it will be dropped: calm the arms meanwhile (the
-            # cart-centring PD lets them swing on, and the next plan starts from where they are)
-            self._damping = True
         if k >= self._k_adopt and self._future is not None and \
                 (not self._realtime or self._future.done()):
             fut, self._future = self._future, None
