@@ -40,7 +40,7 @@ class System:
     """Simulator + controller + probe on one executor; the probe keeps everything it sees."""
 
     def __init__(self, rtc, controller: str, x0, *, command_timeout: float = 5.0, sim_extra=None,
-                 ctrl_extra=None, ctrl_remap=None):
+                 ctrl_extra=None, ctrl_remap=None, ctrl_after_s: float = 0.0):
         from cartpend_msgs.msg import ControllerStatus, ForceCommand, SimulatorStatus
         from diagnostic_msgs.msg import DiagnosticArray
         from sensor_msgs.msg import JointState
@@ -56,21 +56,37 @@ class System:
         sim_params.update(sim_extra or {})
         ctrl_params.update(ctrl_extra or {})
         self.sim = Simulator(context=rtc.context, parameter_overrides=parameter_overrides(sim_params))
-        remap = ["--ros-args"] + [a for k, v in (ctrl_remap or {}).items() for a in ("-r", f"{k}:={v}")]
-        self.ctrl = node_class()(context=rtc.context, parameter_overrides=parameter_overrides(ctrl_params),
-                                 cli_args=remap if ctrl_remap else None)
         self.probe = rtc.make_node("probe")
         self.states, self.commands, self.ctrl_status, self.sim_status, self.diags = [], [], [], [], []
         p = self.probe
-        p.create_subscription(JointState, "joint_states", self.states.append, 1000)
+        self.repeated_states = []
+        p.create_subscription(JointState, "joint_states", self._on_state, 1000)
         p.create_subscription(ForceCommand, "force_command", self.commands.append, 1000)
         p.create_subscription(ControllerStatus, "controller/status", self.ctrl_status.append, 1000)
         p.create_subscription(SimulatorStatus, "simulator/status", self.sim_status.append, 100)
         p.create_subscription(DiagnosticArray, "/diagnostics", self.diags.append, 100)
         from rclpy.experimental import EventsExecutor
         self.executor = EventsExecutor(context=rtc.context)
-        for node in (self.sim, self.ctrl, self.probe):
+        for node in (self.sim, self.probe):
             self.executor.add_node(node)
+        if ctrl_after_s > 0.0:
+            # the controller starts late (a slow start on a busy machine): the simulator waits meanwhile
+            self.spin_wall(ctrl_after_s)
+        remap = ["--ros-args"] + [a for k, v in (ctrl_remap or {}).items() for a in ("-r", f"{k}:={v}")]
+        self.ctrl = node_class()(context=rtc.context, parameter_overrides=parameter_overrides(ctrl_params),
+                                 cli_args=remap if ctrl_remap else None)
+        self.executor.add_node(self.ctrl)
+
+    def _on_state(self, msg) -> None:
+        # a lockstep simulator sends the state that waits for the first answer again, unchanged, for late
+        # subscribers (docs/driver-contract.md); on a busy machine the controller can take longer than the
+        # repeat interval to start. Kept apart, so that every other stamp must come once.
+        last = self.states[-1] if self.states else None
+        if (last is not None and msg.header.stamp == last.header.stamp and list(msg.position) == list(last.position)
+                and list(msg.velocity) == list(last.velocity) and list(msg.effort) == list(last.effort)):
+            self.repeated_states.append(msg)
+        else:
+            self.states.append(msg)
 
     # ---- running
     def t_last(self) -> float:
@@ -176,9 +192,17 @@ def assert_every_state_answered_once(s: System, t_from=-math.inf, t_to=math.inf)
         t = st[0] + 1e-9 * st[1]
         return t_from - 1e-12 <= t <= t_to + 1e-12
 
+    waiting = s.state_stamps()[0]
+    assert all((m.header.stamp.sec, m.header.stamp.nanosec) == waiting for m in s.repeated_states), \
+        "a state other than the one waiting for the first answer was sent again"
     states = [st for st in s.state_stamps() if inside(st)]
     cmds = [c for c in s.command_stamps() if inside(c)]
     assert len(set(states)) == len(states), "a state stamp was published twice"
+    # a copy of the waiting state that reached the controller is answered too (the simulator uses the first)
+    extra = [c for c in cmds if c == waiting][1:]
+    assert len(extra) <= len(s.repeated_states)
+    for c in extra:
+        cmds.remove(c)
     assert sorted(cmds) == sorted(states), "force commands do not answer every state exactly once"
 
 
@@ -202,6 +226,23 @@ def test_balance_over_topics_is_the_library_closed_loop(system):
     assert_every_state_answered_once(s, t_to=t[n - 1])
     forces = {(c.header.stamp.sec, c.header.stamp.nanosec): c.force for c in s.commands}
     assert forces[s.state_stamps()[0]] == pytest.approx(f_ref[0], abs=1e-12)
+
+
+def test_a_late_controller_gets_the_waiting_state_and_the_same_closed_loop(system):
+    """The controller starts 2.5 s after the simulator: the simulator repeats the state that waits for the
+    first answer (unchanged), sim time does not move meanwhile, and the closed loop is the library's, state
+    for state, with every state answered once."""
+    x0 = [0.0, math.pi + 0.1, -0.1, 0.0, 0.0, 0.0]
+    s = system("lqr_upright", x0, ctrl_after_s=2.5)
+    assert len(s.states) == 1 and s.repeated_states, "the waiting state was not repeated"
+    T = 0.5
+    s.run_until(T)
+    t, x, _ = s.arrays()
+    n = int(round(T / DT))
+    assert np.allclose(t[: n + 1], np.arange(n + 1) * DT, atol=1e-9)
+    x_ref, _ = reference_closed_loop(s.flat, "lqr_upright", x0, n)
+    assert np.max(np.abs(x[: n + 1] - x_ref)) < 1e-9
+    assert_every_state_answered_once(s, t_to=t[n - 1])
 
 
 @pytest.mark.parametrize("controller", ["trajopt_swingup", "nmpc", "nmpc_rti"])
