@@ -67,15 +67,17 @@ class System:
         p.create_subscription(DiagnosticArray, "/diagnostics", self.diags.append, 100)
         from rclpy.experimental import EventsExecutor
         self.executor = EventsExecutor(context=rtc.context)
-        for node in (self.sim, self.probe):
-            self.executor.add_node(node)
+        self.executor.add_node(self.sim)
         if ctrl_after_s > 0.0:
             # the controller starts late (a slow start on a busy machine): the simulator waits meanwhile
+            self.executor.add_node(self.probe)
             self.spin_wall(ctrl_after_s)
         remap = ["--ros-args"] + [a for k, v in (ctrl_remap or {}).items() for a in ("-r", f"{k}:={v}")]
         self.ctrl = node_class()(context=rtc.context, parameter_overrides=parameter_overrides(ctrl_params),
                                  cli_args=remap if ctrl_remap else None)
         self.executor.add_node(self.ctrl)
+        if ctrl_after_s <= 0.0:
+            self.executor.add_node(self.probe)
 
     def _on_state(self, msg) -> None:
         # a lockstep simulator sends the state that waits for the first answer again, unchanged, for late
