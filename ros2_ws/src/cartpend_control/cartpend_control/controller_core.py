@@ -229,7 +229,13 @@ class ControllerCore:
         self.rx = None                 # node-clock time it arrived, s
         self.force = 0.0               # held force, N
         self.need_reset = True
-        self._grid0 = self._next_eval = -math.inf
+        # the control grid, in integer ns of the stamps: a realtime stamp is ~1.8e9 s of ROS time, where a
+        # float second resolves only 0.24 us, and the grid test in float seconds evaluated one state early
+        # now and then (2 ms after the previous evaluation): 240-250 commands/s at 200 Hz, measured
+        self._grid0 = -math.inf         # s, the stamp the grid starts at (for tools and tests)
+        self._grid0_ns = self._next_eval_ns = 0
+        self._dt_ns = max(1, round(self.dt * 1e9))
+        self._grid_tol_ns = self._dt_ns // 1_000_000
         self._last_eval_rx = -math.inf  # node-clock time of the last evaluation
         self._period_est = math.inf     # s, smallest state interval seen (the publisher's period)
         self._offset = math.inf         # s, smallest rx - stamp seen (clock offset + transport)
@@ -349,10 +355,11 @@ class ControllerCore:
             return self._command(False)
         if self.need_reset:
             self._reset_at_current()
-        if self.t >= self._next_eval - 1e-6 * self.dt:
+        ns = self.stamp_ns
+        if ns >= self._next_eval_ns - self._grid_tol_ns:
             self._evaluate(self.t, self.x, now)
-            k = math.floor((self.t - self._grid0) / self.dt + 1e-6) + 1
-            self._next_eval = self._grid0 + k * self.dt
+            k = (ns - self._grid0_ns + self._grid_tol_ns) // self._dt_ns + 1
+            self._next_eval_ns = self._grid0_ns + k * self._dt_ns
             return self._command(True)
         return self._command(False) if publish_always else None
 
@@ -381,7 +388,8 @@ class ControllerCore:
         self.counts["resets"] += 1
         self.ctrl.reset(self.t, self.x.copy())
         self.need_reset = False
-        self._grid0 = self._next_eval = self.t
+        self._grid0 = self.t
+        self._grid0_ns = self._next_eval_ns = self.stamp_ns
         self._inflight.clear()
 
     def _horizon(self, t_state: float, now: float) -> float:
@@ -432,7 +440,8 @@ class ControllerCore:
         self.force = min(max(f, -self.cfg.force_limit), self.cfg.force_limit)
         if self.fault_message.startswith("controller "):
             self.fault_message = ""
-        if self.ctrl.status().saturated:
+        saturated = getattr(self.ctrl, "saturated", None)    # a Controller's, without computing status()
+        if saturated if saturated is not None else self.ctrl.status().saturated:
             self.counts["saturated"] += 1
         self._inflight.append((t_act, self.force))
         if len(self._inflight) > 16:
