@@ -267,7 +267,7 @@ class TrackingMPC(Controller):
     def _control(self, t: float, x: np.ndarray) -> float:
         if self._t0 is None:
             self.reset(t, x)
-        self._energy_error = float(dyn.total_energy(self.plant, x)) - self._target_energy
+        self._energy_error_at(x, self._target_energy)
         if self._latched:
             self._u_acting = 0.0
             return 0.0

@@ -617,7 +617,7 @@ class ReplanSwingup(Controller):
     def _control(self, t: float, x: np.ndarray) -> float:
         if self._t0 is None:
             self.reset(t, x)
-        self._energy_error = float(dyn.total_energy(self.plant, x)) - self._target_energy
+        self._energy_error_at(x, self._target_energy)
         if self._mode == "fault":
             return 0.0
         if self.rail_length is not None and abs(x[0]) >= self.rail_half:

@@ -690,6 +690,7 @@ class TrajoptSwingup(Controller):
     def _recovered(self, t: float, x: np.ndarray) -> float:
         u = self._recovery._control(t, x)
         st = self._recovery.status()
+        self._energy_of = None          # the recovery's figure, not this controller's own
         self._phase, self._energy_error = st.phase, st.energy_error
         self._message = f"recovering ({self._why}): {st.message}"
         return u
@@ -697,7 +698,7 @@ class TrajoptSwingup(Controller):
     def _control(self, t: float, x: np.ndarray) -> float:
         if self._t0 is None:
             self.reset(t, x)
-        self._energy_error = float(dyn.total_energy(self.plant, x)) - self._target_energy
+        self._energy_error_at(x, self._target_energy)
         if self._recovering:
             return self._recovered(t, x)
         if self._phase == "fault":
