@@ -137,6 +137,12 @@ def _make_node_class():
         own_names : iterable of str
             The names given to this node alone (``given_names(..., shared=False)``): any it does not have
             is an error.
+        own_loop : bool
+            False (default): the periodic work (the control deadline, status, diagnostics) runs on ROS
+            timers, for any executor.  True: the caller's spin loop runs it through :meth:`run_due`
+            (``main`` does): a timer wakes the process each time it fires, 0.05-0.07 of a core for the
+            200 Hz deadline alone on the 2-core machine, while a check after each received state costs
+            nothing extra, and without states ``spin_once`` times out when the next task is due.
         **kwargs
             Passed to ``rclpy.node.Node`` (``context``, ``parameter_overrides``, ``namespace``, ...).
 
@@ -146,8 +152,11 @@ def _make_node_class():
             If a parameter is invalid (the message names it and the rule); the node is destroyed.
         """
 
-        def __init__(self, node_name: str = "controller", given_names=(), own_names=(), **kwargs):
+        def __init__(self, node_name: str = "controller", given_names=(), own_names=(), own_loop: bool = False,
+                     **kwargs):
             given = [*given_names, *(p.name for p in kwargs.get("parameter_overrides") or ())]
+            self._own_loop = bool(own_loop)
+            self._tasks: list[list] = []      # own_loop: [period s, callback, next due (monotonic s)]
             super().__init__(node_name, **kwargs)
             try:
                 try:
@@ -234,10 +243,11 @@ def _make_node_class():
             self.create_service(SelectController, "~/select", self._on_select)
             self._steady = Clock(clock_type=ClockType.STEADY_TIME)
             if not self.lockstep:
-                self.create_timer(self.dt, self._on_deadline)
-            self.create_timer(self.status_period, self._on_status_timer, clock=self._steady)
-            self.create_timer(min(0.05, diag_period), self._on_watch, clock=self._steady)
-            self.create_timer(diag_period, self._publish_diagnostics, clock=self._steady)
+                self._every(self.dt, self._on_deadline)
+            self._every(self.status_period, self._on_status_timer)
+            if self.lockstep:           # the wall-clock check of a plant that stopped (realtime: the deadline)
+                self._every(min(0.05, diag_period), self._on_watch)
+            self._every(diag_period, self._publish_diagnostics)
             self._msg_types = (ForceCommand, ControllerStatus, DiagnosticArray, DiagnosticStatus, KeyValue, Time,
                                Header, Float64MultiArray)
             self.get_logger().info(
@@ -246,6 +256,28 @@ def _make_node_class():
                 f"joint_states {self.state_qos} keep-last-1, latency compensation "
                 f"{'on' if cfg.latency_compensation else 'off'} (+{cfg.latency_extra * 1e3:g} ms), "
                 f"estimator {estimator}")
+
+        def _every(self, period: float, callback) -> None:
+            """Run ``callback`` every ``period`` s of steady time: a timer, or with ``own_loop`` a task of
+            :meth:`run_due`."""
+            if self._own_loop:
+                self._tasks.append([period, callback, time.monotonic() + period])
+            else:
+                self.create_timer(period, callback, clock=self._steady)
+
+        def run_due(self) -> float:
+            """``own_loop``: run the periodic tasks that are due (a tick that was missed is skipped, as a
+            timer skips it); return the seconds until the next one is due (at most 0.25)."""
+            now = time.monotonic()
+            wait = 0.25
+            for task in self._tasks:
+                if now >= task[2]:
+                    task[1]()
+                    task[2] += task[0]
+                    if task[2] <= now:
+                        task[2] = now + task[0]
+                wait = min(wait, task[2] - now)
+            return max(wait, 0.0)
 
         def apply_realtime_priority(self) -> bool:
             """SCHED_FIFO at ``realtime_priority`` for the threads of this process that exist now: the
@@ -437,10 +469,14 @@ def _make_node_class():
             return self._msg_types[5](sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
 
         def _send(self, pub, msg) -> bool:
-            """Publish; a publisher whose context a signal has just shut down is the shutdown, not an error."""
+            """Publish; a publisher whose context a signal has just shut down is the shutdown, not an error,
+            and one destroyed with its node (an executor that still ran a callback queued before it
+            removed the node: rclpy's EventsExecutor does) is not an error either."""
             try:
                 pub.publish(msg)
             except Exception as exc:
+                if type(exc).__name__ == "InvalidHandle":     # rclpy: "destruction was requested"
+                    return False
                 # the signal handler invalidates the publisher a moment before the context reports it
                 # (under load, seen in the soak, more than the 0.2 s waited below): an invalid context
                 # is the shutdown whatever the context says yet
@@ -618,11 +654,11 @@ def main(args: list[str] | None = None) -> int:
     try:
         from cartpend_sim.nodes.ros_params import given_names
         node = node_class()(given_names=given_names("controller", args),
-                            own_names=given_names("controller", args, shared=False))
+                            own_names=given_names("controller", args, shared=False), own_loop=True)
         node.apply_realtime_priority()
         executor = make_executor()
         executor.add_node(node)
-        spin(executor)
+        spin(executor, due=node.run_due)
     except ControllerConfigError as exc:
         print(f"controller: error: {exc}", file=sys.stderr)
         code = 2

@@ -52,7 +52,8 @@ FRAME_ID = "world"
 MAX_STEP_PERIODS = 2_000
 MAX_STEP_PHYSICS = 10_000
 PUBLISH_LOG_SIZE = 1 << 16          # publish instants kept for the timing statistics
-PACING_SPIN_NS = 200_000            # realtime, thread scheduler: yield-loop this long before a deadline
+PACING_SPIN_NS = 0                  # realtime: no yield loop before a deadline (see _pacing_loop)
+PACING_TIMER_SLACK_NS = 1_000       # realtime pacing thread: the kernel's timer slack (default 50 us)
 PACING_IDLE_S = 0.01                # realtime, thread scheduler: poll interval while paused or halted
 REPEAT_WAITING_STATE_S = 1.0        # lockstep, before any answer: repeat the waiting state this often
 PACER_SLACK_NS = 20_000_000         # lockstep with max_realtime_factor: lateness made up at once (wall ns)
@@ -516,6 +517,11 @@ class Simulator(Node):
         the lock, so the executor's callbacks act between steps).  Ends on :meth:`stop_pacing` or when
         the context shuts down."""
         self._apply_priority(self.core.config.realtime_priority)
+        # Sleeps all the way to each deadline. A 200 us yield loop before it (sleep(0) until the deadline)
+        # cost 0.07-0.08 of a core at 500 Hz publishing (the node at 0.28 of a core with a controller,
+        # 0.20 without the loop, idle machine) to publish a state some 50 us sooner, 2.5 % of its period;
+        # the stamps are exact either way. The timer slack is cut to 1 us instead.
+        _set_timer_slack(PACING_TIMER_SLACK_NS)
         core, schedule, stop = self.core, self._schedule, self._stop_pacing
         while not stop.is_set() and self.context.ok():
             with self._lock:
@@ -780,6 +786,17 @@ class Simulator(Node):
 
 
 # ====================================================================== entry point
+def _set_timer_slack(ns: int) -> bool:
+    """prctl(PR_SET_TIMERSLACK) for the calling thread: how late the kernel may wake its sleeps (Linux;
+    False where unavailable, which changes only the wake-up precision)."""
+    try:
+        import ctypes
+
+        return ctypes.CDLL(None, use_errno=True).prctl(29, int(ns), 0, 0, 0) == 0   # PR_SET_TIMERSLACK
+    except (OSError, AttributeError):
+        return False
+
+
 def make_executor(context=None):
     """The executor the simulator runs on: rclpy's EventsExecutor, or the SingleThreadedExecutor when
     the environment says ``CARTPEND_EXECUTOR=single`` (see docs/simulator.md for the measurements)."""
@@ -804,8 +821,11 @@ def _on_stop_signal(signum, frame) -> None:
     _STOP.set()
 
 
-def spin(executor, context=None) -> None:
+def spin(executor, context=None, due=None) -> None:
     """Spin until the first SIGINT / SIGTERM (or rclpy.shutdown()).
+
+    ``due``: called after each event; it runs the node's periodic work that is due and returns the
+    seconds until the next is (the wait of the next ``spin_once``).
 
     A loop of ``spin_once`` (it returns after each event, or within 0.25 s) that checks the stop flag the
     signal handlers of :func:`_init_holding_back_rcl_errors` set.  The context is shut down only after the
@@ -814,7 +834,7 @@ def spin(executor, context=None) -> None:
     publish(), from clock.now() and from a timer callback).
     """
     while rclpy.ok(context=context) and not _STOP.is_set():
-        executor.spin_once(timeout_sec=0.25)
+        executor.spin_once(timeout_sec=0.25 if due is None else due())
 
 
 def _init_holding_back_rcl_errors(args) -> None:
