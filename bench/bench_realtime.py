@@ -15,7 +15,10 @@ success      both arms within 0.05 rad of upright and the cart within the rail o
 Rows (each ``--runs`` times, interleaved so that the drifting load of a shared machine hits all alike):
 ``baseline``  the controller node of the commit named by ``BASELINE`` (extracted from git into a temporary
               directory and run on the same libraries), for a side-by-side figure in the same run;
-``current``   the installed controller node.
+``current``   the installed controller node;
+``previous``  (with ``--previous REV``) both nodes, simulator and controller, with the Python packages of
+              git revision REV (extracted into a temporary directory, put first on PYTHONPATH): a peer for a
+              change to either node, measured side by side.
 Each on the nominal plant, and as a "driver" (the simulator with +-10 % error on every nonzero plant
 parameter, the bench's sensor noise, one extra physics tick of command delay: a cart the controller does
 not know exactly), idle and with two CPU-bound processes (``hogs``) running.
@@ -78,6 +81,21 @@ def baseline_command(tmp: pathlib.Path) -> list[str] | None:
     (tmp / "baseline_controller.py").write_text(src)
     return [sys.executable, "-c", f"import sys; sys.path.insert(0, {str(tmp)!r}); "
                                   "import baseline_controller as m; sys.exit(m.main())"]
+
+
+def previous_tree(rev: str, tmp: pathlib.Path) -> str:
+    """PYTHONPATH entries that make the cartpend Python packages those of git revision ``rev``."""
+    dest = tmp / f"tree_{rev}"
+    dest.mkdir(parents=True, exist_ok=True)
+    try:
+        archive = subprocess.run(["git", "-C", str(ROOT), "archive", rev, "ros2_ws/src"], check=True,
+                                 capture_output=True).stdout
+    except (OSError, subprocess.CalledProcessError) as exc:
+        raise SystemExit(f"bench_realtime: --previous {rev}: git cannot archive it ({exc})") from None
+    subprocess.run(["tar", "-x", "-C", str(dest)], input=archive, check=True)
+    src = dest / "ros2_ws/src"
+    return os.pathsep.join(str(p) for p in sorted(src.iterdir())
+                           if p.is_dir() and (p / p.name / "__init__.py").exists())
 
 
 def perturbed_plant(seed: int) -> dict:
@@ -180,7 +198,7 @@ def _disturb(kind, procs, node, ex, obs, controller_cmd, ctrl_args, env, logs) -
 def closed_loop(controller_cmd: list[str], *, driver_seed: int | None, hogs: int, duration: float,
                 domain: int, controller: str = "trajopt_swingup", extra_ctrl: list[str] = (),
                 extra_sim: list[str] = (), position_only: bool = False, disturb: str | None = None,
-                disturb_at: float = 1.0, rt_priority: int = 0) -> dict:
+                disturb_at: float = 1.0, rt_priority: int = 0, pythonpath: str | None = None) -> dict:
     """One realtime run; returns the row of figures.
 
     ``position_only``: the controller hears a relay of the states without velocities (remapped topic),
@@ -196,6 +214,8 @@ def closed_loop(controller_cmd: list[str], *, driver_seed: int | None, hogs: int
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
                PYTHONUNBUFFERED="1")
     env.pop("ROS_STATIC_PEERS", None)
+    if pythonpath:
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (pythonpath, env.get("PYTHONPATH")) if p)
     sim_args = ["--ros-args", "--params-file", str(PRESET), "-p", "mode:=realtime"]
     if driver_seed is not None:
         for k, v in perturbed_plant(driver_seed).items():
@@ -319,7 +339,7 @@ def _summarise(rows, keys):
 def run(runs: int | None = None, hogs=(0, 2), which=("baseline", "current"), driver=(False, True),
         duration: float | None = None, extras: bool = True, recovery_tries: int | None = None,
         controller: str = "trajopt_swingup", recovery_controller: str = "trajopt_swingup",
-        rt_priority: int = 0, position_runs: int | None = None) -> dict:
+        rt_priority: int = 0, position_runs: int | None = None, previous: str | None = None) -> dict:
     """Rows: baseline vs current node (nominal plant and driver, idle and with hogs), then with the current
     node a position-only driver at 200 Hz, and the recovery tries (controller restart with SIGKILL
     mid-swing, simulator reset under a running controller) with two hogs."""
@@ -330,13 +350,18 @@ def run(runs: int | None = None, hogs=(0, 2), which=("baseline", "current"), dri
     base = baseline_command(tmp)
     if base is not None:
         cmds["baseline"] = base
+    trees = {}
+    if previous:
+        cmds["previous"] = cmds["current"]
+        trees["previous"] = previous_tree(previous, tmp)
     rows = []
     domain = [150 + os.getpid() % 50]
 
     def one(name, **kw):
         domain[0] = 150 + (domain[0] - 149) % 50
         try:
-            row = closed_loop(cmds[name], domain=domain[0], rt_priority=rt_priority, **kw)
+            row = closed_loop(cmds[name], domain=domain[0], rt_priority=rt_priority, pythonpath=trees.get(name),
+                              **kw)
         except RuntimeError as exc:
             row = {"success": False, "error": str(exc)[-300:]}
         return row
@@ -367,7 +392,8 @@ def run(runs: int | None = None, hogs=(0, 2), which=("baseline", "current"), dri
                 print(json.dumps(extra_rows[-1]), flush=True)
     return {"summary": _summarise(rows, ("node", "plant", "hogs")),
             "extras": _summarise(extra_rows, ("case", "hogs")) if extra_rows else [],
-            "runs": rows + extra_rows, "baseline": BASELINE, "duration_s": duration, "controller": controller,
+            "runs": rows + extra_rows, "baseline": BASELINE, "previous": previous, "duration_s": duration,
+            "controller": controller,
             "realtime_priority": rt_priority,
             "load_note": "load1 per run in 'runs'; the machine is shared, so compare rows of the same run"}
 
@@ -389,10 +415,12 @@ def main(argv=None) -> int:
     ap.add_argument("--position-runs", type=int, default=None, help="position-only runs (default --runs)")
     ap.add_argument("--rt-priority", type=int, default=0,
                     help="SCHED_FIFO priority for both nodes (realtime_priority; 0: normal scheduling)")
+    ap.add_argument("--previous", default=None, metavar="REV",
+                    help="also run both nodes from git revision REV (row 'previous'; add it to --which)")
     a = ap.parse_args(argv)
     res = run(a.runs, tuple(int(h) for h in a.hogs.split(",")), tuple(a.which.split(",")),
               tuple(d == "yes" for d in a.driver.split(",")), a.duration, not a.no_extras, a.tries,
-              a.controller, a.recovery_controller, a.rt_priority, a.position_runs)
+              a.controller, a.recovery_controller, a.rt_priority, a.position_runs, a.previous)
     sys.path.insert(0, str(HERE))
     from run_all import format_table
     print(format_table(res["summary"]))
