@@ -34,10 +34,22 @@ def joint_state(t, x, names=NAMES):
     return msg
 
 
+class _OwnLoop:
+    """An executor as the ``controller`` executable spins it: the node's periodic tasks (``run_due``)
+    before each ``spin_once``, whose wait ends when the next is due."""
+
+    def __init__(self, executor, node):
+        self.executor, self.node = executor, node
+
+    def spin_once(self, timeout_sec=None):
+        wait = self.node.run_due()
+        self.executor.spin_once(timeout_sec=wait if timeout_sec is None else min(wait, timeout_sec))
+
+
 class Bench:
     """Controller node + probe (plant and clock) on one executor."""
 
-    def __init__(self, rtc, **params):
+    def __init__(self, rtc, own_loop=False, **params):
         from cartpend_msgs.msg import ControllerStatus, ForceCommand
         from diagnostic_msgs.msg import DiagnosticArray
         from rosgraph_msgs.msg import Clock
@@ -47,7 +59,8 @@ class Bench:
 
         self.rtc = rtc
         self.flat = dict(lab_flat(), **params)
-        self.node = node_class()(context=rtc.context, parameter_overrides=parameter_overrides(self.flat))
+        self.node = node_class()(context=rtc.context, parameter_overrides=parameter_overrides(self.flat),
+                                 own_loop=own_loop)
         self.probe = rtc.make_node("plant_probe")
         self.commands, self.status, self.diags = [], [], []
         self.probe.create_subscription(ForceCommand, "force_command", self.commands.append, 1000)
@@ -56,6 +69,9 @@ class Bench:
         self.js = self.probe.create_publisher(JointState, "joint_states", 1000)
         self.clock = self.probe.create_publisher(Clock, "/clock", 10)
         self.executor = rtc.make_executor(self.node, self.probe)
+        if own_loop:
+            assert not list(self.node.timers), "own_loop: the periodic work must not be on timers"
+            self.executor = _OwnLoop(self.executor, self.node)
         assert rtc.spin_until(self.executor, lambda: self.js.get_subscription_count() >= 1 and
                               self.node.pub_force.get_subscription_count() >= 1)
 
@@ -176,11 +192,14 @@ def test_stale_state_on_sim_time_gives_zero_force_and_fault(bench):
     assert b.rtc.spin_until(b.executor, lambda: b.status[-1].phase != "fault")
 
 
-def test_stale_state_on_the_wall_clock_gives_zero_force_and_fault(bench):
+@pytest.mark.parametrize("own_loop", [False, True], ids=["timers", "own_loop"])
+def test_stale_state_on_the_wall_clock_gives_zero_force_and_fault(bench, own_loop):
     """Realtime mode: commands at control_rate from the latest state; when states stop for longer than
-    state_timeout, the commands go to exactly zero and the phase to 'fault'; fresh states end it."""
+    state_timeout, the commands go to exactly zero and the phase to 'fault'; fresh states end it. The same
+    with the periodic work on ROS timers (a node in someone's executor) and in the node's own loop (the
+    ``controller`` executable)."""
     b = bench(controller="lqr_upright", use_sim_time=False, mode="realtime", control_rate=100.0,
-              state_timeout=0.1)
+              state_timeout=0.1, own_loop=own_loop)
     x = [0.0, math.pi + 0.05, 0.0, 0.0, 0.0, 0.0]
     now = b.node.get_clock().now().nanoseconds * 1e-9
     b.js.publish(joint_state(now, x))
