@@ -170,6 +170,7 @@ def upright_from(states, t0: float, hold: float = 2.0, tol: float = 0.05) -> flo
 def _disturb(kind, procs, node, ex, obs, controller_cmd, ctrl_args, env, logs) -> float | None:
     """Disturb the running loop; returns the stamp (s) from which recovery is measured."""
     if kind == "restart":
+        t_kill = time.monotonic()
         procs["ctrl"].kill()
         procs["ctrl"].wait()
         drain = time.monotonic() + 0.5        # commands of the killed controller still on their way
@@ -181,6 +182,7 @@ def _disturb(kind, procs, node, ex, obs, controller_cmd, ctrl_args, env, logs) -
         end = time.monotonic() + START_TIMEOUT_S
         while len(obs.cmd) == n and time.monotonic() < end:
             ex.spin_once(timeout_sec=0.05)
+        obs.restart_gap_s = time.monotonic() - t_kill       # the plant ran without a controller this long
         return obs.cmd[n][0] * 1e-9 if len(obs.cmd) > n else None
     if kind == "reset":
         from cartpend_msgs.srv import Reset
@@ -202,7 +204,8 @@ def closed_loop(controller_cmd: list[str], *, driver_seed: int | None, hogs: int
     """One realtime run; returns the row of figures.
 
     ``position_only``: the controller hears a relay of the states without velocities (remapped topic),
-    at the simulator's publish rate.  ``disturb``: ``restart`` kills the controller with SIGKILL
+    at the simulator's publish rate, from a process of its own at the nodes' priority
+    (bench/position_relay.py).  ``disturb``: ``restart`` kills the controller with SIGKILL
     ``disturb_at`` s after its first command and starts it again; ``reset`` calls simulator/reset (to
     hanging at rest) then.  ``recovered_s``: from the disturbance (restart: from the new controller's
     first command) to the start of 2 s upright, None if not within the run.
@@ -233,13 +236,6 @@ def closed_loop(controller_cmd: list[str], *, driver_seed: int | None, hogs: int
     rclpy.init(context=ctx, domain_id=domain)
     node = rclpy.create_node("bench_realtime_observer", context=ctx)
     obs = Observer(node)
-    if position_only:
-        from rclpy.qos import QoSProfile, ReliabilityPolicy
-        from sensor_msgs.msg import JointState
-        relay = node.create_publisher(JointState, "driver/joint_states", 10)
-        node.create_subscription(JointState, "joint_states", lambda m: relay.publish(JointState(
-            header=m.header, name=list(m.name), position=list(m.position), velocity=[], effort=list(m.effort))),
-            QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))
     ex = EventsExecutor(context=ctx)
     ex.add_node(node)
     procs: dict[str, subprocess.Popen] = {}
@@ -251,6 +247,11 @@ def closed_loop(controller_cmd: list[str], *, driver_seed: int | None, hogs: int
                                               stderr=subprocess.DEVNULL))
         procs["sim"] = subprocess.Popen([_executable("cartpend_sim", "simulator"), *sim_args], env=env,
                                         stdout=open(f"{logs}/sim.log", "w"), stderr=subprocess.STDOUT)
+        if position_only:
+            # the driver: a process of its own, at the nodes' priority (bench/position_relay.py)
+            procs["relay"] = subprocess.Popen([sys.executable, str(HERE / "position_relay.py"), str(rt_priority)],
+                                              env=env, stdout=open(f"{logs}/relay.log", "w"),
+                                              stderr=subprocess.STDOUT)
         end = time.monotonic() + 60
         while not obs.states and time.monotonic() < end:
             ex.spin_once(timeout_sec=0.05)
@@ -303,6 +304,13 @@ def closed_loop(controller_cmd: list[str], *, driver_seed: int | None, hogs: int
     if disturb:
         tu = upright_from(obs.states, t_disturb) if t_disturb is not None else None
         extra = {"recovered_s": None if tu is None else round(tu - t_disturb, 3)}
+        if t_disturb is not None:
+            # how much the arms still moved when control resumed: the range of the shoulder angle over the
+            # last second before (a restart that takes long finds them calmed by friction)
+            q2 = [q[1] for t, q in obs.states if t_disturb - 1.0 <= t <= t_disturb]
+            extra["shoulder_range_before_rad"] = round(max(q2) - min(q2), 3) if q2 else None
+        if disturb == "restart":
+            extra["restart_gap_s"] = round(getattr(obs, "restart_gap_s", float("nan")), 2)
     return {
         **extra,
         "success": upright_over(obs.states, 2.0, 0.5),
