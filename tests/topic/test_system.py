@@ -209,18 +209,24 @@ def assert_every_state_answered_once(s: System, t_from=-math.inf, t_to=math.inf)
 
 
 # ------------------------------------------------------------------------------------------------
-def test_balance_over_topics_is_the_library_closed_loop(system):
-    """lqr_upright from a 0.1 rad perturbation of both arms: the topic loop reproduces the library's
-    closed loop (RK4 + ZOH) state for state, and balances."""
-    x0 = [0.0, math.pi + 0.1, -0.1, 0.0, 0.0, 0.0]
-    s = system("lqr_upright", x0)
-    T = 3.0
+def run_as_the_library(s: System, x0, T: float):
+    """Run lqr_upright to T: the states come on the grid and equal the library's closed loop (RK4 + ZOH)
+    to 1e-9. Returns (t, x, effort, n periods, the library's forces)."""
     s.run_until(T)
     t, x, effort = s.arrays()
     n = int(round(T / DT))
     assert np.allclose(t[: n + 1], np.arange(n + 1) * DT, atol=1e-9)
     x_ref, f_ref = reference_closed_loop(s.flat, "lqr_upright", x0, n)
     assert np.max(np.abs(x[: n + 1] - x_ref)) < 1e-9
+    return t, x, effort, n, f_ref
+
+
+def test_balance_over_topics_is_the_library_closed_loop(system):
+    """lqr_upright from a 0.1 rad perturbation of both arms: the topic loop reproduces the library's
+    closed loop (RK4 + ZOH) state for state, and balances."""
+    x0 = [0.0, math.pi + 0.1, -0.1, 0.0, 0.0, 0.0]
+    s = system("lqr_upright", x0)
+    t, x, effort, n, f_ref = run_as_the_library(s, x0, 3.0)
     # effort[0] of state k+1 is the force applied over period k, within the force limit
     assert np.max(np.abs(effort[1: n + 1] - f_ref)) < 1e-9
     assert np.max(np.abs(effort)) <= float(s.flat["force_limit"]) + 1e-12
@@ -237,13 +243,7 @@ def test_a_late_controller_gets_the_waiting_state_and_the_same_closed_loop(syste
     x0 = [0.0, math.pi + 0.1, -0.1, 0.0, 0.0, 0.0]
     s = system("lqr_upright", x0, ctrl_after_s=2.5)
     assert len(s.states) == 1 and s.repeated_states, "the waiting state was not repeated"
-    T = 0.5
-    s.run_until(T)
-    t, x, _ = s.arrays()
-    n = int(round(T / DT))
-    assert np.allclose(t[: n + 1], np.arange(n + 1) * DT, atol=1e-9)
-    x_ref, _ = reference_closed_loop(s.flat, "lqr_upright", x0, n)
-    assert np.max(np.abs(x[: n + 1] - x_ref)) < 1e-9
+    t, _, _, n, _ = run_as_the_library(s, x0, 0.5)
     assert_every_state_answered_once(s, t_to=t[n - 1])
 
 
