@@ -216,7 +216,7 @@ class Controller(abc.ABC):
     def _energy_error_at(self, x: np.ndarray, target: float) -> None:
         """Report total_energy(x) - target (J) as the energy error; computed only when ``status()`` is
         asked (the node asks at status_rate, not at every control step: 8 % of its CPU otherwise)."""
-        self._energy_of = (x, target)
+        self._energy_of = (np.array(x, dtype=float), target)   # a copy: the caller may reuse its array
 
     @abc.abstractmethod
     def _control(self, t: float, x: np.ndarray) -> float:
