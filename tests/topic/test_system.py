@@ -397,15 +397,33 @@ def test_stale_state_fault_and_zero_force(system):
 @pytest.mark.timeout(600)
 def test_controller_restarted_mid_swing_swings_up_again(system):
     """The controller node dies mid-swing and a new one starts (a crash and a restart): the new
-    replan_swingup starts from the swinging state it finds, plans from there and balances."""
+    replan_swingup starts from the swinging state it finds, plans from there and balances.
+
+    Between the two the plant runs 0.25 s at 0 N, answered by the probe in lockstep, so the state the new
+    controller finds is the same in every run (a wall-clock free-run by the simulator's watchdog made it
+    depend on the machine's speed, and some of those states were not recovered within the run)."""
+    from cartpend_msgs.msg import ForceCommand
+
     from cartpend_control.nodes.controller import node_class
 
-    s = system("replan_swingup", [0.0] * 6, command_timeout=0.05)
+    s = system("replan_swingup", [0.0] * 6)
     s.run_until(0.45)
     assert np.max(np.abs(s.arrays(since=0.3)[2])) > 1.0         # it was swinging up
     s.executor.remove_node(s.ctrl)
     s.ctrl.destroy_node()
-    s.spin_wall(0.3)                                           # the plant free-runs at 0 N meanwhile
+    zero = s.probe.create_publisher(ForceCommand, "force_command", 10)
+    answered = set()
+
+    def zero_force_until(t_end):
+        m = s.states[-1]
+        if (m.header.stamp.sec, m.header.stamp.nanosec) not in answered:
+            answered.add((m.header.stamp.sec, m.header.stamp.nanosec))
+            zero.publish(ForceCommand(header=m.header, force=0.0))
+        return s.t_last() >= t_end - 1e-9
+
+    t_stop = s.t_last()
+    assert s.rtc.spin_until(s.executor, lambda: zero_force_until(t_stop + 0.25), timeout_sec=120.0,
+                            max_iterations=10**6)
     t_restart = s.t_last()
     flat = dict(s.flat, controller="replan_swingup", control_rate=200.0, use_sim_time=True)
     s.ctrl = node_class()(context=s.rtc.context, parameter_overrides=parameter_overrides(flat))
