@@ -26,7 +26,7 @@ from cartpend_control import registry  # noqa: E402
 from cartpend_control.nmpc import NMPC  # noqa: E402
 from cartpend_control.nmpc_rti import NMPCRTI  # noqa: E402
 from cartpend_control.tvlqr import state_error  # noqa: E402
-from _support.swingup_criterion import swingup_time  # noqa: E402
+from _support.swingup_criterion import swing_up_counting_sqp_steps, swingup_time  # noqa: E402
 
 LAB = PlantParams(
     cart_mass=1.2, link1_length=0.30, link1_mass=0.10, link1_com=0.15, link1_inertia=7.5e-4,
@@ -175,16 +175,7 @@ def test_prediction_is_the_model_under_the_planned_forces(rti):
 
 def test_closed_loop_swings_up_on_lab_with_one_step_per_period(rti):
     T = rti.reference.solution.duration
-    steps = []
-
-    def ctrl(t, x):
-        u = rti(t, x)
-        steps.append(rti.last_solve.iterations)
-        return u
-
-    rti.reset(0.0, np.zeros(6))
-    tr = simulate(LAB, np.zeros(6), T + 2.2, dt_out=DT, controller=ctrl, control_period=DT,
-                  force_limit=FORCE, method="rk4", dt=1e-3, end_stops=EndStops.for_plant(LAB, RAIL))
+    tr, steps = swing_up_counting_sqp_steps(rti, LAB, T + 2.2, DT, FORCE, RAIL)
     assert swingup_time(tr.t, tr.x) <= 2.5
     assert np.max(np.abs(tr.x[:, 0])) < RAIL / 2
     assert np.max(np.abs(tr.force)) <= FORCE

@@ -29,7 +29,7 @@ from cartpend_control import registry  # noqa: E402
 from cartpend_control.mintime import MinTimePlanner, solve_min_time, upright_ends  # noqa: E402
 from cartpend_control.replan import ReplanSwingup  # noqa: E402
 from cartpend_control.trajopt import TrajectoryOptimizationError  # noqa: E402
-from _support.swingup_criterion import swingup_time  # noqa: E402
+from _support.swingup_criterion import swing_up_counting_sqp_steps, swingup_time  # noqa: E402
 
 LAB = PlantParams(
     cart_mass=1.2, link1_length=0.30, link1_mass=0.10, link1_com=0.15, link1_inertia=7.5e-4,
@@ -188,15 +188,7 @@ def test_nmpc_rti_tracks_the_minimum_time_rest_plan_within_the_force_limit(ctrl,
     assert np.array_equal(c.reference.plan.x, ctrl.rest_plan.x)
     assert np.array_equal(c.reference.plan.P, ctrl.rest_plan.P)
     T = ctrl.rest_solution.duration
-    steps = []
-
-    def law(t, x):
-        u = c(t, x)
-        steps.append(c.last_solve.iterations)
-        return u
-
-    c.reset(0.0, np.zeros(6))
-    tr = closed_loop(law, np.zeros(6), T + 2.2)
+    tr, steps = swing_up_counting_sqp_steps(c, LAB, T + 2.2, DT, FORCE, RAIL)
     assert swingup_time(tr.t, tr.x) <= T + 0.05                     # measured 0.905 s (T 0.925 s)
     assert np.max(np.abs(tr.force)) <= FORCE and np.max(np.abs(tr.x[:, 0])) < 0.45
     assert c.status().phase == "balance" and c.solver_failures == 0
