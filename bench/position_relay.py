@@ -11,7 +11,6 @@ Stops on SIGINT / SIGTERM.
 """
 from __future__ import annotations
 
-import os
 import signal
 import sys
 import threading
@@ -42,13 +41,11 @@ def main(argv=None) -> int:
     node.create_subscription(JointState, "joint_states", relay,
                              QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))
     if priority > 0:
-        param = os.sched_param(priority)
-        for tid in os.listdir("/proc/self/task"):
-            try:
-                os.sched_setscheduler(int(tid), os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, param)
-            except (ProcessLookupError, PermissionError, OSError) as exc:
-                print(f"position_relay: SCHED_FIFO {priority} not granted ({exc})", file=sys.stderr)
-                break
+        from cartpend_sim.nodes.simulator import fifo_all_threads
+        try:
+            fifo_all_threads(priority)
+        except OSError as exc:
+            print(f"position_relay: SCHED_FIFO {priority} not granted ({exc})", file=sys.stderr)
     executor = EventsExecutor()
     executor.add_node(node)
     try:

@@ -232,7 +232,6 @@ class ControllerCore:
         # the control grid, in integer ns of the stamps: a realtime stamp is ~1.8e9 s of ROS time, where a
         # float second resolves only 0.24 us, and the grid test in float seconds evaluated one state early
         # now and then (2 ms after the previous evaluation): 240-250 commands/s at 200 Hz, measured
-        self._grid0 = -math.inf         # s, the stamp the grid starts at (for tools and tests)
         self._grid0_ns = self._next_eval_ns = 0
         self._dt_ns = max(1, round(self.dt * 1e9))
         self._grid_tol_ns = self._dt_ns // 1_000_000
@@ -384,11 +383,15 @@ class ControllerCore:
         self._evaluate(self.t, self.x, now)
         return self._command(True)
 
+    @property
+    def _grid0(self) -> float:
+        """The stamp the control grid starts at, s (the state the controller was last reset at)."""
+        return self._grid0_ns * 1e-9
+
     def _reset_at_current(self) -> None:
         self.counts["resets"] += 1
         self.ctrl.reset(self.t, self.x.copy())
         self.need_reset = False
-        self._grid0 = self.t
         self._grid0_ns = self._next_eval_ns = self.stamp_ns
         self._inflight.clear()
 

@@ -698,9 +698,9 @@ class TrajoptSwingup(Controller):
     def _control(self, t: float, x: np.ndarray) -> float:
         if self._t0 is None:
             self.reset(t, x)
-        self._energy_error_at(x, self._target_energy)
         if self._recovering:
             return self._recovered(t, x)
+        self._energy_error_at(x, self._target_energy)
         if self._phase == "fault":
             return 0.0
         s = (t - self._t0) / self.dt

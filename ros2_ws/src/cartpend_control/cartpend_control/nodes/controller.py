@@ -287,15 +287,9 @@ def _make_node_class():
             priority.  False (and a warning) where the OS refuses it."""
             if not self.realtime_priority:
                 return False
-            import os
+            from cartpend_sim.nodes.simulator import fifo_all_threads
             try:
-                param = os.sched_param(self.realtime_priority)
-                os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, param)
-                for tid in os.listdir("/proc/self/task"):
-                    try:
-                        os.sched_setscheduler(int(tid), os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, param)
-                    except ProcessLookupError:
-                        pass               # the thread ended meanwhile
+                fifo_all_threads(self.realtime_priority)
             except (OSError, AttributeError) as exc:
                 self.get_logger().warn(f"realtime_priority {self.realtime_priority}: SCHED_FIFO not granted "
                                        f"({exc}); running with normal scheduling")

@@ -797,6 +797,19 @@ def _set_timer_slack(ns: int) -> bool:
         return False
 
 
+def fifo_all_threads(priority: int) -> None:
+    """SCHED_FIFO at ``priority`` for every thread of this process that exists now (the spinning one and
+    the middleware's receive threads), with SCHED_RESET_ON_FORK, so that threads started later run at
+    normal priority.  Raises OSError where the OS refuses it."""
+    param = os.sched_param(priority)
+    os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, param)
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            os.sched_setscheduler(int(tid), os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, param)
+        except ProcessLookupError:
+            pass               # the thread ended meanwhile
+
+
 def make_executor(context=None):
     """The executor the simulator runs on: rclpy's EventsExecutor, or the SingleThreadedExecutor when
     the environment says ``CARTPEND_EXECUTOR=single`` (see docs/simulator.md for the measurements)."""
