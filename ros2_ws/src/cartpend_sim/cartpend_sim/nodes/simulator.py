@@ -30,11 +30,13 @@ from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from std_srvs.srv import SetBool
 
+from ..cdr import CdrError, decode_force_command
 from ..model.params import PLANT_PARAMS, PLANT_PREFIX, ParameterError, PlantParams
 from ..schema import plain
 from ..sim_core import (SIM_PARAMS, WATCHDOG_TRIPPED, WATCHDOG_WAITING, CommandResult, ConfigError,
@@ -140,7 +142,14 @@ class Simulator(Node):
         self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", qos)
         self._pub_status = self.create_publisher(SimulatorStatus, "~/status", qos)
         self._pub_urdf = self.create_publisher(String, "robot_description", latched)
-        self.create_subscription(ForceCommand, "force_command", self._on_force_command, qos)
+        # raw: the force and the stamp read from the bytes (cartpend_sim.cdr), 1.6 instead of 13.5 us of
+        # rclpy's message object per command.  Realtime: best effort (it matches every publisher; a
+        # command repaired a period later is of no use, and the acknowledgements of a reliable match cost
+        # the controller's publish about 0.03 of a core at 200 Hz); lockstep: reliable (a lost answer
+        # would stall the plant until the watchdog).
+        cmd_qos = QoSProfile(depth=10, reliability=(ReliabilityPolicy.RELIABLE if self._lockstep
+                                                    else ReliabilityPolicy.BEST_EFFORT))
+        self.create_subscription(ForceCommand, "force_command", self._on_force_command, cmd_qos, raw=True)
         self.create_service(Reset, "~/reset", self._on_reset)
         self.create_service(SetBool, "~/pause", self._on_pause)
         self.create_service(Step, "~/step", self._on_step)
@@ -661,11 +670,24 @@ class Simulator(Node):
 
     # ================================================================== inputs
     @_callback
-    def _on_force_command(self, msg: ForceCommand) -> None:
+    def _on_force_command(self, msg) -> None:
+        """A ``force_command``: serialised bytes (the node's raw subscription) or a ``ForceCommand``."""
+        if isinstance(msg, (bytes, bytearray, memoryview)):
+            try:
+                stamp_ns, force, _ = decode_force_command(msg)
+            except CdrError:          # not plain CDR: the middleware's own deserialisation
+                try:
+                    msg = deserialize_message(bytes(msg), ForceCommand)
+                except Exception as exc:
+                    self._log_throttled("undecodable_command", "warn",
+                                        f"ignored an undecodable force_command sample ({exc})")
+                    return
+        if not isinstance(msg, (bytes, bytearray, memoryview)):
+            stamp_ns, force = _stamp_ns(msg.header.stamp), msg.force
         core = self.core
-        result = core.apply_command(msg.force, _stamp_ns(msg.header.stamp) - self._stamp_offset_ns)
+        result = core.apply_command(force, stamp_ns - self._stamp_offset_ns)
         if result == CommandResult.REJECTED_NONFINITE:
-            self._log_throttled("nonfinite_command", "warn", f"rejected a non-finite force command ({msg.force!r} N); "
+            self._log_throttled("nonfinite_command", "warn", f"rejected a non-finite force command ({force!r} N); "
                                 f"{core.counters.rejected_nonfinite} so far; the force stays "
                                 f"{core.applied_force:.4g} N")
             return
@@ -675,8 +697,8 @@ class Simulator(Node):
                 # be stale while the free-run goes on; stop and wait for the answer to the latest state
                 # (the watchdog trips again if none comes within command_timeout)
                 self._stop_free_run()
-            self.get_logger().debug(f"ignored a stale force command stamped {msg.header.stamp.sec}."
-                                    f"{msg.header.stamp.nanosec:09d} (latest state: t = {core.time:.9f} s)")
+            self.get_logger().debug(f"ignored a stale force command stamped {stamp_ns // 1_000_000_000}."
+                                    f"{stamp_ns % 1_000_000_000:09d} (latest state: t = {core.time:.9f} s)")
             return
         if result != CommandResult.ACCEPTED or not self._lockstep:
             return
