@@ -224,3 +224,80 @@ def test_position_only_states_at_100_hz_are_estimated_and_filled_between_samples
     assert c.counts["estimated"] == 80
     assert len(errs_late) > 20
     assert max(errs_late) < 0.02, max(errs_late)          # rates estimated to within 0.02 (rad/s, m/s)
+
+
+def _swing(t):
+    """A smooth state trajectory (m, rad and their rates): the arms swinging, the cart moving."""
+    return np.array([0.1 * math.sin(3 * t), 1.0 * math.cos(5 * t), 0.4 * math.sin(9 * t),
+                     0.3 * math.cos(3 * t), -5.0 * math.sin(5 * t), 3.6 * math.cos(9 * t)])
+
+
+@pytest.mark.parametrize("drop", [(), (7, 8, 23)])
+def test_states_read_from_their_stamp_alone_between_grid_points_give_the_same_loop(drop):
+    """Realtime, 500 Hz states with velocities, 200 Hz control: a node that passes only the states that
+    reach the grid to on_state (between_grid counts the others from their stamps) sends exactly the
+    commands, at exactly the stamps, of a node that passes every state, and counts the same states and
+    missed states (with states lost on the way, too)."""
+    full, probe_full = core(lockstep=False, control_rate=200.0, latency_extra=0.001)
+    lazy, probe_lazy = core(lockstep=False, control_rate=200.0, latency_extra=0.001)
+    out_full, out_lazy, skipped = [], [], 0
+    for k in range(60):
+        if k in drop:
+            continue
+        t = 0.002 * k
+        x, ns, now = _swing(t), 2_000_000 * k, 0.002 * k + 3e-4
+        cmd = full.on_state(ns, x[:3], x[3:], 0.0, now=now)
+        if cmd is not None:
+            out_full.append((cmd.stamp_ns, cmd.force))
+        if lazy.between_grid(ns, now):
+            skipped += 1
+            continue
+        cmd = lazy.on_state(ns, x[:3], x[3:], 0.0, now=now)
+        if cmd is not None:
+            out_lazy.append((cmd.stamp_ns, cmd.force))
+    assert out_lazy == out_full and len(out_full) >= 23
+    assert [c[0] for c in probe_lazy.calls] == [c[0] for c in probe_full.calls]
+    assert skipped >= 60 - len(drop) - len(out_full) - 1
+    for key in ("states", "missed", "jumps", "resets"):
+        assert lazy.counts[key] == full.counts[key], key
+    assert lazy.counts["missed"] == len(drop)
+
+
+def test_between_grid_never_skips_in_lockstep_with_the_estimator_or_before_a_reset():
+    x = np.zeros(6)
+    c, _ = core(lockstep=True, control_rate=200.0)
+    c.on_state(0, x[:3], x[3:], 0.0, now=0.0)
+    assert not c.between_grid(2_000_000, now=0.002)                 # lockstep answers every state
+    c, _ = core(lockstep=False, control_rate=200.0)
+    assert not c.between_grid(0, now=0.0)                           # no state yet
+    c.on_state(0, x[:3], None, 0.0, now=0.0)                        # positions only: the estimator
+    assert not c.between_grid(2_000_000, now=0.002)
+    c, _ = core(lockstep=False, control_rate=200.0, state_timeout=0.1)
+    c.on_state(0, x[:3], x[3:], 0.0, now=0.0)
+    assert c.between_grid(2_000_000, now=0.002)
+    assert not c.between_grid(2_000_000, now=0.002)                 # not newer than the latest used
+    assert not c.between_grid(150_000_000, now=0.15)                # a broken time base: on_state resets
+    c.install(Probe())
+    assert not c.between_grid(4_000_000, now=0.004)                 # a new controller: reset at this state
+
+
+def test_deadline_wait_says_when_the_deadline_can_act_and_it_acts_then():
+    """The node wakes for the control deadline only when deadline_wait runs out: with a fast stream never
+    (each state moves it on), after the last state at the fill (two periods) and then every period,
+    and at state_timeout with zero force."""
+    c, probe = core(lockstep=False, control_rate=200.0, state_timeout=0.1, latency_compensation=False)
+    assert c.deadline_wait(now=0.0) == math.inf                    # no state yet
+    x = np.zeros(6)
+    for k in range(5):
+        c.on_state(2_000_000 * k, x[:3], x[3:], 0.0, now=0.002 * k)
+    now = 0.008
+    assert c.deadline_wait(now) == pytest.approx(0.010)            # two periods after the last state
+    assert c.on_deadline(now + 0.0099) is None
+    calls = len(probe.calls)
+    cmd = c.on_deadline(now + 0.0101)
+    assert cmd is not None and cmd.evaluated and len(probe.calls) == calls + 1
+    assert c.deadline_wait(now + 0.0101) == pytest.approx(0.9 * 0.005)
+    assert c.deadline_wait(now + 0.05) == 0.0
+    assert c.on_deadline(0.008 + 0.1001).force == 0.0 and c.stale  # stale: zero force
+    assert c.deadline_wait(0.2) == 0.0                             # every period while stale
+    assert core(lockstep=True)[0].deadline_wait(0.0) == math.inf

@@ -101,11 +101,14 @@ def parse_joint_state(names, position, velocity, effort) -> tuple[np.ndarray, np
         except ValueError:
             raise StateParseError(f"joint_states must name the joints {', '.join(JOINT_NAMES)}; "
                                   f"got {names}") from None
-    q = np.array([position[i] for i in idx], dtype=float)
-    qd = np.array([velocity[i] for i in idx], dtype=float) if len(velocity) else None
-    if not np.all(np.isfinite(q)) or (qd is not None and not np.all(np.isfinite(qd))):
-        raise StateParseError(f"joint_states values must be finite, got position {q.tolist()}, velocity "
-                              f"{None if qd is None else qd.tolist()}")
+    qs = [float(position[i]) for i in idx]
+    qds = [float(velocity[i]) for i in idx] if len(velocity) else None
+    isfinite = math.isfinite       # plain floats: numpy's checks of 3 values cost more than the values
+    if not (isfinite(qs[0]) and isfinite(qs[1]) and isfinite(qs[2])) or (
+            qds is not None and not (isfinite(qds[0]) and isfinite(qds[1]) and isfinite(qds[2]))):
+        raise StateParseError(f"joint_states values must be finite, got position {qs}, velocity {qds}")
+    q = np.array(qs)
+    qd = np.array(qds) if qds is not None else None
     f = None
     if len(effort):
         f = float(effort[idx[0]])
@@ -119,14 +122,16 @@ def jump_error(x_prev: np.ndarray, x: np.ndarray, dt: float) -> float:
 
     Angles (q2, q3) are compared modulo 2 pi, so a driver that wraps them does not look like a jump.
     """
-    err = x[:3] - (x_prev[:3] + 0.5 * dt * (x_prev[3:] + x[3:]))
-    return _max_wrapped(err)
+    a, b = x_prev.tolist(), x.tolist()
+    h = 0.5 * dt
+    return _max_wrapped([b[i] - (a[i] + h * (a[i + 3] + b[i + 3])) for i in range(3)])
 
 
-def _max_wrapped(err: np.ndarray) -> float:
-    err = np.array(err[:3], dtype=float)
-    err[1:] = (err[1:] + math.pi) % (2.0 * math.pi) - math.pi
-    return float(np.max(np.abs(err)))
+def _max_wrapped(err) -> float:
+    """max |err_i| of the three position errors, the angles' wrapped into [-pi, pi)."""
+    e0, e1, e2 = (float(v) for v in err[:3])
+    two_pi = 2.0 * math.pi
+    return max(abs(e0), abs((e1 + math.pi) % two_pi - math.pi), abs((e2 + math.pi) % two_pi - math.pi))
 
 
 @dataclass(frozen=True)
@@ -227,6 +232,7 @@ class ControllerCore:
         self.t = None                  # its stamp, s
         self.stamp_ns = None
         self.rx = None                 # node-clock time it arrived, s
+        self._t_seen = None            # stamp (s) of the latest state counted (used or between_grid)
         self.force = 0.0               # held force, N
         self.need_reset = True
         # the control grid, in integer ns of the stamps: a realtime stamp is ~1.8e9 s of ROS time, where a
@@ -272,20 +278,7 @@ class ControllerCore:
         Returns the command to publish, or None (realtime, between grid points).
         """
         t = stamp_ns * 1e-9
-        self.counts["states"] += 1
-        if self.t is not None:
-            gap = t - self.t
-            if gap < 0.0 or gap > self.cfg.state_timeout:
-                # the time base broke: the plant's clock was reset, or states were lost for long
-                self.need_reset = True
-            elif gap > 0.0:
-                if gap < self._period_est:
-                    self._period_est = gap
-                elif gap > 1.5 * self._period_est:
-                    self.counts["missed"] += int(round(gap / self._period_est)) - 1
-        offset = now - t
-        if offset < self._offset or not math.isfinite(self._offset):
-            self._offset = offset
+        self._time_base(t, now)
         x = self._state_estimate(t, q, qd, applied_force)
         if self.x is not None and not self.need_reset and self.cfg.reset_on_jump and t > self.t:
             err = self._jump_error(x, t)
@@ -303,6 +296,46 @@ class ControllerCore:
             return self._answer(now, publish_always=True)
         self.set_stale(False)          # realtime: a state that just arrived is fresh
         return self._answer(now, publish_always=False)
+
+    def _time_base(self, t: float, now: float) -> None:
+        """Count a state stamped ``t`` (s) that arrived at ``now``: its gap to the one before (missed
+        states, the publisher's period, a broken time base: the controller is then reset at it) and the
+        clock offset."""
+        self.counts["states"] += 1
+        if self._t_seen is not None:
+            gap = t - self._t_seen
+            if gap < 0.0 or gap > self.cfg.state_timeout:
+                # the time base broke: the plant's clock was reset, or states were lost for long
+                self.need_reset = True
+            elif gap > 0.0:
+                if gap < self._period_est:
+                    self._period_est = gap
+                elif gap > 1.5 * self._period_est:
+                    self.counts["missed"] += int(round(gap / self._period_est)) - 1
+        self._t_seen = t
+        offset = now - t
+        if offset < self._offset or not math.isfinite(self._offset):
+            self._offset = offset
+
+    def between_grid(self, stamp_ns: int, now: float) -> bool:
+        """Realtime, a stream with velocities: if the state stamped ``stamp_ns`` comes before the next
+        point of the control grid, count it (as :meth:`on_state` does: gaps, missed states, the clock
+        offset) and return True: the caller need not read the rest of it, since nothing would use it.
+        Else (and in lockstep, with the estimator, before the first state, at a reset or a fault) return
+        False: the caller passes the whole state to :meth:`on_state`.
+
+        The node reads 3 of every 5 states of a 500 Hz stream at 200 Hz control this way, from the stamp
+        alone.  What it gives up: the jump check compares the states that are used (a control period
+        apart, within the trapezoid's 20 ms), a malformed state between grid points is not seen (it is
+        not answered either way), and freshness (``state_timeout``) counts the used states only."""
+        if (self.cfg.lockstep or self.x is None or self.need_reset or self.stale or self._estimator is not None
+                or stamp_ns >= self._next_eval_ns - self._grid_tol_ns):
+            return False
+        t = stamp_ns * 1e-9
+        if not 0.0 < t - self._t_seen <= self.cfg.state_timeout:
+            return False               # a repeat, or the time base broke (on_state resets at this state)
+        self._time_base(t, now)
+        return True
 
     def _state_estimate(self, t, q, qd, applied, reset: bool = False) -> np.ndarray:
         use = self.cfg.estimator == "on" or (self.cfg.estimator == "auto" and qd is None)
@@ -382,6 +415,21 @@ class ControllerCore:
         # latest state predicted over its age
         self._evaluate(self.t, self.x, now)
         return self._command(True)
+
+    def deadline_wait(self, now: float) -> float:
+        """Seconds of the node's clock from ``now`` until :meth:`on_deadline` can next act (0: it may act
+        now; inf: it never acts, in lockstep or before the first state).  A caller that runs the deadline
+        only when this is due wakes the process for it only when states stop or come slower than the
+        control rate, not at every period."""
+        if self.x is None or self.cfg.lockstep:
+            return math.inf
+        if self.stale:
+            return 0.0                   # zero force every period until fresh states return
+        wait = self.rx + self.cfg.state_timeout - now
+        if not self.need_reset:
+            gap = self.dt if self._period_est >= 0.9 * self.dt else 2.0 * self.dt
+            wait = min(wait, max(self.rx + gap, self._last_eval_rx + 0.9 * self.dt) - now)
+        return max(wait, 0.0)
 
     @property
     def _grid0(self) -> float:

@@ -116,8 +116,11 @@ def _make_node_class():
     from rclpy.clock import Clock, ClockType
     from rclpy.node import Node
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from rclpy.serialization import deserialize_message
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray, Header
+
+    from cartpend_sim.cdr import CdrError, decode_joint_state, peek_stamp_ns
 
     from cartpend_control import registry
     from cartpend_control.controller_core import ControllerCore
@@ -156,7 +159,7 @@ def _make_node_class():
                      **kwargs):
             given = [*given_names, *(p.name for p in kwargs.get("parameter_overrides") or ())]
             self._own_loop = bool(own_loop)
-            self._tasks: list[list] = []      # own_loop: [period s, callback, next due (monotonic s)]
+            self._tasks: list[list] = []      # own_loop: [period s, callback, next due (monotonic s), until]
             super().__init__(node_name, **kwargs)
             try:
                 try:
@@ -239,17 +242,19 @@ def _make_node_class():
             qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                              reliability=ReliabilityPolicy.BEST_EFFORT if best_effort else ReliabilityPolicy.RELIABLE)
             self.state_qos = "best_effort" if best_effort else "reliable"
-            self.create_subscription(JointState, "joint_states", self._on_state, qos)
+            # raw: the node reads the few fields it uses from the bytes (cartpend_sim.cdr), 8 instead of
+            # 18-26 us of rclpy's message object per state at 500 Hz (docs/realtime.md)
+            self.create_subscription(JointState, "joint_states", self._on_state, qos, raw=True)
             self.create_service(SelectController, "~/select", self._on_select)
             self._steady = Clock(clock_type=ClockType.STEADY_TIME)
             if not self.lockstep:
-                self._every(self.dt, self._on_deadline)
+                self._every(self.dt, self._on_deadline, lambda: self.core.deadline_wait(self._now()))
             self._every(self.status_period, self._on_status_timer)
             if self.lockstep:           # the wall-clock check of a plant that stopped (realtime: the deadline)
                 self._every(min(0.05, diag_period), self._on_watch)
             self._every(diag_period, self._publish_diagnostics)
             self._msg_types = (ForceCommand, ControllerStatus, DiagnosticArray, DiagnosticStatus, KeyValue, Time,
-                               Header, Float64MultiArray)
+                               Header, Float64MultiArray, JointState)
             self.get_logger().info(
                 f"controller '{self.ctrl.name}' at {self.control_rate:g} Hz, force limit {self.force_limit:g} N, "
                 f"{'lockstep' if self.lockstep else 'realtime'}, state timeout {self.state_timeout:g} s, "
@@ -257,11 +262,12 @@ def _make_node_class():
                 f"{'on' if cfg.latency_compensation else 'off'} (+{cfg.latency_extra * 1e3:g} ms), "
                 f"estimator {estimator}")
 
-        def _every(self, period: float, callback) -> None:
+        def _every(self, period: float, callback, wait=None) -> None:
             """Run ``callback`` every ``period`` s of steady time: a timer, or with ``own_loop`` a task of
-            :meth:`run_due`."""
+            :meth:`run_due`; ``wait`` (own_loop only), if given, returns the seconds until the callback can
+            next do anything, and the task is not run (nor woken for) before that."""
             if self._own_loop:
-                self._tasks.append([period, callback, time.monotonic() + period])
+                self._tasks.append([period, callback, time.monotonic() + period, wait])
             else:
                 self.create_timer(period, callback, clock=self._steady)
 
@@ -271,12 +277,16 @@ def _make_node_class():
             now = time.monotonic()
             wait = 0.25
             for task in self._tasks:
-                if now >= task[2]:
-                    task[1]()
-                    task[2] += task[0]
-                    if task[2] <= now:
-                        task[2] = now + task[0]
-                wait = min(wait, task[2] - now)
+                period, callback, due, until = task
+                if until is not None:
+                    # not before its period, nor before it can act (asked again after every event: each new
+                    # state moves it on, so a steady stream never wakes the process for the deadline)
+                    due = max(due, now + until())
+                if now >= due:
+                    callback()
+                    task[2] = due + period if due + period > now else now + period
+                    due = task[2] if until is None else max(task[2], now + until())
+                wait = min(wait, due - now)
             return max(wait, 0.0)
 
         def apply_realtime_priority(self) -> bool:
@@ -427,23 +437,45 @@ def _make_node_class():
 
         # ---- the control path -----------------------------------------------------------
         def _now(self) -> float:
+            """The node's clock, s: ROS time (the system clock, or /clock on sim time)."""
+            if not self.use_sim_time:
+                return time.time()       # what the ROS clock reads without sim time, at 1/10 of its cost
             return self.get_clock().now().nanoseconds * 1e-9
 
-        def _on_state(self, msg) -> None:
+        def _on_state(self, data) -> None:
+            """A ``joint_states`` sample: serialised bytes (the node's raw subscription), or a
+            ``JointState`` (a caller in the same process)."""
             if self._pending is not None:
                 self._poll_build()
+            if isinstance(data, (bytes, bytearray, memoryview)):
+                stamp_ns = peek_stamp_ns(data)
+                if stamp_ns is not None and self.core.between_grid(stamp_ns, self._now()):
+                    return           # realtime, before the next grid point: only its stamp is needed
+                try:
+                    stamp_ns, names, position, velocity, effort, frame_id = decode_joint_state(data)
+                except CdrError:          # not plain CDR: the middleware's own deserialisation
+                    try:
+                        data = deserialize_message(bytes(data), self._msg_types[8])
+                    except Exception as exc:
+                        self.core.reject(f"undecodable sample ({exc})")
+                        self.get_logger().warn(f"rejected joint_states: undecodable sample ({exc})",
+                                               throttle_duration_sec=1.0)
+                        return
+            if not isinstance(data, (bytes, bytearray, memoryview)):
+                stamp_ns = data.header.stamp.sec * 1_000_000_000 + data.header.stamp.nanosec
+                names, position, velocity, effort = data.name, data.position, data.velocity, data.effort
+                frame_id = data.header.frame_id
             try:
-                q, qd, applied = parse_joint_state(msg.name, msg.position, msg.velocity, msg.effort)
+                q, qd, applied = parse_joint_state(names, position, velocity, effort)
             except StateParseError as exc:
                 self.core.reject(str(exc))
                 self.get_logger().warn(f"rejected joint_states: {exc}", throttle_duration_sec=1.0)
                 return
             core = self.core
             stale_before, jumps_before = core.stale, core.counts["jumps"]
-            stamp = msg.header.stamp
-            cmd = core.on_state(stamp.sec * 1_000_000_000 + stamp.nanosec, q, qd, applied, self._now())
+            cmd = core.on_state(stamp_ns, q, qd, applied, self._now())
             if cmd is not None:
-                self._publish(msg.header, cmd.force)
+                self._publish(self._msg_types[6](stamp=self._stamp_msg(stamp_ns), frame_id=frame_id), cmd.force)
             if core.counts["jumps"] != jumps_before:
                 self.get_logger().info(core.jump_message + ": controller reset at the new state",
                                        throttle_duration_sec=1.0)
