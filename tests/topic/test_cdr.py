@@ -62,3 +62,23 @@ def test_big_endian_force_command_built_by_hand():
     # 3 bytes to the 8-alignment of the float64 (body offset 13 -> 16), force 2.5
     data = b"\x00\x00\x00\x00" + struct.pack(">iII", 5, 7, 1) + b"\x00" + b"\x00" * 3 + struct.pack(">d", 2.5)
     assert decode_force_command(data) == (5_000_000_007, 2.5, "")
+
+
+def test_joint_states_the_simulator_encodes_read_back_by_rclpy():
+    from rclpy.serialization import deserialize_message
+
+    from cartpend_sim.cdr import JointStateEncoder
+
+    rng = random.Random(11)
+    for names in (["cart_slider", "shoulder", "elbow"], [], ["a"], ["ab", "cde", "f", "ghij"]):
+        for frame in ("", "w", "world", "abcdefg"):
+            enc = JointStateEncoder(names, frame)
+            for _ in range(20):
+                arrays = [[rng.uniform(-1e3, 1e3) for _ in names] for _ in range(3)]
+                ns = rng.randrange(0, 2**31 * 1_000_000_000)
+                m = deserialize_message(enc.encode(ns, *arrays), JointState)
+                assert m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec == ns
+                assert list(m.name) == names and m.header.frame_id == frame
+                assert [list(m.position), list(m.velocity), list(m.effort)] == arrays
+    with pytest.raises(ValueError, match="3 values"):
+        JointStateEncoder(["a", "b", "c"]).encode(0, [1.0], [], [])

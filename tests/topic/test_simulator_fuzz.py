@@ -60,7 +60,8 @@ class _PublishChecker:
         for pub in (sim._pub_js, sim._pub_tip, sim._pub_clock, sim._pub_diag, sim._pub_status):
             if pub is not None:
                 real = pub.publish
-                pub.publish = (lambda msg, _real=real, _topic=pub.topic_name: self._check(msg, _topic, _real))
+                pub.publish = (lambda msg, _real=real, _topic=pub.topic_name, _type=pub.msg_type:
+                               self._check(msg, _topic, _real, _type))
 
     def _floats(self, msg, path=""):
         if isinstance(msg, float):
@@ -72,8 +73,12 @@ class _PublishChecker:
             for name in msg.get_fields_and_field_types():
                 yield from self._floats(getattr(msg, name), f"{path}.{name}")
 
-    def _check(self, msg, topic, real):
+    def _check(self, msg, topic, real, msg_type):
         self.count += 1
+        sent = msg
+        if isinstance(msg, bytes):          # published serialised (joint_states): read it back with rclpy
+            from rclpy.serialization import deserialize_message
+            msg = deserialize_message(msg, msg_type)
         for path, v in self._floats(msg):
             if not math.isfinite(v):
                 self.bad.append((topic, path, v))
@@ -82,7 +87,7 @@ class _PublishChecker:
                 for kv in status.values:
                     if kv.value.strip().lower() in ("nan", "inf", "-inf", "+inf"):
                         self.bad.append((topic, f"{status.name}.{kv.key}", kv.value))
-        real(msg)
+        real(sent)
 
 
 def _names_the_rule(reason: str, name: str) -> bool:

@@ -138,3 +138,50 @@ def decode_force_command(buf) -> tuple[int, float, str]:
     if off + 8 > len(buf):
         raise CdrError("truncated")
     return stamp, _F64[e].unpack_from(buf, off)[0], _text(frame_id)
+
+
+class JointStateEncoder:
+    """Serialises ``sensor_msgs/msg/JointState`` samples with fixed joint names and frame_id and three
+    values per array (CDR little-endian), for a publisher that sends them as bytes: one ``struct.pack``
+    instead of rclpy's message object and its conversion (the simulator publishes 500 a second).
+
+    ``encode(stamp_ns, position, velocity, effort)`` -> bytes; each array exactly ``len(names)`` values.
+    """
+
+    def __init__(self, names, frame_id: str = "") -> None:
+        self.n = n = len(names)
+        head = [_cdr_string(frame_id.encode("utf-8"))]
+        off = 8 + len(head[0])                    # body offset after stamp and frame_id
+        pad = -off % 4
+        head.append(b"\x00" * pad)
+        off += pad
+        block = struct.pack("<I", n)
+        for name in names:
+            s = _cdr_string(name.encode("utf-8"))
+            block += b"\x00" * (-len(block) % 4) + s
+        head.append(block)
+        off += len(block)
+        fmt = ["<4siI", f"{sum(map(len, head))}s"]
+        for _ in range(3):                         # position, velocity, effort
+            pad = -off % 4
+            fmt.append(f"{pad}xI")
+            off += pad + 4
+            if n:
+                pad = -off % 8
+                fmt.append(f"{pad}x{n}d")
+                off += pad + 8 * n
+        self._head = b"".join(head)
+        self._struct = struct.Struct("".join(fmt))
+        self.size = self._struct.size
+
+    def encode(self, stamp_ns: int, position, velocity, effort) -> bytes:
+        n = self.n
+        if not (len(position) == len(velocity) == len(effort) == n):
+            raise ValueError(f"JointStateEncoder: {n} values per array expected")
+        sec, nanosec = divmod(stamp_ns, 1_000_000_000)
+        return self._struct.pack(b"\x00\x01\x00\x00", sec, nanosec, self._head,
+                                 n, *position, n, *velocity, n, *effort)
+
+
+def _cdr_string(raw: bytes) -> bytes:
+    return struct.pack("<I", len(raw) + 1) + raw + b"\x00"

@@ -36,7 +36,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from std_srvs.srv import SetBool
 
-from ..cdr import CdrError, decode_force_command
+from ..cdr import CdrError, JointStateEncoder, decode_force_command
 from ..model.params import PLANT_PARAMS, PLANT_PREFIX, ParameterError, PlantParams
 from ..schema import plain
 from ..sim_core import (SIM_PARAMS, WATCHDOG_TRIPPED, WATCHDOG_WAITING, CommandResult, ConfigError,
@@ -155,9 +155,11 @@ class Simulator(Node):
         self.create_service(Step, "~/step", self._on_step)
 
         # reusable messages (publish() serialises at once, so mutating them afterwards is safe)
-        self._js = JointState()
-        self._js.header.frame_id = ""
-        self._js.name = list(JOINT_NAMES)
+        # joint_states goes out as bytes packed by cartpend_sim.cdr (one struct.pack instead of rclpy's
+        # message object and its conversion, 500 times a second); the last one is kept for repeats
+        self._js_encoder = JointStateEncoder(JOINT_NAMES, "")
+        self._js = None
+        self._js_stamp = None
         self._tip = PointStamped()
         self._tip.header.frame_id = FRAME_ID
         self._clock_msg = ClockMsg()
@@ -310,7 +312,7 @@ class Simulator(Node):
                 self._pub_js.publish(self._js)
                 tip = core.tip_position()
                 if math.isfinite(tip[0]) and math.isfinite(tip[1]):
-                    self._tip.header.stamp = self._js.header.stamp
+                    self._tip.header.stamp = self._js_stamp
                     self._tip.point.x, self._tip.point.y = tip
                     self._pub_tip.publish(self._tip)
             self._last_pub_wall = time.monotonic_ns()
@@ -329,13 +331,10 @@ class Simulator(Node):
             self._log_throttled("nonfinite", "error", f"a non-finite measured state at t = {core.time:.6g} s was not "
                                 f"published ({self.suppressed_nonfinite} so far)")
             return
-        x.pop()
-        js = self._js
-        js.header.stamp = stamp
-        js.position = x[:3]
-        js.velocity = x[3:]
-        js.effort = [float(core.applied_force), 0.0, 0.0]
-        self._pub_js.publish(js)
+        effort = [x.pop(), 0.0, 0.0]
+        self._js = self._js_encoder.encode(stamp.sec * 1_000_000_000 + stamp.nanosec, x[:3], x[3:], effort)
+        self._js_stamp = stamp
+        self._pub_js.publish(self._js)
         self.publish_log[self.publish_count % PUBLISH_LOG_SIZE] = time.monotonic_ns()
         self.publish_count += 1
         if self._pub_tip.get_subscription_count():
