@@ -169,6 +169,10 @@ def test_lqr_and_dlqr_solve_their_riccati_equations():
     assert np.abs(res).max() < 1e-6 * np.abs(Sd).max()
     np.testing.assert_allclose(Kd, np.linalg.solve(R + Bd.T @ Sd @ Bd, Bd.T @ Sd @ Ad), rtol=1e-8)
     assert np.abs(np.linalg.eigvals(Ad - Bd @ Kd)).max() < 1.0
+    # and the gains python-control (a library of the field, not imported by ours) computes
+    control = pytest.importorskip("control")
+    np.testing.assert_allclose(K, np.asarray(control.lqr(A, B, Q, R)[0]), rtol=1e-6)
+    np.testing.assert_allclose(Kd, np.asarray(control.dlqr(Ad, Bd, Q, R)[0]), rtol=1e-6)
 
 
 @pytest.mark.parametrize("plant", [LAB, PlantParams()], ids=["lab", "handout"])

@@ -85,19 +85,16 @@ def lqr(A, B, Q, R):
 
     Returns ``(K, S, E)``: gain (m, n), solution of the continuous algebraic
     Riccati equation A'S + SA - SBR^-1B'S + Q = 0, closed-loop eigenvalues.
-    Uses ``control.lqr`` (python-control) when available, else scipy.
+    Solved with ``scipy.linalg.solve_continuous_are`` (what python-control's ``lqr`` calls without
+    slycot); python-control itself is not imported here: its import (scipy.signal with it) took 3-4 s
+    of the controller node's start-up, which a controller restarted mid-swing cannot spare.
     """
     A = np.asarray(A, dtype=float)
     B = np.asarray(B, dtype=float).reshape(A.shape[0], -1)
     Q, R = check_lqr_weights(Q, R, *B.shape)
-    try:
-        import control
-    except ImportError:  # pragma: no cover - python-control is a project dependency
-        S = scipy.linalg.solve_continuous_are(A, B, Q, R)
-        K = np.linalg.solve(R, B.T @ S)
-        return K, S, np.linalg.eigvals(A - B @ K)
-    K, S, E = control.lqr(A, B, Q, R)
-    return np.asarray(K), np.asarray(S), np.asarray(E)
+    S = scipy.linalg.solve_continuous_are(A, B, Q, R)
+    K = np.linalg.solve(R, B.T @ S)
+    return K, S, np.linalg.eigvals(A - B @ K)
 
 
 def dlqr(Ad, Bd, Q, R):
@@ -105,20 +102,15 @@ def dlqr(Ad, Bd, Q, R):
 
     Returns ``(K, S, E)``: gain (m, n), solution of the discrete algebraic
     Riccati equation S = A'SA - A'SB (R + B'SB)^-1 B'SA + Q, closed-loop
-    eigenvalues of Ad - Bd K (inside the unit circle).  Uses ``control.dlqr``
-    when available, else ``scipy.linalg.solve_discrete_are``.
+    eigenvalues of Ad - Bd K (inside the unit circle).  Solved with
+    ``scipy.linalg.solve_discrete_are`` (see :func:`lqr` on python-control).
     """
     Ad = np.asarray(Ad, dtype=float)
     Bd = np.asarray(Bd, dtype=float).reshape(Ad.shape[0], -1)
     Q, R = check_lqr_weights(Q, R, *Bd.shape)
-    try:
-        import control
-    except ImportError:  # pragma: no cover
-        S = scipy.linalg.solve_discrete_are(Ad, Bd, Q, R)
-        K = np.linalg.solve(R + Bd.T @ S @ Bd, Bd.T @ S @ Ad)
-        return K, S, np.linalg.eigvals(Ad - Bd @ K)
-    K, S, E = control.dlqr(Ad, Bd, Q, R)
-    return np.asarray(K), np.asarray(S), np.asarray(E)
+    S = scipy.linalg.solve_discrete_are(Ad, Bd, Q, R)
+    K = np.linalg.solve(R + Bd.T @ S @ Bd, Bd.T @ S @ Ad)
+    return K, S, np.linalg.eigvals(Ad - Bd @ K)
 
 
 def bryson(max_values) -> np.ndarray:
