@@ -67,7 +67,7 @@ NODE_PARAMS: dict[str, Param] = {
                          low=0.0, high=1e4, read_only=True),
     "mode": Param("realtime", "", "realtime | lockstep (use_sim_time true also selects lockstep)", kind="str",
                   choices=MODES, read_only=True),
-    "status_rate": Param(50.0, "Hz", "rate of controller/status messages", low=0.1, high=1000.0, read_only=True),
+    "status_rate": Param(20.0, "Hz", "rate of controller/status messages", low=0.1, high=1000.0, read_only=True),
     "reset_on_jump": Param(True, "", "reset the controller when the state jumps (a plant reset), see "
                            "jump_threshold", kind="bool", read_only=True),
     "jump_threshold": Param(0.05, "m or rad", "a position further than this from its prediction is a jump",
