@@ -82,3 +82,17 @@ def test_joint_states_the_simulator_encodes_read_back_by_rclpy():
                 assert [list(m.position), list(m.velocity), list(m.effort)] == arrays
     with pytest.raises(ValueError, match="3 values"):
         JointStateEncoder(["a", "b", "c"]).encode(0, [1.0], [], [])
+
+
+def test_force_commands_the_controller_encodes_read_back_by_rclpy():
+    from rclpy.serialization import deserialize_message
+
+    from cartpend_sim.cdr import encode_force_command
+
+    rng = random.Random(12)
+    for frame in ("", "w", "ab", "abc", "abcd", "world", "base_link_x"):
+        for _ in range(50):
+            ns, force = rng.randrange(0, 2**31 * 1_000_000_000), rng.uniform(-1e3, 1e3)
+            m = deserialize_message(encode_force_command(ns, force, frame), ForceCommand)
+            assert (m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec, m.force, m.header.frame_id) == \
+                (ns, force, frame)

@@ -185,3 +185,16 @@ class JointStateEncoder:
 
 def _cdr_string(raw: bytes) -> bytes:
     return struct.pack("<I", len(raw) + 1) + raw + b"\x00"
+
+
+_FORCE_EMPTY_FRAME = struct.Struct("<4siII4xd")        # frame_id "": length 1, the NUL, 3 bytes to align
+
+
+def encode_force_command(stamp_ns: int, force: float, frame_id: str = "") -> bytes:
+    """Serialise a ``cartpend_msgs/msg/ForceCommand`` (CDR little-endian)."""
+    sec, nanosec = divmod(stamp_ns, 1_000_000_000)
+    if not frame_id:
+        return _FORCE_EMPTY_FRAME.pack(b"\x00\x01\x00\x00", sec, nanosec, 1, force)
+    s = _cdr_string(frame_id.encode("utf-8"))
+    off = 8 + len(s)
+    return struct.pack(f"<4siI{len(s)}s{-off % 8}xd", b"\x00\x01\x00\x00", sec, nanosec, s, force)

@@ -120,7 +120,7 @@ def _make_node_class():
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray, Header
 
-    from cartpend_sim.cdr import CdrError, decode_joint_state, peek_stamp_ns
+    from cartpend_sim.cdr import CdrError, decode_joint_state, encode_force_command, peek_stamp_ns
 
     from cartpend_control import registry
     from cartpend_control.controller_core import ControllerCore
@@ -475,7 +475,7 @@ def _make_node_class():
             stale_before, jumps_before = core.stale, core.counts["jumps"]
             cmd = core.on_state(stamp_ns, q, qd, applied, self._now())
             if cmd is not None:
-                self._publish(self._msg_types[6](stamp=self._stamp_msg(stamp_ns), frame_id=frame_id), cmd.force)
+                self._publish(stamp_ns, cmd.force, frame_id)
             if core.counts["jumps"] != jumps_before:
                 self.get_logger().info(core.jump_message + ": controller reset at the new state",
                                        throttle_duration_sec=1.0)
@@ -487,7 +487,7 @@ def _make_node_class():
             stale_before = core.stale
             cmd = core.on_deadline(self._now())
             if cmd is not None:
-                self._publish(self._msg_types[6](stamp=self._stamp_msg(cmd.stamp_ns)), cmd.force)
+                self._publish(cmd.stamp_ns, cmd.force)
             if core.stale != stale_before:
                 self._on_fault_change()
 
@@ -515,8 +515,10 @@ def _make_node_class():
                 raise
             return True
 
-        def _publish(self, header, force: float) -> None:
-            if not self._send(self.pub_force, self._msg_types[0](header=header, force=float(force))):
+        def _publish(self, stamp_ns: int, force: float, frame_id: str = "") -> None:
+            """The force command answering the state stamped ``stamp_ns``, serialised here (one
+            struct.pack, cartpend_sim.cdr) instead of through rclpy's message objects."""
+            if not self._send(self.pub_force, encode_force_command(stamp_ns, float(force), frame_id)):
                 return
             if self.pub_effort is not None:
                 self._send(self.pub_effort, self._msg_types[7](data=[float(force)]))
