@@ -161,7 +161,11 @@ def test_cartpend_record_reports_its_loss_under_a_burst(tmp_path, multiproc_env)
         assert pub.get_subscription_count() >= 1, "the recorder did not subscribe"
         for k in range(3000):
             pub.publish(ForceCommand(force=float(k)))
-        time.sleep(2.0)                   # a reliable writer: the last message reaches the recorder
+        # a reliable writer repairs its last message until the recorder acknowledges it; a repair waits
+        # for the writer's next heartbeat (Fast DDS: every 3 s), so a fixed 2 s sleep lost it now and
+        # then (seen in CI: 2404 received, the last one 2998 or earlier)
+        from rclpy.duration import Duration
+        assert pub.wait_for_all_acked(Duration(seconds=60)), "the recorder never acknowledged the burst"
         out, err = None, None
         rec.send_signal(signal.SIGINT)
         out, err = rec.communicate(timeout=120)
