@@ -88,8 +88,7 @@ def peek_stamp_ns(buf) -> int | None:
     e = _LE.get(bytes(buf[:2]))
     if e is None or len(buf) < 12:
         return None
-    sec, nanosec = _STAMP[e].unpack_from(buf, 4)
-    return sec * 1_000_000_000 + nanosec
+    return _stamp(e, buf)
 
 
 _names_cache: dict[bytes, tuple] = {}
@@ -125,7 +124,7 @@ def _text(raw: bytes) -> str:
     try:
         return raw.decode("utf-8")
     except UnicodeDecodeError as exc:
-        raise CdrError(f"frame_id is not UTF-8: {exc}") from None
+        raise CdrError(f"a string is not UTF-8: {exc}") from None
 
 
 def decode_force_command(buf) -> tuple[int, float, str]:
@@ -172,7 +171,6 @@ class JointStateEncoder:
                 off += pad + 8 * n
         self._head = b"".join(head)
         self._struct = struct.Struct("".join(fmt))
-        self.size = self._struct.size
 
     def encode(self, stamp_ns: int, position, velocity, effort) -> bytes:
         n = self.n

@@ -106,6 +106,13 @@ def _read_only(entries, prefix: str) -> dict[str, Param]:
     return {prefix + n: dataclasses.replace(p, read_only=True) for n, p in entries.items()}
 
 
+def _joint_state_fields(msg) -> tuple:
+    """What the node reads of a ``JointState`` object, as ``cartpend_sim.cdr.decode_joint_state`` gives it."""
+    stamp = msg.header.stamp
+    return (stamp.sec * 1_000_000_000 + stamp.nanosec, msg.name, msg.position, msg.velocity, msg.effort,
+            msg.header.frame_id)
+
+
 def _make_node_class():
     """The node class, built lazily so that importing this module does not need rclpy."""
     from builtin_interfaces.msg import Time
@@ -116,11 +123,11 @@ def _make_node_class():
     from rclpy.clock import Clock, ClockType
     from rclpy.node import Node
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
-    from rclpy.serialization import deserialize_message
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray, Header
 
-    from cartpend_sim.cdr import CdrError, decode_joint_state, encode_force_command, peek_stamp_ns
+    from cartpend_sim.cdr import decode_joint_state, encode_force_command, peek_stamp_ns
+    from cartpend_sim.nodes.simulator import decode_sample
 
     from cartpend_control import registry
     from cartpend_control.controller_core import ControllerCore
@@ -254,7 +261,7 @@ def _make_node_class():
                 self._every(min(0.05, diag_period), self._on_watch)
             self._every(diag_period, self._publish_diagnostics)
             self._msg_types = (ForceCommand, ControllerStatus, DiagnosticArray, DiagnosticStatus, KeyValue, Time,
-                               Header, Float64MultiArray, JointState)
+                               Header, Float64MultiArray)
             self.get_logger().info(
                 f"controller '{self.ctrl.name}' at {self.control_rate:g} Hz, force limit {self.force_limit:g} N, "
                 f"{'lockstep' if self.lockstep else 'realtime'}, state timeout {self.state_timeout:g} s, "
@@ -451,23 +458,11 @@ def _make_node_class():
                 stamp_ns = peek_stamp_ns(data)
                 if stamp_ns is not None and self.core.between_grid(stamp_ns, self._now()):
                     return           # realtime, before the next grid point: only its stamp is needed
-                try:
-                    stamp_ns, names, position, velocity, effort, frame_id = decode_joint_state(data)
-                except CdrError:          # not plain CDR: the middleware's own deserialisation
-                    try:
-                        data = deserialize_message(bytes(data), self._msg_types[8])
-                    except Exception as exc:
-                        self.core.reject(f"undecodable sample ({exc})")
-                        self.get_logger().warn(f"rejected joint_states: undecodable sample ({exc})",
-                                               throttle_duration_sec=1.0)
-                        return
-            if not isinstance(data, (bytes, bytearray, memoryview)):
-                stamp_ns = data.header.stamp.sec * 1_000_000_000 + data.header.stamp.nanosec
-                names, position, velocity, effort = data.name, data.position, data.velocity, data.effort
-                frame_id = data.header.frame_id
             try:
+                stamp_ns, names, position, velocity, effort, frame_id = decode_sample(
+                    data, decode_joint_state, JointState, _joint_state_fields)
                 q, qd, applied = parse_joint_state(names, position, velocity, effort)
-            except StateParseError as exc:
+            except ValueError as exc:           # StateParseError, or bytes nobody reads
                 self.core.reject(str(exc))
                 self.get_logger().warn(f"rejected joint_states: {exc}", throttle_duration_sec=1.0)
                 return

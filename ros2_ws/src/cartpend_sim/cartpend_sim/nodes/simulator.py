@@ -44,7 +44,7 @@ from ..sim_core import (SIM_PARAMS, WATCHDOG_TRIPPED, WATCHDOG_WAITING, CommandR
 from .ros_params import RosParameters, given_names
 from ..urdf import JOINT_NAMES, robot_description
 
-__all__ = ["Simulator", "main", "make_executor", "spin"]
+__all__ = ["Simulator", "decode_sample", "main", "make_executor", "spin"]
 
 NODE_NAME = "simulator"
 FRAME_ID = "world"
@@ -317,7 +317,8 @@ class Simulator(Node):
                     self._pub_tip.publish(self._tip)
             self._last_pub_wall = time.monotonic_ns()
             return
-        stamp = self._stamp_of_state()
+        stamp_ns = self._stamp_offset_ns + core.time_ns
+        stamp = _stamp(stamp_ns)
         if self._pub_clock is not None:
             self._clock_msg.clock = stamp
             if self._pub_clock.get_subscription_count():   # a publish costs ~5x the count query
@@ -332,7 +333,7 @@ class Simulator(Node):
                                 f"published ({self.suppressed_nonfinite} so far)")
             return
         effort = [x.pop(), 0.0, 0.0]
-        self._js = self._js_encoder.encode(stamp.sec * 1_000_000_000 + stamp.nanosec, x[:3], x[3:], effort)
+        self._js = self._js_encoder.encode(stamp_ns, x[:3], x[3:], effort)
         self._js_stamp = stamp
         self._pub_js.publish(self._js)
         self.publish_log[self.publish_count % PUBLISH_LOG_SIZE] = time.monotonic_ns()
@@ -671,18 +672,12 @@ class Simulator(Node):
     @_callback
     def _on_force_command(self, msg) -> None:
         """A ``force_command``: serialised bytes (the node's raw subscription) or a ``ForceCommand``."""
-        if isinstance(msg, (bytes, bytearray, memoryview)):
-            try:
-                stamp_ns, force, _ = decode_force_command(msg)
-            except CdrError:          # not plain CDR: the middleware's own deserialisation
-                try:
-                    msg = deserialize_message(bytes(msg), ForceCommand)
-                except Exception as exc:
-                    self._log_throttled("undecodable_command", "warn",
-                                        f"ignored an undecodable force_command sample ({exc})")
-                    return
-        if not isinstance(msg, (bytes, bytearray, memoryview)):
-            stamp_ns, force = _stamp_ns(msg.header.stamp), msg.force
+        try:
+            stamp_ns, force, _ = decode_sample(msg, decode_force_command, ForceCommand,
+                                               lambda m: (_stamp_ns(m.header.stamp), m.force, m.header.frame_id))
+        except ValueError as exc:
+            self._log_throttled("undecodable_command", "warn", f"ignored a force_command: {exc}")
+            return
         core = self.core
         result = core.apply_command(force, stamp_ns - self._stamp_offset_ns)
         if result == CommandResult.REJECTED_NONFINITE:
@@ -816,6 +811,23 @@ def _set_timer_slack(ns: int) -> bool:
         return ctypes.CDLL(None, use_errno=True).prctl(29, int(ns), 0, 0, 0) == 0   # PR_SET_TIMERSLACK
     except (OSError, AttributeError):
         return False
+
+
+def decode_sample(data, decode, msg_type, fields):
+    """The fields a node reads from a sample of a raw subscription: ``decode(data)`` (one of
+    :mod:`cartpend_sim.cdr`'s readers) for the bytes; ``fields(msg)`` of rclpy's own deserialisation for
+    bytes that reader does not read, and of a message object (a caller in the same process).
+
+    Raises ValueError (the middleware's reason) for bytes that neither reads."""
+    if isinstance(data, (bytes, bytearray, memoryview)):
+        try:
+            return decode(data)
+        except CdrError:          # not plain CDR: the middleware's own deserialisation
+            try:
+                data = deserialize_message(bytes(data), msg_type)
+            except Exception as exc:
+                raise ValueError(f"undecodable sample ({exc})") from None
+    return fields(data)
 
 
 def fifo_all_threads(priority: int) -> None:
