@@ -154,3 +154,51 @@ def test_reserved_domain_ids_are_distinct_nonzero_and_locked_against_other_proce
     taken = subprocess.run(probe, capture_output=True, text=True, timeout=60).stdout.split()
     # (a concurrent test run on this machine may just have taken one or two of them)
     assert set(map(int, taken)) <= set(ids) and len(taken) >= 25
+
+
+@pytest.mark.parametrize("executor_kind", ["single_threaded", "events"])
+def test_a_draining_subscription_takes_what_waits_behind_its_sample(ros_context, executor_kind):
+    """Both nodes subscribe through ``subscribe_draining``: one dispatch of the executor takes the sample
+    it was called for and then those waiting behind it, in order, up to the limit; without it, one
+    dispatch is one sample, and rclpy's EventsExecutor queues an event per sample without bound (a
+    flood beside a parameter storm grew the simulator by 11 MB a minute; docs/reliability.md)."""
+    from cartpend_msgs.msg import ForceCommand
+    from rclpy.duration import Duration
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    from cartpend_sim.cdr import decode_force_command
+    from cartpend_sim.nodes.simulator import make_executor, subscribe_draining
+
+    qos = QoSProfile(depth=500, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE)
+    sender = ros_context.make_node("test_flood")
+    reader = ros_context.make_node("test_drained")
+    got, dispatches = [], []
+    sub = subscribe_draining(reader, ForceCommand, "force_command",
+                             lambda data: got.append(decode_force_command(data)[1]), qos, limit=100)
+    outer = sub.callback
+    sub.callback = lambda data: (dispatches.append(1), outer(data))
+    pub = sender.create_publisher(ForceCommand, "force_command", qos)
+    if executor_kind == "events":
+        executor = make_executor(ros_context.context)
+        executor.add_node(sender)
+        executor.add_node(reader)
+    else:
+        executor = ros_context.make_executor(sender, reader)
+    assert ros_context.spin_until(executor, lambda: pub.get_subscription_count() == 1)
+    for i in range(250):
+        pub.publish(ForceCommand(force=float(i)))
+    # acknowledged: all 250 are in the reader's history before the executor takes any
+    assert pub.wait_for_all_acked(Duration(seconds=30))
+    executor.spin_once(timeout_sec=5.0)
+    if executor_kind == "events":
+        # one event can stand for several samples: the executor then takes the rest itself, each take
+        # (and drain) after the one before; plain subscriptions would see 250 dispatches here
+        assert 1 <= len(dispatches) <= 3
+    else:
+        assert len(dispatches) == 1
+        assert got == [float(i) for i in range(101)]   # the dispatched sample and 100 behind it
+    assert ros_context.spin_until(executor, lambda: len(got) == 250)
+    assert got == [float(i) for i in range(250)]        # nothing lost, nothing twice, in order
+    assert len(dispatches) <= 3
+    if executor_kind == "events":
+        executor.shutdown(timeout_sec=1.0)

@@ -127,7 +127,7 @@ def _make_node_class():
     from std_msgs.msg import Float64MultiArray, Header
 
     from cartpend_sim.cdr import decode_joint_state, encode_force_command, peek_stamp_ns
-    from cartpend_sim.nodes.simulator import decode_sample
+    from cartpend_sim.nodes.simulator import decode_sample, subscribe_draining
 
     from cartpend_control import registry
     from cartpend_control.controller_core import ControllerCore
@@ -250,8 +250,9 @@ def _make_node_class():
                              reliability=ReliabilityPolicy.BEST_EFFORT if best_effort else ReliabilityPolicy.RELIABLE)
             self.state_qos = "best_effort" if best_effort else "reliable"
             # raw: the node reads the few fields it uses from the bytes (cartpend_sim.cdr), 8 instead of
-            # 18-26 us of rclpy's message object per state at 500 Hz (docs/realtime.md)
-            self.create_subscription(JointState, "joint_states", self._on_state, qos, raw=True)
+            # 18-26 us of rclpy's message object per state at 500 Hz (docs/realtime.md); draining: a state
+            # flood cannot build up the executor's queue of events (subscribe_draining)
+            subscribe_draining(self, JointState, "joint_states", self._on_state, qos)
             self.create_service(SelectController, "~/select", self._on_select)
             self._steady = Clock(clock_type=ClockType.STEADY_TIME)
             if not self.lockstep:

@@ -149,7 +149,7 @@ class Simulator(Node):
         # would stall the plant until the watchdog).
         cmd_qos = QoSProfile(depth=10, reliability=(ReliabilityPolicy.RELIABLE if self._lockstep
                                                     else ReliabilityPolicy.BEST_EFFORT))
-        self.create_subscription(ForceCommand, "force_command", self._on_force_command, cmd_qos, raw=True)
+        subscribe_draining(self, ForceCommand, "force_command", self._on_force_command, cmd_qos)
         self.create_service(Reset, "~/reset", self._on_reset)
         self.create_service(SetBool, "~/pause", self._on_pause)
         self.create_service(Step, "~/step", self._on_step)
@@ -828,6 +828,32 @@ def decode_sample(data, decode, msg_type, fields):
             except Exception as exc:
                 raise ValueError(f"undecodable sample ({exc})") from None
     return fields(data)
+
+
+def subscribe_draining(node, msg_type, topic: str, callback, qos, limit: int = 100):
+    """A raw subscription whose callback, after the sample it was called for, also takes the samples that
+    wait behind it (at most ``limit``), each passed to ``callback`` in order.
+
+    rclpy's EventsExecutor queues one event per arriving sample, without bound, and each event whose
+    sample is still there costs a Python callback: a flood faster than the callbacks (a few kHz beside a
+    parameter storm) grew that queue, the process's memory (11 MB a minute, measured) and the delay of
+    every other callback for as long as it lasted.  Taken here, the waiting samples leave the events
+    behind them empty, and an empty event costs the executor a take that returns nothing (no Python).
+    What is lost under a flood is what the subscription's history (keep last ``depth``) drops, as the
+    QoS says."""
+    sub = None
+
+    def on_sample(data) -> None:
+        callback(data)
+        handle = sub.handle
+        for _ in range(limit):
+            taken = handle.take_message(msg_type, True)
+            if taken is None:
+                return
+            callback(taken[0])
+
+    sub = node.create_subscription(msg_type, topic, on_sample, qos, raw=True)
+    return sub
 
 
 def fifo_all_threads(priority: int) -> None:
