@@ -378,14 +378,17 @@ def _soak(seconds: float, seed: int, out_dir: pathlib.Path | None, procs: dict) 
     # the probe: raw messages (the stamp read from the CDR bytes, nothing decoded but the simulator's
     # status) with the publisher's sequence numbers, which count what each node published
     seen = {t: [] for t in NODE_TOPICS}
+    seen_seq = {t: [] for t in NODE_TOPICS}       # the publisher's sequence number of each of them
     probe_gaps = {t: SequenceGaps() for t in NODE_TOPICS}
     halted = {"now": False}
     kinds = {"joint_states": JointState, "tip_position": PointStamped, "simulator/status": SimulatorStatus,
              "controller/status": ControllerStatus}
 
     def on_msg(data, info, t):
+        seq = info.get("publication_sequence_number")
         seen[t].append(_cdr_stamp_ns(data))
-        probe_gaps[t].add(info.get("publication_sequence_number"), info.get("source_timestamp") or None, 1)
+        seen_seq[t].append(seq)
+        probe_gaps[t].add(seq, info.get("source_timestamp") or None, 1)
         if t == "simulator/status":
             halted["now"] = bool(deserialize_message(data, SimulatorStatus).halted)
     probe_node = rclpy.node.Node("soak_probe_topics", context=ctx, namespace=ns)   # in no executor
@@ -567,13 +570,16 @@ def _soak(seconds: float, seed: int, out_dir: pathlib.Path | None, procs: dict) 
         # published: the writer's last sequence number (the probe's view); the recorder was subscribed
         # before the nodes started, but discovery matches it with each writer some messages after that
         # writer's first (before_match, from the recorder's first sequence number); every later message
-        # must be in the bag.  The probe's messages (multisets of header stamps: a reset repeats stamps)
-        # must all be in the bag too.
+        # must be in the bag.  The probe's messages from the recorder's first on (multisets of header
+        # stamps: a reset repeats stamps) must all be in the bag too; the probe may have matched the
+        # writer earlier than the recorder did.
         loss = rec_loss.get(t, {})
         published = max(probe_gaps[t].last + loss.get("last", []), default=0)
         before = loss.get("before_first", 0)
         missing = published - before - len(bag_stamps[t])
-        probe, got = Counter(seen[t]), Counter(bag_stamps[t])
+        first = min(loss.get("first") or [1])
+        probe = Counter(stamp for stamp, seq in zip(seen[t], seen_seq[t]) if seq is None or seq >= first)
+        got = Counter(bag_stamps[t])
         not_in_bag = sum((probe - got).values())
         topics_equal &= (missing == 0 and loss.get("lost") == 0 and not_in_bag == 0 and published > 0
                          and probe_gaps[t].streams == 1)

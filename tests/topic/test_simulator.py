@@ -194,6 +194,10 @@ def test_contract_names_units_stamps_effort_tip_and_clock(rig):
     assert info.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL
     for topic in ("/joint_states", "/tip_position", "/clock", "/simulator/status", "/diagnostics"):
         assert sim.get_publishers_info_by_topic(topic)[0].qos_profile.reliability == ReliabilityPolicy.RELIABLE
+    # the streams keep 4 s of messages for the repairs of a reliable reader that fell behind (discovery
+    # does not carry the depth: read from the publishers); a 500 Hz stream used to keep 20 ms
+    assert sim.core.config.publish_rate == 500.0
+    assert sim._pub_js.qos_profile.depth == sim._pub_tip.qos_profile.depth == 2000
 
     rig.spin_until(lambda: probe.status and latest_diag(probe, "force limit") is not None, what="status")
     st = probe.status[-1]

@@ -124,10 +124,10 @@ def _make_node_class():
     from rclpy.node import Node
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import JointState
-    from std_msgs.msg import Float64MultiArray, Header
+    from std_msgs.msg import Float64MultiArray
 
     from cartpend_sim.cdr import decode_joint_state, encode_force_command, peek_stamp_ns
-    from cartpend_sim.nodes.simulator import decode_sample, subscribe_draining
+    from cartpend_sim.nodes.simulator import decode_sample, repair_depth, subscribe_draining
 
     from cartpend_control import registry
     from cartpend_control.controller_core import ControllerCore
@@ -240,10 +240,13 @@ def _make_node_class():
             self._build_error = ""
             self.add_on_set_parameters_callback(self._on_set_parameters)
 
-            self.pub_force = self.create_publisher(ForceCommand, "force_command", 10)
-            self.pub_effort = (self.create_publisher(Float64MultiArray, effort_topic, 10)
+            stream = QoSProfile(depth=repair_depth(self.control_rate), reliability=ReliabilityPolicy.RELIABLE)
+            self.pub_force = self.create_publisher(ForceCommand, "force_command", stream)
+            self.pub_effort = (self.create_publisher(Float64MultiArray, effort_topic, stream)
                                if effort_topic else None)
-            self.pub_status = self.create_publisher(ControllerStatus, "~/status", 10)
+            self.pub_status = self.create_publisher(
+                ControllerStatus, "~/status", QoSProfile(depth=repair_depth(1.0 / self.status_period),
+                                                         reliability=ReliabilityPolicy.RELIABLE))
             self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
             best_effort = state_qos == "best_effort" or (state_qos == "auto" and not self.lockstep)
             qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
@@ -261,8 +264,6 @@ def _make_node_class():
             if self.lockstep:           # the wall-clock check of a plant that stopped (realtime: the deadline)
                 self._every(min(0.05, diag_period), self._on_watch)
             self._every(diag_period, self._publish_diagnostics)
-            self._msg_types = (ForceCommand, ControllerStatus, DiagnosticArray, DiagnosticStatus, KeyValue, Time,
-                               Header, Float64MultiArray)
             self.get_logger().info(
                 f"controller '{self.ctrl.name}' at {self.control_rate:g} Hz, force limit {self.force_limit:g} N, "
                 f"{'lockstep' if self.lockstep else 'realtime'}, state timeout {self.state_timeout:g} s, "
@@ -488,7 +489,7 @@ def _make_node_class():
                 self._on_fault_change()
 
         def _stamp_msg(self, ns: int):
-            return self._msg_types[5](sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+            return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
 
         def _send(self, pub, msg) -> bool:
             """Publish; a publisher whose context a signal has just shut down is the shutdown, not an error,
@@ -517,7 +518,7 @@ def _make_node_class():
             if not self._send(self.pub_force, encode_force_command(stamp_ns, float(force), frame_id)):
                 return
             if self.pub_effort is not None:
-                self._send(self.pub_effort, self._msg_types[7](data=[float(force)]))
+                self._send(self.pub_effort, Float64MultiArray(data=[float(force)]))
             self.core.published(self._now())
 
         def _on_fault_change(self) -> None:
@@ -552,9 +553,9 @@ def _make_node_class():
                 message = f"building {self._building}; {st.message}".rstrip("; ")
             else:
                 message = st.message
-            msg = self._msg_types[1](controller=core.ctrl.name, phase=core.phase(), energy_error=float(energy_error),
-                                     force=float(core.force), saturated=bool(st.saturated and not core.stale),
-                                     state_stale=bool(core.stale), message=message)
+            msg = ControllerStatus(controller=core.ctrl.name, phase=core.phase(), energy_error=float(energy_error),
+                                   force=float(core.force), saturated=bool(st.saturated and not core.stale),
+                                   state_stale=bool(core.stale), message=message)
             for field_name, key in (("state_age_p50_ms", "age_p50_ms"), ("state_age_p99_ms", "age_p99_ms"),
                                     ("latency_p50_ms", "latency_p50_ms"), ("latency_p99_ms", "latency_p99_ms")):
                 v = lat[key]
@@ -574,7 +575,6 @@ def _make_node_class():
                 self._on_fault_change()
 
         def _publish_diagnostics(self) -> None:
-            DiagnosticArray, DiagnosticStatus, KeyValue = self._msg_types[2:5]
             core, c = self.core, self.core.counts
             st = DiagnosticStatus(name=f"{self.get_name()}: controller", hardware_id="cartpend_control")
             # levels describe the time since the last report; the counters below are totals

@@ -136,11 +136,14 @@ class Simulator(Node):
         qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        self._pub_js = self.create_publisher(JointState, "joint_states", qos)
-        self._pub_tip = self.create_publisher(PointStamped, "tip_position", qos)
+        stream = QoSProfile(depth=repair_depth(c.publish_rate), reliability=ReliabilityPolicy.RELIABLE)
+        self._pub_js = self.create_publisher(JointState, "joint_states", stream)
+        self._pub_tip = self.create_publisher(PointStamped, "tip_position", stream)
         self._pub_clock = self.create_publisher(ClockMsg, "/clock", qos) if self._lockstep else None
         self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", qos)
-        self._pub_status = self.create_publisher(SimulatorStatus, "~/status", qos)
+        self._pub_status = self.create_publisher(
+            SimulatorStatus, "~/status", QoSProfile(depth=repair_depth(c.status_rate),
+                                                    reliability=ReliabilityPolicy.RELIABLE))
         self._pub_urdf = self.create_publisher(String, "robot_description", latched)
         # raw: the force and the stamp read from the bytes (cartpend_sim.cdr), 1.6 instead of 13.5 us of
         # rclpy's message object per command.  Realtime: best effort (it matches every publisher; a
@@ -828,6 +831,19 @@ def decode_sample(data, decode, msg_type, fields):
             except Exception as exc:
                 raise ValueError(f"undecodable sample ({exc})") from None
     return fields(data)
+
+
+REPAIR_WINDOW_S = 4.0
+
+
+def repair_depth(rate_hz: float) -> int:
+    """History depth of a reliable stream published at ``rate_hz``: ``REPAIR_WINDOW_S`` of messages (at
+    least 10).  A reliable reader that missed a sample (a recorder short of CPU for a moment) asks for it
+    when the writer's next heartbeat tells it what the writer holds, every 3 s in Fast DDS by default; a
+    keep-last-10 writer at 500 Hz had dropped it 20 ms after publishing (the soak's recorder lost
+    0.02-0.7 % of joint_states that way).  Best-effort readers (the realtime controller) never wait
+    for repairs, so the depth costs them nothing."""
+    return max(10, math.ceil(REPAIR_WINDOW_S * rate_hz))
 
 
 def subscribe_draining(node, msg_type, topic: str, callback, qos, limit: int = 100):
