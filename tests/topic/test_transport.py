@@ -182,6 +182,7 @@ def test_a_draining_subscription_takes_what_waits_behind_its_sample(ros_context,
         executor = make_executor(ros_context.context)
         executor.add_node(sender)
         executor.add_node(reader)
+        ros_context._executors.append(executor)      # shut down after the test, whatever happens
     else:
         executor = ros_context.make_executor(sender, reader)
     assert ros_context.spin_until(executor, lambda: pub.get_subscription_count() == 1)
@@ -200,5 +201,3 @@ def test_a_draining_subscription_takes_what_waits_behind_its_sample(ros_context,
     assert ros_context.spin_until(executor, lambda: len(got) == 250)
     assert got == [float(i) for i in range(250)]        # nothing lost, nothing twice, in order
     assert len(dispatches) <= 3
-    if executor_kind == "events":
-        executor.shutdown(timeout_sec=1.0)

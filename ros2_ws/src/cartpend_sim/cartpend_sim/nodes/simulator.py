@@ -27,6 +27,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PointStamped
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
+from rclpy.exceptions import InvalidHandle
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -861,12 +862,16 @@ def subscribe_draining(node, msg_type, topic: str, callback, qos, limit: int = 1
 
     def on_sample(data) -> None:
         callback(data)
-        handle = sub.handle
-        for _ in range(limit):
-            taken = handle.take_message(msg_type, True)
-            if taken is None:
-                return
-            callback(taken[0])
+        try:
+            handle = sub.handle
+            with handle:
+                for _ in range(limit):
+                    taken = handle.take_message(msg_type, True)
+                    if taken is None:
+                        return
+                    callback(taken[0])
+        except InvalidHandle:        # the node was destroyed by the callback or meanwhile: nothing to take
+            return
 
     sub = node.create_subscription(msg_type, topic, on_sample, qos, raw=True)
     return sub
