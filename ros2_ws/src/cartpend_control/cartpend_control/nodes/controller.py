@@ -662,7 +662,8 @@ def main(args: list[str] | None = None) -> int:
     import rclpy
     from rclpy.executors import ExternalShutdownException
 
-    from cartpend_sim.nodes.simulator import _init_holding_back_rcl_errors, make_executor, spin
+    from cartpend_sim.nodes.simulator import (_init_holding_back_rcl_errors, freeze_start_up_objects, make_executor,
+                                              spin)
 
     try:
         _init_holding_back_rcl_errors(args)      # rcl's own error line is dropped: ours says it
@@ -682,6 +683,7 @@ def main(args: list[str] | None = None) -> int:
         node.apply_realtime_priority()
         executor = make_executor()
         executor.add_node(node)
+        freeze_start_up_objects()       # full collections walk only what comes after start-up
         spin(executor, due=node.run_due)
     except ControllerConfigError as exc:
         print(f"controller: error: {exc}", file=sys.stderr)

@@ -11,6 +11,7 @@ Run it with ``simulator --ros-args --params-file ros2_ws/src/cartpend_bringup/co
 from __future__ import annotations
 
 import functools
+import gc
 import math
 import os
 import sys
@@ -982,6 +983,16 @@ def _prioritise_threads(node) -> None:
         node.get_logger().warn(f"realtime_priority {prio}: SCHED_FIFO not granted to every thread ({exc})")
 
 
+def freeze_start_up_objects() -> None:
+    """Move every object alive after start-up (the imported modules: numpy, numba, rclpy, the node) out of
+    the cyclic garbage collector's reach (``gc.freeze``): a full collection then walks only what was
+    allocated since, instead of some 10^5 objects.  Measured in the realtime simulator under a command
+    flood and a parameter storm: full collections of 15-90 ms without it, each a stall of every thread
+    (the pacing thread waits for the interpreter), seen by the controller as joint_states gaps."""
+    gc.collect()
+    gc.freeze()
+
+
 def main(args=None) -> int:
     """Run the simulator until Ctrl-C or shutdown; invalid parameters give one line and exit code 2."""
     try:
@@ -996,6 +1007,7 @@ def main(args=None) -> int:
         executor = make_executor()
         executor.add_node(node)
         _prioritise_threads(node)
+        freeze_start_up_objects()
         spin(executor)
     except (ConfigError, ParameterError, ValueError, OverflowError) as exc:
         print(f"[simulator] error: {exc}", file=sys.stderr)
