@@ -127,7 +127,7 @@ def _make_node_class():
     from std_msgs.msg import Float64MultiArray
 
     from cartpend_sim.cdr import decode_joint_state, encode_force_command, peek_stamp_ns
-    from cartpend_sim.nodes.simulator import decode_sample, repair_depth, subscribe_draining
+    from cartpend_sim.nodes.simulator import decode_sample, stream_qos, subscribe_draining
 
     from cartpend_control import registry
     from cartpend_control.controller_core import ControllerCore
@@ -240,13 +240,11 @@ def _make_node_class():
             self._build_error = ""
             self.add_on_set_parameters_callback(self._on_set_parameters)
 
-            stream = QoSProfile(depth=repair_depth(self.control_rate), reliability=ReliabilityPolicy.RELIABLE)
+            stream = stream_qos(self.control_rate)
             self.pub_force = self.create_publisher(ForceCommand, "force_command", stream)
             self.pub_effort = (self.create_publisher(Float64MultiArray, effort_topic, stream)
                                if effort_topic else None)
-            self.pub_status = self.create_publisher(
-                ControllerStatus, "~/status", QoSProfile(depth=repair_depth(1.0 / self.status_period),
-                                                         reliability=ReliabilityPolicy.RELIABLE))
+            self.pub_status = self.create_publisher(ControllerStatus, "~/status", stream_qos(v["status_rate"]))
             self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
             best_effort = state_qos == "best_effort" or (state_qos == "auto" and not self.lockstep)
             qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,

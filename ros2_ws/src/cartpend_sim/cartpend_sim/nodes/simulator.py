@@ -46,7 +46,8 @@ from ..sim_core import (SIM_PARAMS, WATCHDOG_TRIPPED, WATCHDOG_WAITING, CommandR
 from .ros_params import RosParameters, given_names
 from ..urdf import JOINT_NAMES, robot_description
 
-__all__ = ["Simulator", "decode_sample", "main", "make_executor", "spin"]
+__all__ = ["Simulator", "decode_sample", "freeze_start_up_objects", "main", "make_executor", "spin", "stream_qos",
+           "subscribe_draining"]
 
 NODE_NAME = "simulator"
 FRAME_ID = "world"
@@ -138,14 +139,11 @@ class Simulator(Node):
         qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        stream = QoSProfile(depth=repair_depth(c.publish_rate), reliability=ReliabilityPolicy.RELIABLE)
-        self._pub_js = self.create_publisher(JointState, "joint_states", stream)
-        self._pub_tip = self.create_publisher(PointStamped, "tip_position", stream)
+        self._pub_js = self.create_publisher(JointState, "joint_states", stream_qos(c.publish_rate))
+        self._pub_tip = self.create_publisher(PointStamped, "tip_position", stream_qos(c.publish_rate))
         self._pub_clock = self.create_publisher(ClockMsg, "/clock", qos) if self._lockstep else None
         self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", qos)
-        self._pub_status = self.create_publisher(
-            SimulatorStatus, "~/status", QoSProfile(depth=repair_depth(c.status_rate),
-                                                    reliability=ReliabilityPolicy.RELIABLE))
+        self._pub_status = self.create_publisher(SimulatorStatus, "~/status", stream_qos(c.status_rate))
         self._pub_urdf = self.create_publisher(String, "robot_description", latched)
         # raw: the force and the stamp read from the bytes (cartpend_sim.cdr), 1.6 instead of 13.5 us of
         # rclpy's message object per command.  Realtime: best effort (it matches every publisher; a
@@ -298,8 +296,11 @@ class Simulator(Node):
         return SetParametersResult(successful=True)
 
     # ================================================================== publishing
+    def _state_stamp_ns(self) -> int:
+        return self._stamp_offset_ns + self.core.time_ns
+
     def _stamp_of_state(self) -> Time:
-        return _stamp(self._stamp_offset_ns + self.core.time_ns)
+        return _stamp(self._state_stamp_ns())
 
     def _publish_state(self, repeat: bool = False) -> None:
         """joint_states (and /clock first in lockstep, tip_position after) for the current state.
@@ -322,7 +323,7 @@ class Simulator(Node):
                     self._pub_tip.publish(self._tip)
             self._last_pub_wall = time.monotonic_ns()
             return
-        stamp_ns = self._stamp_offset_ns + core.time_ns
+        stamp_ns = self._state_stamp_ns()
         stamp = _stamp(stamp_ns)
         if self._pub_clock is not None:
             self._clock_msg.clock = stamp
@@ -838,14 +839,14 @@ def decode_sample(data, decode, msg_type, fields):
 REPAIR_WINDOW_S = 4.0
 
 
-def repair_depth(rate_hz: float) -> int:
-    """History depth of a reliable stream published at ``rate_hz``: ``REPAIR_WINDOW_S`` of messages (at
-    least 10).  A reliable reader that missed a sample (a recorder short of CPU for a moment) asks for it
-    when the writer's next heartbeat tells it what the writer holds, every 3 s in Fast DDS by default; a
-    keep-last-10 writer at 500 Hz had dropped it 20 ms after publishing (the soak's recorder lost
+def stream_qos(rate_hz: float) -> QoSProfile:
+    """QoS of a stream published at ``rate_hz``: reliable, volatile, keep the last ``REPAIR_WINDOW_S`` of
+    messages (at least 10).  A reliable reader that missed a sample (a recorder short of CPU for a moment)
+    asks for it when the writer's next heartbeat tells it what the writer holds, every 3 s in Fast DDS by
+    default; a keep-last-10 writer at 500 Hz had dropped it 20 ms after publishing (the soak's recorder lost
     0.02-0.7 % of joint_states that way).  Best-effort readers (the realtime controller) never wait
     for repairs, so the depth costs them nothing."""
-    return max(10, math.ceil(REPAIR_WINDOW_S * rate_hz))
+    return QoSProfile(depth=max(10, math.ceil(REPAIR_WINDOW_S * rate_hz)), reliability=ReliabilityPolicy.RELIABLE)
 
 
 def subscribe_draining(node, msg_type, topic: str, callback, qos, limit: int = 100):
