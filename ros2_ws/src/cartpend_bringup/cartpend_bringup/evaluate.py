@@ -656,8 +656,9 @@ def run_campaign(c: dict, out, *, workers: int | None = None, scheduler: str | N
         rows = runs_file.finish([ctl["label"] for ctl in c["controllers"]])
     finally:
         runs_file.close()
+    have = {(r["controller"], int(r["run"])) for r in rows}
     missing = [(ctl["label"], i) for ctl in c["controllers"] for i in range(c["runs"])
-               if (ctl["label"], i) not in {(r["controller"], int(r["run"])) for r in rows}]
+               if (ctl["label"], i) not in have]
     if missing:
         raise RuntimeError(f"campaign incomplete: {len(missing)} runs have no result")
     summary = summarise(c, rows)
