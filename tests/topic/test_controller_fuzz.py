@@ -78,12 +78,12 @@ def test_random_inputs_never_crash_the_node_nor_leak_non_finite_forces(ros_conte
     from sensor_msgs.msg import JointState
 
     from cartpend_control import registry
-    from cartpend_control.nodes.controller import NODE_PARAMS, node_class
+    from cartpend_control.nodes.controller import NODE_PARAMS, ControllerNode
 
     # status and diagnostics run on wall-time timers: at their defaults (50 Hz, 1 s) a slow machine does more
     # of that work per input; they are read-only, so the fuzz cannot change them
     flat = dict(lab_flat(), controller="lqr_upright", use_sim_time=True, status_rate=5.0, diagnostics_period=2.0)
-    node = node_class()(context=ros_context.context, parameter_overrides=parameter_overrides(flat))
+    node = ControllerNode(context=ros_context.context, parameter_overrides=parameter_overrides(flat))
     probe = ros_context.make_node("fuzz_probe")
     forces = []
     probe.create_subscription(ForceCommand, "force_command", lambda m: forces.append(m.force), 10000)

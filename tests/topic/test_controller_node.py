@@ -55,11 +55,11 @@ class Bench:
         from rosgraph_msgs.msg import Clock
         from sensor_msgs.msg import JointState
 
-        from cartpend_control.nodes.controller import node_class
+        from cartpend_control.nodes.controller import ControllerNode
 
         self.rtc = rtc
         self.flat = dict(lab_flat(), **params)
-        self.node = node_class()(context=rtc.context, parameter_overrides=parameter_overrides(self.flat),
+        self.node = ControllerNode(context=rtc.context, parameter_overrides=parameter_overrides(self.flat),
                                  own_loop=own_loop)
         self.probe = rtc.make_node("plant_probe")
         self.commands, self.status, self.diags = [], [], []

@@ -34,11 +34,11 @@ def test_missed_states_are_reported_in_controller_status_and_diagnostics(ros_con
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import JointState
 
-    from cartpend_control.nodes.controller import node_class
+    from cartpend_control.nodes.controller import ControllerNode
 
     flat = dict(lab_flat(), controller="lqr_hanging", use_sim_time=True, diagnostics_period=0.05)
     period = 1.0 / float(flat["control_rate"])
-    node = node_class()(context=ros_context.context, parameter_overrides=parameter_overrides(flat))
+    node = ControllerNode(context=ros_context.context, parameter_overrides=parameter_overrides(flat))
     probe = ros_context.make_node("missed_probe")
     commands, status, diags = [], [], []
     probe.create_subscription(ForceCommand, "force_command", commands.append, 1000)

@@ -24,14 +24,14 @@ SHARED = {"/joint_states", "/force_command"}
 
 def _start(ros_context, remap_sim: list[str], remap_ctrl: list[str]):
     """Both nodes, with the remapping rules given (as ``--ros-args -r RULE ...``), and a probe node."""
-    from cartpend_control.nodes.controller import node_class
+    from cartpend_control.nodes.controller import ControllerNode
     from cartpend_sim.nodes.simulator import Simulator
 
     def cli(rules):
         return ["--ros-args", *[a for r in rules for a in ("-r", r)]] if rules else None
 
     sim = ros_context.adopt(Simulator(context=ros_context.context, cli_args=cli(remap_sim)))
-    ctrl = ros_context.adopt(node_class()(context=ros_context.context, cli_args=cli(remap_ctrl),
+    ctrl = ros_context.adopt(ControllerNode(context=ros_context.context, cli_args=cli(remap_ctrl),
                                           parameter_overrides=parameter_overrides(lab_flat())))
     probe = ros_context.make_node("names_probe")
     return sim, ctrl, probe, ros_context.make_executor(sim, ctrl, probe)

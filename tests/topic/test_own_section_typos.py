@@ -56,11 +56,11 @@ def test_simulator_refuses_a_typo_in_its_own_section_and_names_the_valid_ones(ro
 
 
 def test_controller_refuses_a_typo_in_its_own_section(ros_context):
-    from cartpend_control.nodes.controller import ControllerConfigError, node_class
+    from cartpend_control.nodes.controller import ControllerConfigError, ControllerNode
 
     with pytest.raises(ControllerConfigError, match=r"^unknown controller parameter\(s\) controler; valid names: "
                                                     r".*\bcontroller\b"):
-        node_class()(own_names=["controler", "control_rate"], context=ros_context.context,
+        ControllerNode(own_names=["controler", "control_rate"], context=ros_context.context,
                      parameter_overrides=_overrides({"controller": "lqr_upright"}))
 
 

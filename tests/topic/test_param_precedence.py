@@ -16,7 +16,7 @@ from cartpend_bringup.presets import available_presets, preset_path
 
 @pytest.mark.parametrize("preset", sorted(available_presets()))
 def test_command_line_overrides_the_preset_sections_of_both_nodes(ros_context, preset):
-    from cartpend_control.nodes.controller import node_class
+    from cartpend_control.nodes.controller import ControllerNode
     from cartpend_sim.nodes.simulator import Simulator
 
     path = str(preset_path(preset))
@@ -27,7 +27,7 @@ def test_command_line_overrides_the_preset_sections_of_both_nodes(ros_context, p
     assert sim.get_parameter("mode").value == "lockstep"
     assert sim.get_parameter("publish_rate").value == 125.0
     assert sim.get_parameter("plant.gravity").value == 9.5
-    ctrl = ros_context.adopt(node_class()(context=ros_context.context, cli_args=[
+    ctrl = ros_context.adopt(ControllerNode(context=ros_context.context, cli_args=[
         "--ros-args", *files, "-p", "controller:=pid_cart", "-p", "control_rate:=100.0",
         "-p", "mode:=lockstep"]))
     assert ctrl.get_parameter("controller").value == "pid_cart" and ctrl.ctrl.name == "pid_cart"

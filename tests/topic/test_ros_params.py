@@ -86,11 +86,11 @@ def test_controller_parameters_are_typed_and_its_own(ros_context):
     from rclpy.parameter import Parameter
 
     from cartpend_control import registry
-    from cartpend_control.nodes.controller import node_class
+    from cartpend_control.nodes.controller import ControllerNode
     from cartpend_sim.sim_core import SIM_PARAMS
 
     flat = dict(lab_flat(), controller="lqr_upright", use_sim_time=True)
-    node = node_class()(context=ros_context.context, parameter_overrides=parameter_overrides(flat))
+    node = ControllerNode(context=ros_context.context, parameter_overrides=parameter_overrides(flat))
     call = _client(ros_context, node, "controller")
     names = set(call("list_parameters", [], 0).result.names)
     assert not names & {"physics_rate", "publish_rate", "command_timeout", "initial_state"}, names
@@ -114,7 +114,7 @@ def test_controller_parameters_are_typed_and_its_own(ros_context):
 
 
 def test_an_unknown_plant_name_among_the_overrides_is_an_error(ros_context):
-    from cartpend_control.nodes.controller import ControllerConfigError, node_class
+    from cartpend_control.nodes.controller import ControllerConfigError, ControllerNode
     from cartpend_sim.model.params import ParameterError
     from cartpend_sim.nodes.simulator import Simulator
 
@@ -122,7 +122,7 @@ def test_an_unknown_plant_name_among_the_overrides_is_an_error(ros_context):
     with pytest.raises(ParameterError, match=r"unknown plant parameter\(s\) plant.bob_mas; valid names: plant.cart"):
         Simulator(context=ros_context.context, parameter_overrides=bad)
     with pytest.raises(ControllerConfigError, match=r"unknown plant parameter\(s\) plant.bob_mas"):
-        node_class()(context=ros_context.context, parameter_overrides=bad)
+        ControllerNode(context=ros_context.context, parameter_overrides=bad)
 
 
 @pytest.mark.parametrize("max_catchup, periods", [(0.1, 50), (0.02, 10), (0.0001, 1)])

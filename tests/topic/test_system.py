@@ -45,7 +45,7 @@ class System:
         from diagnostic_msgs.msg import DiagnosticArray
         from sensor_msgs.msg import JointState
 
-        from cartpend_control.nodes.controller import node_class
+        from cartpend_control.nodes.controller import ControllerNode
         from cartpend_sim.nodes.simulator import Simulator
 
         self.rtc = rtc
@@ -73,7 +73,7 @@ class System:
             self.executor.add_node(self.probe)
             self.spin_wall(ctrl_after_s)
         remap = ["--ros-args"] + [a for k, v in (ctrl_remap or {}).items() for a in ("-r", f"{k}:={v}")]
-        self.ctrl = node_class()(context=rtc.context, parameter_overrides=parameter_overrides(ctrl_params),
+        self.ctrl = ControllerNode(context=rtc.context, parameter_overrides=parameter_overrides(ctrl_params),
                                  cli_args=remap if ctrl_remap else None)
         self.executor.add_node(self.ctrl)
         if ctrl_after_s <= 0.0:
@@ -404,7 +404,7 @@ def test_controller_restarted_mid_swing_swings_up_again(system):
     depend on the machine's speed, and some of those states were not recovered within the run)."""
     from cartpend_msgs.msg import ForceCommand
 
-    from cartpend_control.nodes.controller import node_class
+    from cartpend_control.nodes.controller import ControllerNode
 
     s = system("replan_swingup", [0.0] * 6)
     s.run_until(0.45)
@@ -426,7 +426,7 @@ def test_controller_restarted_mid_swing_swings_up_again(system):
                             max_iterations=10**6)
     t_restart = s.t_last()
     flat = dict(s.flat, controller="replan_swingup", control_rate=200.0, use_sim_time=True)
-    s.ctrl = node_class()(context=s.rtc.context, parameter_overrides=parameter_overrides(flat))
+    s.ctrl = ControllerNode(context=s.rtc.context, parameter_overrides=parameter_overrides(flat))
     s.executor.add_node(s.ctrl)
     s.run_until(t_restart + 6.0)
     t, x, effort = s.arrays(since=t_restart)

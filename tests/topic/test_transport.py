@@ -167,7 +167,7 @@ def test_a_draining_subscription_takes_what_waits_behind_its_sample(ros_context,
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
     from cartpend_sim.cdr import decode_force_command
-    from cartpend_sim.nodes.simulator import make_executor, subscribe_draining
+    from cartpend_sim.nodes.common import make_executor, subscribe_draining
 
     qos = QoSProfile(depth=500, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE)
     sender = ros_context.make_node("test_flood")

@@ -87,7 +87,7 @@ def test_parse_number_list():
 
 def test_one_entry_type_for_every_table_and_descriptions_carry_unit_rule_and_start_up_only():
     from cartpend_control import base, registry
-    from cartpend_control.nodes.controller import NODE_PARAMS
+    from cartpend_control.controller_core import NODE_PARAMS
     from cartpend_sim.model.params import PLANT_PARAMS
     from cartpend_sim.sim_core import SIM_PARAMS
 
@@ -126,7 +126,7 @@ def test_the_same_check_offline_in_the_simulator_config_and_in_the_controllers(t
 
 def test_overlay_preset_loads_after_its_base_and_every_section_names_known_parameters():
     from cartpend_bringup import presets
-    from cartpend_control.nodes.controller import NODE_PARAMS
+    from cartpend_control.controller_core import NODE_PARAMS
     from cartpend_sim.model.params import PLANT_PARAMS, load_ros_params
     from cartpend_sim.sim_core import SIM_PARAMS
 

@@ -15,7 +15,7 @@ HEADER = """\
 (cartpend_sim/schema.py and the tables it names); do not edit by hand. -->
 
 Every parameter is one entry of a table: `PLANT_PARAMS` (cartpend_sim/model/params.py), `SIM_PARAMS`
-(cartpend_sim/sim_core.py), `NODE_PARAMS` (cartpend_control/nodes/controller.py), the estimator's and each
+(cartpend_sim/sim_core.py), `NODE_PARAMS` (cartpend_control/controller_core.py), the estimator's and each
 controller's `PARAMS`. From that entry come the typed ROS declaration (type, `FloatingPointRange` /
 `IntegerRange`, `read_only`, the description with unit and rule: `ros2 param describe`), the one check used
 at start-up, at run time, by `cartpend simulate` and by the controllers, and the tables below.
@@ -46,7 +46,7 @@ def render() -> str:
     """The text of docs/parameters.md."""
     from cartpend_control import registry
     from cartpend_control.estimator import StateEstimator
-    from cartpend_control.nodes.controller import NODE_PARAMS
+    from cartpend_control.controller_core import NODE_PARAMS
     from cartpend_sim.model.params import PLANT_PARAMS
     from cartpend_sim.schema import markdown_table
     from cartpend_sim.sim_core import SIM_PARAMS

@@ -341,7 +341,7 @@ def run(args) -> int:
     force_limit = _checked(sim, "force_limit", SIM_PARAMS)
     if args.controller is not None:
         try:
-            from cartpend_control.nodes.controller import NODE_PARAMS
+            from cartpend_control.controller_core import NODE_PARAMS
         except Exception as exc:
             raise UsageError(f"controller {args.controller} is not available: {type(exc).__name__}: {exc}") from None
         rate = _checked(ctl, "control_rate", NODE_PARAMS)

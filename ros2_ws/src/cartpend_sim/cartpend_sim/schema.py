@@ -2,7 +2,7 @@
 
 Every parameter of the plant (``plant.*``), of the simulator node, of the controller node and of every
 controller is one :class:`Param` in a table (``PLANT_PARAMS`` in model/params.py, ``SIM_PARAMS`` in
-sim_core.py, ``NODE_PARAMS`` in cartpend_control/nodes/controller.py, each controller's ``PARAMS``).
+sim_core.py, ``NODE_PARAMS`` in cartpend_control/controller_core.py, each controller's ``PARAMS``).
 From that entry, and from nothing else, come:
 
 * the validation (:meth:`Param.check`), the same at start-up, at run time (the nodes' set-parameter

@@ -11,7 +11,6 @@ Run it with ``simulator --ros-args --params-file ros2_ws/src/cartpend_bringup/co
 from __future__ import annotations
 
 import functools
-import gc
 import math
 import os
 import sys
@@ -20,7 +19,6 @@ import time
 from typing import Any
 
 import numpy as np
-import rclpy
 from builtin_interfaces.msg import Time
 from cartpend_msgs.msg import ForceCommand, SimulatorStatus
 from cartpend_msgs.srv import Reset, Step
@@ -28,26 +26,23 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PointStamped
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
-from rclpy.exceptions import InvalidHandle
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from std_srvs.srv import SetBool
 
-from ..cdr import CdrError, JointStateEncoder, decode_force_command
+from ..cdr import JointStateEncoder, decode_force_command
 from ..model.params import PLANT_PARAMS, PLANT_PREFIX, ParameterError, PlantParams
 from ..schema import plain
 from ..sim_core import (SIM_PARAMS, WATCHDOG_TRIPPED, WATCHDOG_WAITING, CommandResult, ConfigError,
                         LockstepPacer, RealtimeSchedule, SimConfig, SimCore, sleep_until_ns)
+from .common import decode_sample, fifo_all_threads, run_node, stream_qos, subscribe_draining
 from .ros_params import RosParameters, given_names
 from ..urdf import JOINT_NAMES, robot_description
 
-__all__ = ["Simulator", "decode_sample", "freeze_start_up_objects", "main", "make_executor", "spin", "stream_qos",
-           "subscribe_draining"]
+__all__ = ["Simulator", "main"]
 
 NODE_NAME = "simulator"
 FRAME_ID = "world"
@@ -557,6 +552,22 @@ class Simulator(Node):
         if thread is not None and thread.is_alive() and thread is not threading.current_thread():
             thread.join()
 
+    def apply_realtime_priority(self) -> None:
+        """With ``realtime_priority`` in realtime mode, SCHED_FIFO also for this process's other threads that
+        exist now: the one that spins the executor (it takes the force commands) and the middleware's
+        receive threads.  Beside two CPU-bound processes a realtime demo lost its swing-up because the
+        applied force froze for 60 ms while new commands waited in normal-priority threads (the pacing
+        thread alone was prioritised)."""
+        prio = int(self.core.config.realtime_priority) if self.core.config.mode == "realtime" else 0
+        if prio <= 0:
+            return
+        try:
+            fifo_all_threads(prio)
+        except (OSError, AttributeError) as exc:
+            self.get_logger().warn(f"realtime_priority {prio}: SCHED_FIFO not granted to every thread ({exc})")
+
+    stop_threads = stop_pacing      # what common.run_node calls first on the way out
+
     def destroy_node(self) -> None:
         self.stop_pacing()
         super().destroy_node()
@@ -819,211 +830,12 @@ def _set_timer_slack(ns: int) -> bool:
         return False
 
 
-def decode_sample(data, decode, msg_type, fields):
-    """The fields a node reads from a sample of a raw subscription: ``decode(data)`` (one of
-    :mod:`cartpend_sim.cdr`'s readers) for the bytes; ``fields(msg)`` of rclpy's own deserialisation for
-    bytes that reader does not read, and of a message object (a caller in the same process).
-
-    Raises ValueError (the middleware's reason) for bytes that neither reads."""
-    if isinstance(data, (bytes, bytearray, memoryview)):
-        try:
-            return decode(data)
-        except CdrError:          # not plain CDR: the middleware's own deserialisation
-            try:
-                data = deserialize_message(bytes(data), msg_type)
-            except Exception as exc:
-                raise ValueError(f"undecodable sample ({exc})") from None
-    return fields(data)
-
-
-REPAIR_WINDOW_S = 4.0
-
-
-def stream_qos(rate_hz: float) -> QoSProfile:
-    """QoS of a stream published at ``rate_hz``: reliable, volatile, keep the last ``REPAIR_WINDOW_S`` of
-    messages (at least 10).  A reliable reader that missed a sample (a recorder short of CPU for a moment)
-    asks for it when the writer's next heartbeat tells it what the writer holds, every 3 s in Fast DDS by
-    default; a keep-last-10 writer at 500 Hz had dropped it 20 ms after publishing (the soak's recorder lost
-    0.02-0.7 % of joint_states that way).  Best-effort readers (the realtime controller) never wait
-    for repairs, so the depth costs them nothing."""
-    return QoSProfile(depth=max(10, math.ceil(REPAIR_WINDOW_S * rate_hz)), reliability=ReliabilityPolicy.RELIABLE)
-
-
-def subscribe_draining(node, msg_type, topic: str, callback, qos, limit: int = 100):
-    """A raw subscription whose callback, after the sample it was called for, also takes the samples that
-    wait behind it (at most ``limit``), each passed to ``callback`` in order.
-
-    rclpy's EventsExecutor queues one event per arriving sample, without bound, and each event whose
-    sample is still there costs a Python callback: a flood faster than the callbacks (a few kHz beside a
-    parameter storm) grew that queue, the process's memory (11 MB a minute, measured) and the delay of
-    every other callback for as long as it lasted.  Taken here, the waiting samples leave the events
-    behind them empty, and an empty event costs the executor a take that returns nothing (no Python).
-    What is lost under a flood is what the subscription's history (keep last ``depth``) drops, as the
-    QoS says."""
-    sub = None
-
-    def on_sample(data) -> None:
-        callback(data)
-        try:
-            handle = sub.handle
-            with handle:
-                for _ in range(limit):
-                    taken = handle.take_message(msg_type, True)
-                    if taken is None:
-                        return
-                    callback(taken[0])
-        except InvalidHandle:        # the node was destroyed by the callback or meanwhile: nothing to take
-            return
-
-    sub = node.create_subscription(msg_type, topic, on_sample, qos, raw=True)
-    return sub
-
-
-def fifo_all_threads(priority: int) -> None:
-    """SCHED_FIFO at ``priority`` for every thread of this process that exists now (the spinning one and
-    the middleware's receive threads), with SCHED_RESET_ON_FORK, so that threads started later run at
-    normal priority.  Raises OSError where the OS refuses it."""
-    param = os.sched_param(priority)
-    os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, param)
-    for tid in os.listdir("/proc/self/task"):
-        try:
-            os.sched_setscheduler(int(tid), os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, param)
-        except ProcessLookupError:
-            pass               # the thread ended meanwhile
-
-
-def make_executor(context=None):
-    """The executor the simulator runs on: rclpy's EventsExecutor, or the SingleThreadedExecutor when
-    the environment says ``CARTPEND_EXECUTOR=single`` (see docs/simulator.md for the measurements)."""
-    choice = os.environ.get("CARTPEND_EXECUTOR", "events").strip().lower()
-    if choice in ("single", "single_threaded", "singlethreaded"):
-        return rclpy.executors.SingleThreadedExecutor(context=context)
-    if choice != "events":
-        raise ValueError(f"CARTPEND_EXECUTOR must be events or single, got {choice!r}")
-    from rclpy.experimental import EventsExecutor
-    return EventsExecutor(context=context)
-
-
-_STOP = threading.Event()          # set by the first SIGINT / SIGTERM of a node's main()
-
-
-def _on_stop_signal(signum, frame) -> None:
-    import signal
-
-    if _STOP.is_set():                 # the second one: stop now, whatever is running
-        signal.signal(signum, signal.SIG_DFL)
-        raise KeyboardInterrupt
-    _STOP.set()
-
-
-def spin(executor, context=None, due=None) -> None:
-    """Spin until the first SIGINT / SIGTERM (or rclpy.shutdown()).
-
-    ``due``: called after each event; it runs the node's periodic work that is due and returns the
-    seconds until the next is (the wait of the next ``spin_once``).
-
-    A loop of ``spin_once`` (it returns after each event, or within 0.25 s) that checks the stop flag the
-    signal handlers of :func:`_init_holding_back_rcl_errors` set.  The context is shut down only after the
-    loop, by main(): rclpy's own handlers would shut it down from the signal, in the middle of whatever
-    callback runs, and the node's publishers, clock and timers then raise (seen at Ctrl-C: tracebacks from
-    publish(), from clock.now() and from a timer callback).
-    """
-    while rclpy.ok(context=context) and not _STOP.is_set():
-        executor.spin_once(timeout_sec=0.25 if due is None else due())
-
-
-def _init_holding_back_rcl_errors(args) -> None:
-    """``rclpy.init(args=args)`` for a node's main(), with what rcl writes to stderr meanwhile held back: if
-    init fails (a params file that is not YAML, malformed --ros-args), rcl's own "[ERROR] [rcl]: Failed to
-    parse ..." line is dropped, since the exception carries the same message and main() prints it as the one
-    error line; if init succeeds, anything held back is written out.  SIGINT and SIGTERM are this module's
-    (they end :func:`spin`), not rclpy's."""
-    import signal
-    import tempfile
-
-    from rclpy.signals import SignalHandlerOptions
-
-    sys.stderr.flush()
-    saved = os.dup(2)
-    with tempfile.TemporaryFile() as held:
-        os.dup2(held.fileno(), 2)
-        ok = False
-        try:
-            rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-            ok = True
-        finally:
-            os.dup2(saved, 2)
-            os.close(saved)
-            if ok:
-                held.seek(0)
-                text = held.read()
-                if text:
-                    sys.stderr.buffer.write(text)
-                    sys.stderr.flush()
-    _STOP.clear()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, _on_stop_signal)
-
-
-def _prioritise_threads(node) -> None:
-    """With ``realtime_priority``, SCHED_FIFO also for this process's other threads: the one that will spin
-    the executor (it takes the force commands) and the middleware's receive threads.  Beside two
-    CPU-bound processes a realtime demo lost its swing-up because the applied force froze for 60 ms
-    while new commands waited in normal-priority threads (the pacing thread alone was prioritised)."""
-    prio = int(node.core.config.realtime_priority) if node.core.config.mode == "realtime" else 0
-    if prio <= 0:
-        return
-    try:
-        param = os.sched_param(prio)
-        for tid in os.listdir("/proc/self/task"):
-            try:
-                os.sched_setscheduler(int(tid), os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, param)
-            except ProcessLookupError:
-                pass
-    except (OSError, AttributeError) as exc:
-        node.get_logger().warn(f"realtime_priority {prio}: SCHED_FIFO not granted to every thread ({exc})")
-
-
-def freeze_start_up_objects() -> None:
-    """Move every object alive after start-up (the imported modules: numpy, numba, rclpy, the node) out of
-    the cyclic garbage collector's reach (``gc.freeze``): a full collection then walks only what was
-    allocated since, instead of some 10^5 objects.  Measured in the realtime simulator under a command
-    flood and a parameter storm: full collections of 15-90 ms without it, each a stall of every thread
-    (the pacing thread waits for the interpreter), seen by the controller as joint_states gaps."""
-    gc.collect()
-    gc.freeze()
-
-
 def main(args=None) -> int:
     """Run the simulator until Ctrl-C or shutdown; invalid parameters give one line and exit code 2."""
-    try:
-        _init_holding_back_rcl_errors(args)
-    except Exception as exc:  # malformed --ros-args or params file: one line, no traceback
-        print(f"[simulator] error: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}", file=sys.stderr)
-        return 2
-    node = executor = None
-    try:
-        # first: the executor's threads inherit a realtime_priority
-        node = Simulator(given_names(NODE_NAME, args), given_names(NODE_NAME, args, shared=False))
-        executor = make_executor()
-        executor.add_node(node)
-        _prioritise_threads(node)
-        freeze_start_up_objects()
-        spin(executor)
-    except (ConfigError, ParameterError, ValueError, OverflowError) as exc:
-        print(f"[simulator] error: {exc}", file=sys.stderr)
-        return 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.stop_pacing()
-        if executor is not None:
-            executor.shutdown()
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    def build(a):
+        return Simulator(given_names(NODE_NAME, a), given_names(NODE_NAME, a, shared=False))
+
+    return run_node("[simulator]", build, (ConfigError, ParameterError, ValueError, OverflowError), args)
 
 
 if __name__ == "__main__":
