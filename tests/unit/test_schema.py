@@ -2,6 +2,7 @@
 node and the controllers is a Param entry; the one validator gives the same answer and the same message
 everywhere (start-up, run time, offline command line, controllers); overlay presets load after their base."""
 import math
+import re
 
 import numpy as np
 import pytest
@@ -160,3 +161,15 @@ def test_an_overlay_chain_that_loops_is_refused(tmp_path):
     c = tmp_path / "c.yaml"
     c.write_text("# cartpend-overlay-on: lab\n/**/controller:\n  ros__parameters:\n    control_rate: 100.0\n")
     assert [p.name for p in files_of(c)] == ["lab.yaml", "c.yaml"]
+
+
+@pytest.mark.parametrize("value, words", [
+    (0.0, "t must be > 0 s, got 0"), (-2, "t must be > 0 s"), (math.nan, "t must be finite"),
+    (math.inf, "t must be finite"), ("1", "t must be a number in s"), (True, "t must be a number in s"),
+])
+def test_positive_is_the_schema_rule_for_library_arguments(value, words):
+    from cartpend_sim.schema import positive
+
+    with pytest.raises(ParameterError, match=re.escape(words)):
+        positive("t", value, "s")
+    assert positive("t", 3, "s") == 3.0 and isinstance(positive("t", 3, "s"), float)

@@ -502,7 +502,7 @@ def test_urdf_of_the_handout_plant_has_massless_arms():
     masses = {ln.get("name"): float(ln.find("inertial/mass").get("value"))
               for ln in root.iter("link") if ln.find("inertial") is not None}
     assert masses == {"cart": 200.0, "link1": 0.0, "link2": 0.0, "bob": 2.0}
-    with pytest.raises(ValueError, match="rail_length must be finite and > 0 m"):
+    with pytest.raises(ValueError, match="rail_length must be > 0 m"):
         robot_description(PlantParams(), rail_length=0.0)
 
 
@@ -602,7 +602,7 @@ def test_lockstep_pacer_on_a_slow_machine_drops_below_one_then_does_not_race_to_
 
 def test_lockstep_pacer_rejects_meaningless_settings():
     for bad in (0.0, -1.0, float("inf"), float("nan")):
-        with pytest.raises(ValueError, match="max_realtime_factor must be finite and > 0"):
+        with pytest.raises(ValueError, match="max_realtime_factor must be (finite|> 0)"):
             LockstepPacer(bad, 2 * MS)
     p = LockstepPacer(1.0, 2 * MS)
     assert p.wait_ns(123) == 0            # nothing taken yet: the first period may go at once

@@ -56,6 +56,7 @@ import numpy as np
 from cartpend_sim.model import dynamics as dyn
 from cartpend_sim.model import equations as eq
 from cartpend_sim.model.params import PlantParams
+from cartpend_sim.schema import positive
 
 from .base import Controller, Param, parse_params, rail_danger
 from .tvlqr import TVLQRPlan, design_tvlqr, state_error
@@ -325,9 +326,9 @@ def solve_swingup(plant: PlantParams, *, force_limit: float, rail_length: float 
 
     if objective not in ("effort", "time"):
         raise ValueError(f"objective must be 'effort' or 'time', got {objective!r}")
-    for name, val in (("force_limit", force_limit), ("horizon", horizon), ("min_horizon", min_horizon)):
-        if not (math.isfinite(val) and val > 0):
-            raise ValueError(f"{name} must be finite and > 0, got {val!r}")
+    for name, val, unit in (("force_limit", force_limit, "N"), ("horizon", horizon, "s"),
+                            ("min_horizon", min_horizon, "s")):
+        positive(name, val, unit)
     if not 0.0 < force_fraction <= 1.0:
         raise ValueError(f"force_fraction must be in (0, 1], got {force_fraction!r}")
     if warm_starts not in (1, 2):

@@ -27,7 +27,8 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-__all__ = ["KINDS", "Param", "ParameterError", "markdown_table", "parse_number_list", "plain", "validate"]
+__all__ = ["KINDS", "Param", "ParameterError", "markdown_table", "parse_number_list", "plain", "positive",
+           "validate"]
 
 #: the kinds of value a parameter may have (ROS types: double, integer, bool, string, double array,
 #: string array)
@@ -307,3 +308,10 @@ def markdown_table(entries: Mapping[str, Param], prefix: str = "", plant: Any = 
         rows.append(f"| `{prefix}{name}` | {p.kind} | {_cell(default)} | {_cell(p.unit)} | {_cell(p.rule())} | "
                     f"{'yes' if p.read_only else ''} | {_cell(p.doc)} |")
     return "\n".join(rows) + "\n"
+
+
+def positive(name: str, value, unit: str = "") -> float:
+    """``value`` as a float when it is a finite number > 0 (in ``unit``); else ParameterError naming
+    ``name``, the rule and the value: the schema's rule for the arguments of the library's functions
+    that have no table of their own (durations, steps, rates, tolerances)."""
+    return Param(None, unit, "", low=0.0, low_open=True).check(name, value)

@@ -41,7 +41,7 @@ import numpy as np
 from .integrate.stepper import EndStops, rk4_step
 from .model import dynamics
 from .model.params import ParameterError, PlantParams
-from .schema import Param
+from .schema import Param, positive
 
 __all__ = [
     "ConfigError",
@@ -728,8 +728,7 @@ class RealtimeSchedule:
     """
 
     def __init__(self, rate: float, max_catchup: int, quantum: int = 1):
-        if not (math.isfinite(rate) and rate > 0):
-            raise ValueError(f"rate must be finite and > 0 Hz, got {rate!r}")
+        positive("rate", rate, "Hz")
         if int(max_catchup) < 1:
             raise ValueError(f"max_catchup must be >= 1, got {max_catchup!r}")
         if int(quantum) < 1 or int(max_catchup) % int(quantum):
@@ -801,8 +800,7 @@ class LockstepPacer:
     """
 
     def __init__(self, max_realtime_factor: float, period_ns: int, slack_ns: int = 20_000_000):
-        if not (math.isfinite(max_realtime_factor) and max_realtime_factor > 0):
-            raise ValueError(f"max_realtime_factor must be finite and > 0, got {max_realtime_factor!r}")
+        positive("max_realtime_factor", max_realtime_factor)
         if int(period_ns) <= 0 or int(slack_ns) < 0:
             raise ValueError(f"period_ns must be > 0 and slack_ns >= 0, got {period_ns!r}, {slack_ns!r}")
         self.max_realtime_factor = float(max_realtime_factor)

@@ -27,6 +27,7 @@ import math
 from xml.sax.saxutils import quoteattr
 
 from .model.params import PlantParams
+from .schema import positive
 
 __all__ = ["robot_description", "LINK_NAMES", "JOINT_NAMES"]
 
@@ -69,8 +70,7 @@ def robot_description(p: PlantParams, rail_length: float, force_limit: float = 0
     ValueError
         If ``rail_length`` is not finite and > 0.
     """
-    if not (math.isfinite(rail_length) and rail_length > 0):
-        raise ValueError(f"rail_length must be finite and > 0 m, got {rail_length!r}")
+    positive("rail_length", rail_length, "m")
     L1, L2 = p.link1_length, p.link2_length
     s = L1 + L2                                   # drawing scale, m
     half = rail_length / 2.0

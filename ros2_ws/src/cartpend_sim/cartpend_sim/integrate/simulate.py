@@ -65,6 +65,7 @@ from scipy.integrate import solve_ivp
 from ..model import dynamics as dyn
 from ..model.linearize import linearize
 from ..model.params import PlantParams
+from ..schema import positive
 from .signals import Constant
 from .stepper import EndStops, NonFiniteStateError, plant_rhs, rk4_step
 
@@ -229,15 +230,6 @@ class Trajectory:
 # ---------------------------------------------------------------------------
 # validation
 
-def _positive(name: str, value, unit: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise ValueError(f"{name} must be a number in {unit}, got {value!r}")
-    v = float(value)
-    if not (math.isfinite(v) and v > 0.0):
-        raise ValueError(f"{name} must be finite and > 0 {unit}, got {value!r}")
-    return v
-
-
 def _state(x0) -> np.ndarray:
     try:
         x = np.array(x0, dtype=float)
@@ -355,12 +347,12 @@ def simulate(p: PlantParams, x0, t_final: float, *, dt_out: float = 0.01,
     if not isinstance(p, PlantParams):
         raise ValueError(f"p must be a PlantParams, got {type(p).__name__}")
     x0 = _state(x0)
-    t_final = _positive("t_final", t_final, "s")
-    dt_out = _positive("dt_out", dt_out, "s")
+    t_final = positive("t_final", t_final, "s")
+    dt_out = positive("dt_out", dt_out, "s")
     t_out = _output_times(t_final, dt_out)
     t_end = float(t_out[-1])
     if force_limit is not None:
-        force_limit = _positive("force_limit", force_limit, "N")
+        force_limit = positive("force_limit", force_limit, "N")
     if end_stops is not None and not isinstance(end_stops, EndStops):
         raise ValueError(f"end_stops must be an EndStops or None, got {type(end_stops).__name__}")
 
@@ -376,7 +368,7 @@ def simulate(p: PlantParams, x0, t_final: float, *, dt_out: float = 0.01,
             raise ValueError(f"controller must be a callable (t, x) -> N, got {controller!r}")
         if control_period is None:
             raise ValueError("control_period (s) is required with a controller")
-        control_period = _positive("control_period", control_period, "s")
+        control_period = positive("control_period", control_period, "s")
     elif control_period is not None:
         raise ValueError("control_period is only used with a controller")
 
@@ -387,14 +379,14 @@ def simulate(p: PlantParams, x0, t_final: float, *, dt_out: float = 0.01,
     if name == "rk4":
         if rtol is not None or atol is not None:
             raise ValueError("rtol/atol apply to the adaptive methods, not to method='rk4' (use dt)")
-        dt = DEFAULT_RK4_STEP if dt is None else _positive("dt", dt, "s")
+        dt = DEFAULT_RK4_STEP if dt is None else positive("dt", dt, "s")
     else:
         if dt is not None:
             raise ValueError(f"dt is the step of method='rk4'; the adaptive method "
                              f"{name or DEFAULT_METHOD} takes rtol/atol instead")
         for tol_name, tol in (("rtol", rtol), ("atol", atol)):
             if tol is not None:
-                _positive(tol_name, tol, "(relative)" if tol_name == "rtol" else "(state units)")
+                positive(tol_name, tol, "(relative)" if tol_name == "rtol" else "(state units)")
         if rtol is not None and rtol < 100 * np.finfo(float).eps:
             raise ValueError(f"rtol must be >= {100 * np.finfo(float).eps:.3g} (100 machine epsilons), got {rtol!r}")
 

@@ -12,6 +12,7 @@ import numpy as np
 
 from ..model import dynamics as dyn
 from ..model.params import PlantParams
+from ..schema import positive
 
 __all__ = ["EndStops", "plant_rhs", "rk4_step", "NonFiniteStateError"]
 
@@ -48,17 +49,14 @@ class EndStops:
     damping: float
 
     def __post_init__(self):
-        for name in ("half_length", "stiffness", "damping"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"end stop {name} must be finite and > 0, got {v!r}")
+        for name, unit in (("half_length", "m"), ("stiffness", "N/m"), ("damping", "N s/m")):
+            positive(f"end stop {name}", getattr(self, name), unit)
 
     @classmethod
     def for_plant(cls, p: PlantParams, rail_length: float, frequency_hz: float = 50.0,
                   damping_ratio: float = 0.7) -> "EndStops":
         """End stops for a rail of total travel ``rail_length`` (m), centred on 0."""
-        if not (math.isfinite(rail_length) and rail_length > 0):
-            raise ValueError(f"rail_length must be finite and > 0 m, got {rail_length!r}")
+        positive("rail_length", rail_length, "m")
         M = p.mass.M
         w = 2.0 * math.pi * frequency_hz
         k = M * w * w
