@@ -384,6 +384,7 @@ def big(runs: int, workers: int, rows: list[dict]) -> list[dict]:
     scaling = {r["workers"]: r["runs_per_s"] for r in rows if r["engine"] in ("LocalCluster 1",
                                                                                "LocalCluster 2")}
     return [{"runs": runs, "workers": workers, "runs_per_task": cost["runs_per_task"]["lqr_upright"],
+             "run_cost_probe_ms": cost.get("run_cost_probe_s", {}).get("lqr_upright", math.nan) * 1e3,
              "tasks": cost["tasks"], "wall_s": wall, "runs_per_s": runs / wall,
              "success_rate": e["success_rate"],
              "success_wilson95": "%.4f-%.4f" % tuple(e["success_rate_wilson95"]),

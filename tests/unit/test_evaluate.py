@@ -264,10 +264,12 @@ def test_cost_accounting_counts_every_run_once(campaign_file, tmp_path):
 
 
 def test_auto_batch_aims_at_the_task_target():
-    # about TASK_TARGET_S of work per task, at most runs / (8 workers), at least 1
+    # about TASK_TARGET_S of work per task, at most runs / (TASKS_PER_WORKER workers), at least 1
+    assert ev.TASK_TARGET_S == 5.0 and ev.TASKS_PER_WORKER == 4
     assert ev.auto_batch(10_000, 2, ev.TASK_TARGET_S / 24.5) == 25
-    assert ev.auto_batch(200, 2, 0.042) == 12                 # capped: 8 tasks per worker
-    assert ev.auto_batch(200, 1, 0.042) == 24
+    assert ev.auto_batch(10_000, 2, 0.042) == 120             # 5 s / 42 ms
+    assert ev.auto_batch(200, 2, 0.042) == 25                 # capped: 4 tasks per worker
+    assert ev.auto_batch(200, 1, 0.042) == 50
     assert ev.auto_batch(200, 2, 8.0) == 1                    # an nmpc run is a task of its own
     assert ev.auto_batch(5, 4, 0.001) == 1
     assert ev.auto_batch(10_000, 2, math.nan) == 20           # unknown cost: the former default

@@ -594,7 +594,7 @@ def run_campaign(c: dict, out, *, workers: int | None = None, scheduler: str | N
     processes on 127.0.0.1 (default: one per core); ``scheduler`` / ``scheduler_file``: an existing
     Dask cluster (``timeout`` s to reach it). ``resume``: keep the runs of ``out/runs.csv`` and run
     only the missing ones (the campaign must be the same). ``batch``: runs per Dask task (default
-    :func:`auto_batch`: about 1 s of work per task, at most runs / (8 workers), per controller).
+    :func:`auto_batch`: about 5 s of work per task, at most runs / (4 workers), per controller).
     ``summary["cost"]``: tasks, runs per task and the CPU of the runs where they ran.
     """
     t_start = time.perf_counter()
@@ -713,9 +713,15 @@ RECONNECTS = 3
 #: CPU of a small cluster again (bench_evaluate). A dead worker is noticed by its closed connection,
 #: not by a missed heartbeat (its time to live stays 5 min).
 HEARTBEAT_S = 2.0
-#: seconds of work per Dask task that :func:`auto_batch` aims at: a task costs the client, the
-#: scheduler and its worker some 3 to 7 ms of CPU (bench_evaluate), under 1 % of a second
-TASK_TARGET_S = 1.0
+#: seconds of work per Dask task that :func:`auto_batch` aims at. A task of closed loops costs the
+#: client, the scheduler and its worker some 28 ms of CPU beyond its runs (bench_evaluate; an empty
+#: task 4 ms: the rest is the rows it returns, sized, serialised and fetched): 3 % of a 1 s task
+#: (a campaign of cheap runs measured 10.3 % at 10 runs per task against 4.3 % at 150, in all),
+#: 0.6 % of a 5 s one
+TASK_TARGET_S = 5.0
+#: :func:`auto_batch` gives every worker at least this many tasks (a short tail, a live progress
+#: bar, little lost with a killed worker)
+TASKS_PER_WORKER = 4
 
 
 @contextlib.contextmanager
@@ -747,7 +753,7 @@ def dask_env() -> dict:
     return out
 
 
-def run_cost(c: dict, ctl: dict, periods: int = 50, budget_s: float = 0.3) -> float:
+def run_cost(c: dict, ctl: dict, periods: int = 200, budget_s: float = 0.3) -> float:
     """Estimated CPU seconds of one run of ``ctl``: its closed loop on the nominal plant for 5 and
     for ``periods`` control periods in this thread; the difference gives the cost per period (the
     least of up to 3 tries within ``budget_s``: CPU time only grows with disturbances), the rest the
@@ -783,9 +789,10 @@ def run_cost(c: dict, ctl: dict, periods: int = 50, budget_s: float = 0.3) -> fl
 
 def auto_batch(runs: int, workers: int, run_cost_s: float | None = None) -> int:
     """Runs per task by default: about :data:`TASK_TARGET_S` of work (``run_cost_s`` the CPU of one
-    run, :func:`run_cost`; unknown: 20 runs), at most ``runs / (8 workers)`` so that every worker
-    gets some 8 tasks (a short tail, progress, little lost with a killed worker), at least 1."""
-    cap = max(1, runs // (8 * max(1, workers)))
+    run, :func:`run_cost`; unknown: 20 runs), at most ``runs / (TASKS_PER_WORKER workers)`` so that
+    every worker gets some tasks (a short tail, progress, little lost with a killed worker), at
+    least 1."""
+    cap = max(1, runs // (TASKS_PER_WORKER * max(1, workers)))
     if run_cost_s is not None and math.isfinite(run_cost_s) and run_cost_s > 0:
         want = math.ceil(TASK_TARGET_S / run_cost_s)
     else:
@@ -809,8 +816,10 @@ def _run_dask(c, todo, specs, collect, cost, n_workers, scheduler, scheduler_fil
                 idx = [i for cc, i in todo if cc is ctl]
                 if not idx:
                     continue
-                b = batch or auto_batch(len(idx), n, run_cost(c, ctl))
+                probe = math.nan if batch else run_cost(c, ctl)
+                b = batch or auto_batch(len(idx), n, probe)
                 cost["runs_per_task"][ctl["label"]] = b
+                cost.setdefault("run_cost_probe_s", {})[ctl["label"]] = probe
                 for j in range(0, len(idx), b):
                     groups.append((ctl, [specs[i] for i in idx[j:j + b]]))
             cost["tasks"] += len(groups)
@@ -956,8 +965,8 @@ def build_parser() -> argparse.ArgumentParser:
     eng.add_argument("--scheduler-file", metavar="FILE", help="an existing Dask scheduler's file")
     eng.add_argument("--timeout", type=float, default=10.0, help="s to reach the scheduler (default 10)")
     eng.add_argument("--batch", type=int, metavar="N",
-                     help="runs per Dask task (default: about 1 s of work per task, at most runs / "
-                          "(8 workers))")
+                     help="runs per Dask task (default: about 5 s of work per task, at most runs / "
+                          "(4 workers))")
     eng.add_argument("--resume", action="store_true", help="keep DIR's finished runs, run the others")
     eng.add_argument("--no-progress", action="store_true", help="no progress bar")
     eng.add_argument("--no-figures", action="store_true", help="no PNG figures")
