@@ -64,7 +64,8 @@ from cartpend_control.controller_core import (  # noqa: F401 (NODE_PARAMS & co. 
 from cartpend_control.estimator import StateEstimator
 from cartpend_sim.cdr import decode_joint_state, encode_force_command, peek_stamp_ns
 from cartpend_sim.model.params import PLANT_PARAMS, PLANT_PREFIX, ParameterError, PlantParams
-from cartpend_sim.nodes.common import decode_sample, fifo_all_threads, run_node, stream_qos, subscribe_draining
+from cartpend_sim.nodes.common import (decode_sample, prioritise_node_threads, run_node, stream_qos,
+                                        subscribe_draining)
 from cartpend_sim.nodes.ros_params import RosParameters, given_names
 from cartpend_sim.schema import Param
 
@@ -249,17 +250,7 @@ class ControllerNode(Node):
         waits in a normal-priority receive thread is as late as one that waits in the executor),
         with SCHED_RESET_ON_FORK, so that threads started later (builds, planners) run at normal
         priority.  False (and a warning) where the OS refuses it."""
-        if not self.realtime_priority:
-            return False
-        try:
-            fifo_all_threads(self.realtime_priority)
-        except (OSError, AttributeError) as exc:
-            self.get_logger().warn(f"realtime_priority {self.realtime_priority}: SCHED_FIFO not granted "
-                                   f"({exc}); running with normal scheduling")
-            return False
-        self.get_logger().info(f"state path and middleware threads on SCHED_FIFO priority "
-                               f"{self.realtime_priority}")
-        return True
+        return prioritise_node_threads(self, self.realtime_priority)
 
     # the attributes tests and tools read
     @property

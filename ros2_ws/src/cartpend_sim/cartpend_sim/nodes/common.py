@@ -20,8 +20,8 @@ from rclpy.serialization import deserialize_message
 from ..cdr import CdrError
 
 __all__ = ["REPAIR_WINDOW_S", "decode_sample", "fifo_all_threads", "freeze_start_up_objects",
-           "init_holding_back_rcl_errors", "make_executor", "run_node", "spin", "stream_qos",
-           "subscribe_draining"]
+           "init_holding_back_rcl_errors", "make_executor", "prioritise_node_threads", "run_node", "spin",
+           "stream_qos", "subscribe_draining"]
 
 
 def decode_sample(data, decode, msg_type, fields):
@@ -95,6 +95,21 @@ def fifo_all_threads(priority: int) -> None:
             os.sched_setscheduler(int(tid), os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, param)
         except ProcessLookupError:
             pass               # the thread ended meanwhile
+
+
+def prioritise_node_threads(node, priority: int) -> bool:
+    """:func:`fifo_all_threads` for a node's ``realtime_priority`` (0: nothing), logged by the node: an
+    info line when granted, a warning (and normal scheduling) where the OS refuses it. True if granted."""
+    if priority <= 0:
+        return False
+    try:
+        fifo_all_threads(priority)
+    except (OSError, AttributeError) as exc:
+        node.get_logger().warn(f"realtime_priority {priority}: SCHED_FIFO not granted to every thread ({exc}); "
+                               "running with normal scheduling")
+        return False
+    node.get_logger().info(f"the node's threads and the middleware's on SCHED_FIFO priority {priority}")
+    return True
 
 
 def make_executor(context=None):

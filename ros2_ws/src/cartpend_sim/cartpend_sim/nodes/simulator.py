@@ -38,7 +38,7 @@ from ..model.params import PLANT_PARAMS, PLANT_PREFIX, ParameterError, PlantPara
 from ..schema import plain
 from ..sim_core import (SIM_PARAMS, WATCHDOG_TRIPPED, WATCHDOG_WAITING, CommandResult, ConfigError,
                         LockstepPacer, RealtimeSchedule, SimConfig, SimCore, sleep_until_ns)
-from .common import decode_sample, fifo_all_threads, run_node, stream_qos, subscribe_draining
+from .common import decode_sample, prioritise_node_threads, run_node, stream_qos, subscribe_draining
 from .ros_params import RosParameters, given_names
 from ..urdf import JOINT_NAMES, robot_description
 
@@ -552,19 +552,14 @@ class Simulator(Node):
         if thread is not None and thread.is_alive() and thread is not threading.current_thread():
             thread.join()
 
-    def apply_realtime_priority(self) -> None:
+    def apply_realtime_priority(self) -> bool:
         """With ``realtime_priority`` in realtime mode, SCHED_FIFO also for this process's other threads that
         exist now: the one that spins the executor (it takes the force commands) and the middleware's
         receive threads.  Beside two CPU-bound processes a realtime demo lost its swing-up because the
         applied force froze for 60 ms while new commands waited in normal-priority threads (the pacing
         thread alone was prioritised)."""
         prio = int(self.core.config.realtime_priority) if self.core.config.mode == "realtime" else 0
-        if prio <= 0:
-            return
-        try:
-            fifo_all_threads(prio)
-        except (OSError, AttributeError) as exc:
-            self.get_logger().warn(f"realtime_priority {prio}: SCHED_FIFO not granted to every thread ({exc})")
+        return prioritise_node_threads(self, prio)
 
     stop_threads = stop_pacing      # what common.run_node calls first on the way out
 
