@@ -603,5 +603,6 @@ NODE_PARAMS: dict[str, Param] = {
                      read_only=True),
 }
 
+
 class ControllerConfigError(ValueError):
     """An invalid parameter of the controller node; the message says what is allowed."""
