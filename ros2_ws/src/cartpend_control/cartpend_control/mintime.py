@@ -406,7 +406,8 @@ def solve_min_time(plant: PlantParams, *, force_limit: float, rail_length: float
                    intervals: int = 60, effort_weight: float = 1e-3,
                    guesses: Sequence[str] = ("straight", "swing-", "swing+"),
                    time_guess: float = 1.0, max_time: float = 5.0,
-                   ends: Iterable[tuple[float, float]] | None = None) -> SwingupSolution:
+                   ends: Iterable[tuple[float, float]] | None = None, rollouts: int = 4,
+                   rollout_samples: int = 1024, seed: int = 1) -> SwingupSolution:
     """Minimum-time swing-up from x0 (default hanging at rest) to any upright equivalent.
 
     Parameters
@@ -424,6 +425,10 @@ def solve_min_time(plant: PlantParams, *, force_limit: float, rail_length: float
     guesses : names            initial guesses per end ("straight", "swing-", "swing+")
     time_guess, max_time : s   the guesses' duration and the upper bound on T
     ends : [(q2f, q3f)]        end angles to try (default :func:`upright_ends`)
+    rollouts : int             bang-bang rollout guesses per end (0: only ``guesses``); the
+                               straight-line and counter-swing guesses alone miss the fastest
+                               (elbow-turn) swing-up from rest: 1.013 s instead of 0.679 s on lab
+    rollout_samples, seed      rollouts integrated per end, and their seed (deterministic)
 
     Returns
     -------
@@ -442,4 +447,5 @@ def solve_min_time(plant: PlantParams, *, force_limit: float, rail_length: float
         ends = upright_ends(x0, elbow_turns=elbow_turns)
     return planner.solve(x0, rail_length=rail_length, force_fraction=force_fraction,
                          rail_margin=rail_margin, cart_final=cart_final, ends=ends,
-                         guesses=guesses, time_guess=time_guess, max_time=max_time)
+                         guesses=guesses, time_guess=time_guess, max_time=max_time,
+                         rollouts=rollouts, rollout_samples=rollout_samples, seed=seed)
