@@ -176,7 +176,7 @@ def test_deviation_fault_is_latched_until_reset(ctrl):
     ({"nmpc.intervals": 1}, "nmpc.intervals must be an integer.*2"),
     ({"nmpc.tol": 0.0}, "> 0"),
     ({"nmpc.horizon": 1.0}, "valid names"),
-    ({"nmpc.latency": DT}, "must be < the control period"),
+    ({"nmpc.latency": 1.5 * DT}, "must be <= the control period"),
     ({"nmpc.latency": -0.001}, ">= 0"),
 ])
 def test_invalid_parameters_are_rejected(params, words):

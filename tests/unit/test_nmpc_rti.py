@@ -8,6 +8,7 @@ Timing is not asserted here (bench/bench_nmpc.py measures it).
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -173,6 +174,55 @@ def test_prediction_is_the_model_under_the_planned_forces(rti):
         xk = pred[k + 1]
 
 
+def test_set_model_predicts_with_the_given_plant(rti):
+    """After ``set_model(other.lumped)`` the prediction is the other plant's motion (DOP853 on it),
+    not the design's."""
+    other = dataclasses.replace(LAB, link1_length=0.33, link2_length=0.27, gravity=9.3)
+    x = rti.reference.plan.x[100] + [0.01, 0.05, -0.05, 0.0, 0.2, -0.2]
+    try:
+        rti.set_model(other.lumped)
+        _frozen(rti, 100 * DT, x, 25)
+        pred, plan = rti.prediction, rti.plan
+    finally:
+        rti.set_model(LAB.lumped)
+    for plant, close in ((other, True), (LAB, False)):
+        sol = solve_ivp(lambda t, y: dyn.state_derivative(plant, y, plan[0]), (0.0, DT), x,
+                        method="DOP853", rtol=1e-11, atol=1e-11)
+        xk = sol.y[:, -1]
+        for length, u in zip(rti.lengths[1:4], plan[1:4]):
+            xk = solve_ivp(lambda t, y: dyn.state_derivative(plant, y, u), (0.0, length), xk,
+                           method="DOP853", rtol=1e-11, atol=1e-11).y[:, -1]
+        err = np.max(np.abs(xk - pred[4]))
+        assert (err < 4e-4) if close else (err > 1e-2), (plant is other, err)
+    with pytest.raises(ValueError, match="finite"):
+        rti.set_model([math.nan] * 12)
+
+
+def test_latency_of_one_period_compensates_a_transport_delay():
+    """One period of delay in the loop (a FIFO: the force computed from the state at t_k acts over
+    [t_k+1, t_k+2]): with ``latency`` = dt the MPC predicts over it and tracks the nominal as
+    closely as without a delay (measured 1.67e-3 against 1.69e-3 rad); undeclared, the largest arm
+    error along the 2 s nominal doubles (3.3e-3 rad; along the minimum-time plan the swing-up is lost,
+    docs/planner.md)."""
+    from cartpend_bringup.evaluate_run import closed_loop
+
+    errors = {}
+    for latency, delay in ((0.0, 0), (DT, 1), (0.0, 1)):
+        c = NMPCRTI(LAB, {"nmpc_rti.latency": latency}, **KW)
+        n = c.reference.plan.n_steps
+        x, f = closed_loop(LAB, c, n * DT + 1.0, dt=DT, substeps=5, force_limit=FORCE, rail=RAIL,
+                           delay=delay)
+        e = np.abs(state_error_rows(x[:n], c.reference.plan.x[:n])[:, 1:3])
+        errors[(latency, delay)] = float(e.max())
+        assert swingup_time(np.arange(len(x)) * DT, x, hold=0.5) < math.inf
+    assert errors[(DT, 1)] < 2.0 * errors[(0.0, 0)] + 1e-3, errors
+    assert errors[(0.0, 1)] > 1.6 * errors[(DT, 1)], errors
+
+
+def state_error_rows(x, xr):
+    return np.array([state_error(a, b) for a, b in zip(x, xr)])
+
+
 def test_closed_loop_swings_up_on_lab_with_one_step_per_period(rti):
     T = rti.reference.solution.duration
     tr, steps = swing_up_counting_sqp_steps(rti, LAB, T + 2.2, DT, FORCE, RAIL)
@@ -283,7 +333,7 @@ def test_deviation_fault_is_latched_until_reset(rti):
     ({"nmpc_rti.interval": 0.007}, "multiple of the control period"),
     ({"nmpc_rti.iterations": 0}, "nmpc_rti.iterations must be an integer.*1"),
     ({"nmpc_rti.compiled": "yes"}, "nmpc_rti.compiled must be"),
-    ({"nmpc_rti.latency": DT}, "must be < the control period"),
+    ({"nmpc_rti.latency": 1.5 * DT}, "must be <= the control period"),
     ({"nmpc_rti.tol": 1e-6}, "valid names"),
 ])
 def test_invalid_parameters_are_rejected(params, words):

@@ -44,7 +44,9 @@ reset near upright goes straight to ``balance``.
 Latency (``nmpc.latency``, s, default 0): in real time the force computed from the state stamped t
 acts only from t + latency (the solve, the transport).  The problem then starts from the state
 predicted at t + latency (RK4 of the model under the force commanded last, which acts until then)
-at the reference step of t + latency.  It must be shorter than the control period.
+at the reference step of t + latency.  It must be at most the control period; equal to it, it
+compensates one period of transport delay (a force computed from the state at t_k acts over
+[t_k+1, t_k+2], the Monte Carlo's delay: the force commanded last acts until t + dt).
 
 Cost: one IPOPT solve per period (bench/bench_trajopt.py ``nmpc``: milliseconds to tens of ms on
 the development machine); at the default 200 Hz that can exceed the period, so in real time run the
@@ -115,7 +117,8 @@ PROBLEM_PARAMS = {
                           "(phase fault) until a solve succeeds", kind="int", low=1),
     "latency": Param(0.0, "s", "time from a state's stamp to its force acting (the solve, "
                      "transport): the problem starts from the state predicted that far ahead "
-                     "under the force already acting; 0 in lockstep; < the control period",
+                     "under the force already acting; 0 in lockstep; <= the control period (= "
+                     "it: a loop with one period of transport delay)",
                      low=0.0),
     "reference": Param("trajopt", "", "the nominal tracked: trajopt (trajopt_swingup's, configured by "
                        "trajopt_swingup.*) or mintime (replan_swingup's minimum-time plan from hanging "
@@ -134,8 +137,18 @@ class MintimeReference:
                  force_limit: float, rail_length: float | None = None):
         from .replan import ReplanSwingup
 
-        self.source = ReplanSwingup(plant, params, dt=dt, force_limit=force_limit,
-                                    rail_length=rail_length)
+        self._init_from(ReplanSwingup(plant, {**params, "replan_swingup.tracker": "tvlqr"}, dt=dt,
+                                      force_limit=force_limit, rail_length=rail_length))
+
+    @classmethod
+    def of(cls, source) -> "MintimeReference":
+        """The rest plan of an existing ``ReplanSwingup`` (its own tracker's reference)."""
+        self = cls.__new__(cls)
+        self._init_from(source)
+        return self
+
+    def _init_from(self, source) -> None:
+        self.source = source
         self.params = self.source.params
         self.solution = self.source.rest_solution
         self.plan = self.source.rest_plan
@@ -174,7 +187,7 @@ class TrackingMPC(Controller):
     """
 
     def __init__(self, plant: PlantParams, params: Mapping[str, Any], *, dt: float,
-                 force_limit: float, rail_length: float | None = None):
+                 force_limit: float, rail_length: float | None = None, reference=None):
         super().__init__(plant, params, dt=dt, force_limit=force_limit, rail_length=rail_length)
         import casadi as ca
 
@@ -186,9 +199,9 @@ class TrackingMPC(Controller):
             raise ParameterError(f"{self.name}.interval must be a multiple of the control period "
                                  f"{self.dt:g} s, got {pr['interval']:g} s")
         self._stride = int(round(ratio))
-        if not pr["latency"] < self.dt:
+        if not pr["latency"] <= self.dt * (1.0 + 1e-9):
             raise ParameterError(
-                f"{self.name}.latency ({pr['latency']:g} s) must be < the control period "
+                f"{self.name}.latency ({pr['latency']:g} s) must be <= the control period "
                 f"{self.dt:g} s: the prediction assumes that the force of the last period acts "
                 "until t + latency; lower control_rate")
         self.rail_half = math.inf
@@ -197,9 +210,11 @@ class TrackingMPC(Controller):
             if not self.rail_half > 0:
                 raise ParameterError(f"{self.name}.rail_margin ({pr['rail_margin']:g} m) must be "
                                      f"< rail_length / 2 = {0.5 * self.rail_length:g} m")
-        source = MintimeReference if pr["reference"] == "mintime" else TrajoptSwingup
-        self.reference = source(plant, params, dt=self.dt, force_limit=self.force_limit,
-                                rail_length=self.rail_length)
+        if reference is None:       # else a reference object given (replan_swingup's own plan)
+            source = MintimeReference if pr["reference"] == "mintime" else TrajoptSwingup
+            reference = source(plant, params, dt=self.dt, force_limit=self.force_limit,
+                               rail_length=self.rail_length)
+        self.reference = reference
         ref = self.reference
         self._Q = np.diag(ref.params["q"])
         self._R = float(ref.params["r"])
@@ -220,11 +235,18 @@ class TrackingMPC(Controller):
         self._n_steps = n
         self._target_energy = float(dyn.total_energy(plant, plan.x[-1]))
         self._f = casadi_model(plant)["state_derivative"]
+        #: the prediction model's twelve lumped constants (equations.constants order): the design
+        #: plant's; ``set_model`` replaces them (an identified plant) where a subclass predicts
+        #: with ``self._fk``, the same model with the constants as its last argument
+        self.model_constants = np.array(plant.lumped, dtype=float)
+        self._ks = ca.SX.sym("k", 12)
+        self._fk = casadi_model(plant, self._ks)["state_derivative"]
         self._latency_flow = None
         if pr["latency"] > 0:
             xs, us = ca.SX.sym("x", 6), ca.SX.sym("u")
-            self._latency_flow = ca.Function("latency_flow", [xs, us],
-                                             [rk4_flow(self._f, xs, us, pr["latency"])])
+            self._latency_flow = ca.Function(
+                "latency_flow", [xs, us, self._ks],
+                [rk4_flow(lambda x, u: self._fk(x, u, self._ks), xs, us, pr["latency"])])
         self.solver_failures = 0
 
     # -- the interface -------------------------------------------------
@@ -244,6 +266,9 @@ class TrackingMPC(Controller):
 
     def _reset_solver(self) -> None:
         """Forget the warm start (subclasses)."""
+
+    def _observe(self, t: float, x: np.ndarray) -> None:
+        """The measured state at t, before the force of this period (subclasses: identification)."""
 
     def reference_at(self, j: int, frac: float = 0.0):
         """(x*, u*, P) of the problem at reference step j (+ frac of a step, 0 <= frac < 1: a state
@@ -271,11 +296,13 @@ class TrackingMPC(Controller):
         if self._latched:
             self._u_acting = 0.0
             return 0.0
+        self._observe(t, x)
         latency = self.params["latency"]
         if self._latency_flow is not None:
             # the force computed now acts from t + latency: start from the state predicted there,
             # under the force acting until then
-            x = np.asarray(self._latency_flow(x, self._u_acting), dtype=float).ravel()
+            x = np.asarray(self._latency_flow(x, self._u_acting, self.model_constants),
+                           dtype=float).ravel()
             if not np.all(np.isfinite(x)):
                 raise FloatingPointError(f"{self.name}: the latency prediction is not finite")
         s = (t + latency - self._t0) / self.dt           # time in control periods

@@ -79,7 +79,7 @@ _CONVERGED_STEP = 1e-9
 #: (qpOASES stopped working for good after data of 1e18)
 _DIVERGED = 1e12
 #: bump when the generated code changes for reasons the source hash does not see
-CODE_VERSION = "nmpc_rti/1"
+CODE_VERSION = "nmpc_rti/2"
 
 
 class RTIInfo(NamedTuple):
@@ -170,11 +170,23 @@ class NMPCRTI(TrackingMPC):
         "initial_iterations": Param(30, "", "most SQP steps at a cold start (the first call, "
                                     "after a fault), at the measured state", kind="int", low=1,
                                     high=1000),
+        "identify": Param(False, "", "identify the plant's lumped constants during the swing-up "
+                          "(prediction error over windows, cartpend_control.identify) and predict "
+                          "with them", kind="bool"),
+        "identify_window": Param(10, "", "control periods per identification window", kind="int",
+                                 low=1, high=100),
+        "identify_prior": Param(0.3, "", "relative standard deviation of the identification's prior "
+                                "(the design plant)", low=0.0, low_open=True),
+        "identify_sigma": Param([0.5e-3, 1e-3, 1e-3, 5e-3, 20e-3, 20e-3], "m, rad, rad, m/s, rad/s, rad/s",
+                                "standard deviation of the measured state's noise (the "
+                                "identification's weights)", kind="vector", length=6, low=0.0,
+                                low_open=True),
     }
 
     def __init__(self, plant: PlantParams, params: Mapping[str, Any], *, dt: float,
-                 force_limit: float, rail_length: float | None = None):
-        super().__init__(plant, params, dt=dt, force_limit=force_limit, rail_length=rail_length)
+                 force_limit: float, rail_length: float | None = None, reference=None):
+        super().__init__(plant, params, dt=dt, force_limit=force_limit, rail_length=rail_length,
+                         reference=reference)
         pr = self.params
         self.compiled = bool(pr["compiled"])
         prepare, feedback = self._build()
@@ -192,9 +204,17 @@ class NMPCRTI(TrackingMPC):
                     F(6 * N), F(nz, 6 * N)]
         self._x0, self._ok, self._step = F(6), F(1), F(1)
         self._dXr, self._dUr = F(6, N), F(N)
+        self._K = F(12)
+        self._K[:] = self.model_constants
         self._prepare = _Buffered(prepare, [self._X, self._U, self._Xr, self._Ur, self._P,
-                                            self._shift], [self._Xb, self._Ub] + self._qp)
+                                            self._shift, self._K], [self._Xb, self._Ub] + self._qp)
         self._bind_feedback(feedback)
+        self.estimator = None
+        if pr["identify"]:
+            from .identify import PredictionErrorEstimator
+            self.estimator = PredictionErrorEstimator(
+                plant, dt=self.dt, sigma=pr["identify_sigma"], prior=pr["identify_prior"],
+                window=pr["identify_window"])
         self.reset(0.0, np.zeros(6))
         self._t0 = None          # until reset() is called, the first call resets at its own t and x
 
@@ -206,17 +226,20 @@ class NMPCRTI(TrackingMPC):
     def _build(self):
         import casadi as ca
 
-        N, dt, f = self._N, self.dt, self._f
+        N, dt = self._N, self.dt
         rail = math.isfinite(self.rail_half)
         nz = 2 * N if rail else N
         self._nz = nz
-        xs, us = ca.SX.sym("x", 6), ca.SX.sym("u")
+        xs, us, ks = ca.SX.sym("x", 6), ca.SX.sym("u"), self._ks
+
+        def f(x, u):                     # the model with its constants an argument (set_model)
+            return self._fk(x, u, ks)
 
         def sensitivities(length):
             xn = rk4_flow(f, xs, us, length)
-            return ca.Function("sens", [xs, us], [xn, ca.jacobian(xn, xs), ca.jacobian(xn, us)])
+            return ca.Function("sens", [xs, us, ks], [xn, ca.jacobian(xn, xs), ca.jacobian(xn, us)])
 
-        flow_dt = ca.Function("flow_dt", [xs, us], [rk4_flow(f, xs, us, dt)])
+        flow_dt = ca.Function("flow_dt", [xs, us, ks], [rk4_flow(f, xs, us, dt)])
         sens_first = sensitivities(dt)
         sens_rest = sensitivities(float(self.lengths[1]))
 
@@ -227,18 +250,19 @@ class NMPCRTI(TrackingMPC):
         Ur = ca.MX.sym("Ur", N)
         P = ca.MX.sym("P", 6, 6)
         shift = ca.MX.sym("shift")
+        K = ca.MX.sym("K", 12)
         # shifted by one period: knot k (k >= 1) lies dt into the old interval k (intervals 2..N are
         # at least dt long), the last knot dt past the old horizon; the first knot is the old
         # prediction one period ahead (replaced by the measured state in the feedback)
-        Xs = flow_dt.map(N + 1)(X, ca.horzcat(U.T, U[N - 1]))
+        Xs = flow_dt.map(N + 1)(X, ca.horzcat(U.T, U[N - 1]), K)
         if self._stride == 1:
             Us = ca.vertcat(U[1:], U[N - 1])
         else:
             Us = ca.vertcat(U[1], U[1:])
         Xb = ca.if_else(shift, Xs, X)
         Ub = ca.if_else(shift, Us, U)
-        s0 = sens_first(Xb[:, 0], Ub[0])
-        sm = sens_rest.map(N - 1)(Xb[:, 1:N], Ub[1:].T)
+        s0 = sens_first(Xb[:, 0], Ub[0], K)
+        sm = sens_rest.map(N - 1)(Xb[:, 1:N], Ub[1:].T, K)
         A = [s0[1]] + ca.horzsplit(sm[1], 6)
         B = [s0[2]] + ca.horzsplit(sm[2], 1)
         D = ca.horzcat(s0[0], sm[0]) - Xb[:, 1:]            # shooting defects
@@ -272,9 +296,9 @@ class NMPCRTI(TrackingMPC):
         else:
             H, g0, Gx, Gt = Hu, gu, Gxu, Gtu
         prepare = ca.Function(
-            "nmpc_rti_prepare", [X, U, Xr, Ur, P, shift],
+            "nmpc_rti_prepare", [X, U, Xr, Ur, P, shift, K],
             [ca.densify(v) for v in (Xb, Ub, H, g0, Gx, G1, R1, qc0, Gall, Phall, call, Gt)],
-            ["X", "U", "Xr", "Ur", "P", "shift"],
+            ["X", "U", "Xr", "Ur", "P", "shift", "K"],
             ["Xb", "Ub", "H", "g0", "Gx", "G1", "R1", "qc0", "Gall", "Phall", "call", "Gt"])
 
         # --- feedback: the QP at the new state, and the new solution
@@ -329,6 +353,37 @@ class NMPCRTI(TrackingMPC):
             [Xn, Un, ok, step])
         return prepare, feedback
 
+    # -- identification --------------------------------------------------
+    def set_model(self, constants) -> None:
+        """Predict with these twelve lumped constants from the next preparation on."""
+        k = np.asarray(constants, dtype=float).reshape(12)
+        if not np.all(np.isfinite(k)):
+            raise ValueError(f"{self.name}: model constants must be finite, got {k}")
+        self.model_constants[:] = k
+        self._K[:] = k
+
+    def reset(self, t0: float, x0: np.ndarray) -> None:
+        super().reset(t0, x0)
+        self._u_history = [0.0, 0.0]        # the forces returned one and two calls ago
+        if getattr(self, "estimator", None) is not None:
+            self.estimator.reset()
+            self.set_model(self.estimator.design)
+
+    def _observe(self, t: float, x: np.ndarray) -> None:
+        if self.estimator is None or self._balancing:
+            return
+        # the force that acted over the last period: the one returned two calls ago for the first
+        # `latency` of it, then the last one (ZOH, one value: the mean)
+        a = self.params["latency"] / self.dt
+        force = a * self._u_history[0] + (1.0 - a) * self._u_history[1]
+        if self.estimator.add(t, x, force):
+            self.set_model(self.estimator.constants())
+
+    def _solve_and_record(self, x0, xr, ur, P, s: float) -> float:
+        u = self._solve_rti(x0, xr, ur, P, s)
+        self._u_history = [self._u_history[1], u]
+        return u
+
     # -- the iteration -----------------------------------------------------
     def _reset_solver(self) -> None:
         self._warm = False
@@ -354,6 +409,9 @@ class NMPCRTI(TrackingMPC):
         self._s_prep = s
 
     def _solve(self, x0, xr, ur, P, s: float) -> float:
+        return self._solve_and_record(x0, xr, ur, P, s)
+
+    def _solve_rti(self, x0, xr, ur, P, s: float) -> float:
         started = time.perf_counter()
         m = int(round(s - self._s_sol)) if self._warm else 0
         if self._warm and m > int(self._offsets[-1]):

@@ -101,8 +101,14 @@ class TrajectoryOptimizationError(RuntimeError):
 
 # ----------------------------------------------------------------------------
 # the model in CasADi symbols
-def casadi_model(plant: PlantParams):
+def casadi_model(plant: PlantParams, constants=None):
     """The plant's equations of motion as CasADi functions (SX).
+
+    ``constants``: None (the plant's twelve lumped constants, ``plant.lumped``, as numbers) or
+    twelve CasADi SX symbols (or an SX 12-vector) in the order of
+    :func:`cartpend_sim.model.equations.constants`: then every Function below takes them as a last
+    argument ``k`` (a model whose parameters change at run time without a rebuild; the plant only
+    fixes nothing but the default).
 
     Built from the one body of the equations (:mod:`cartpend_sim.model.equations`, the same
     expressions as :mod:`cartpend_sim.model.dynamics` and the compiled kernels) on SX symbols:
@@ -117,7 +123,13 @@ def casadi_model(plant: PlantParams):
     """
     import casadi as ca
 
-    k = plant.lumped
+    if constants is None:
+        k, extra, names = plant.lumped, [], []
+    else:
+        ksym = constants if isinstance(constants, ca.SX) else ca.vertcat(*constants)
+        if ksym.numel() != 12 or not ksym.is_valid_input():
+            raise ValueError("casadi_model: constants must be twelve SX symbols")
+        k, extra, names = [ksym[i] for i in range(12)], [ksym], ["k"]
     q = ca.SX.sym("q", 3)
     qd = ca.SX.sym("qd", 3)
     u = ca.SX.sym("u")
@@ -131,15 +143,18 @@ def casadi_model(plant: PlantParams):
     qdd = ca.vertcat(*eq.accel(k, q[1], q[2], s2, c2, s3, c3, s23, c23, qd[0], qd[1], qd[2], u))
 
     x = ca.SX.sym("x", 6)
-    fd = ca.Function("forward_dynamics", [q, qd, u], [qdd], ["q", "qd", "u"], ["qdd"])
-    xdot = ca.vertcat(x[3:], fd(x[:3], x[3:], u))
+    fd = ca.Function("forward_dynamics", [q, qd, u] + extra, [qdd], ["q", "qd", "u"] + names, ["qdd"])
+    xdot = ca.vertcat(x[3:], fd(x[:3], x[3:], u, *extra))
     return {
-        "mass_matrix": ca.Function("mass_matrix", [q], [H], ["q"], ["H"]),
-        "coriolis_vector": ca.Function("coriolis_vector", [q, qd], [cor], ["q", "qd"], ["c"]),
-        "gravity_vector": ca.Function("gravity_vector", [q], [grav], ["q"], ["f"]),
-        "friction_spring": ca.Function("friction_spring", [q, qd], [fric], ["q", "qd"], ["d"]),
+        "mass_matrix": ca.Function("mass_matrix", [q] + extra, [H], ["q"] + names, ["H"]),
+        "coriolis_vector": ca.Function("coriolis_vector", [q, qd] + extra, [cor], ["q", "qd"] + names,
+                                       ["c"]),
+        "gravity_vector": ca.Function("gravity_vector", [q] + extra, [grav], ["q"] + names, ["f"]),
+        "friction_spring": ca.Function("friction_spring", [q, qd] + extra, [fric],
+                                       ["q", "qd"] + names, ["d"]),
         "forward_dynamics": fd,
-        "state_derivative": ca.Function("state_derivative", [x, u], [xdot], ["x", "u"], ["xdot"]),
+        "state_derivative": ca.Function("state_derivative", [x, u] + extra, [xdot],
+                                        ["x", "u"] + names, ["xdot"]),
     }
 
 

@@ -1,0 +1,137 @@
+"""Online identification of the lumped constants (cartpend_control.identify).
+
+The data come from an independent solution: the sympy Lagrangian of the mass points
+(tests/_support/reference_model.py) integrated by scipy's DOP853 under a known force held over each
+control period, for a plant whose arms, masses and gravity differ from the design the estimator
+starts from.  The truth is that plant's constants (``PlantParams.lumped``).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+pytest.importorskip("casadi")
+
+from cartpend_sim.model.params import PlantParams  # noqa: E402
+
+from cartpend_control.identify import (PredictionErrorEstimator, THETA_NAMES,  # noqa: E402
+                                       mass_matrix_is_definite)
+from _support import reference_model as ref  # noqa: E402
+
+LAB = PlantParams(
+    cart_mass=1.2, link1_length=0.30, link1_mass=0.10, link1_com=0.15, link1_inertia=7.5e-4,
+    link2_length=0.25, link2_mass=0.08, link2_com=0.125, link2_inertia=4.1667e-4, bob_mass=0.10,
+    bob_inertia=9.0e-6, gravity=9.81, cart_friction=4.0, joint1_friction=2.0e-4,
+    joint2_friction=2.0e-4)
+#: a plant of the Monte Carlo's kind that the design model loses: arms 8 and 7 % long, gravity 5 %
+#: low, bob 5 % heavy, cart 7 % light
+TRUE = dataclasses.replace(LAB, link1_length=0.324, link2_length=0.2675, gravity=9.3195,
+                           bob_mass=0.105, cart_mass=1.116)
+DT = 0.005
+SIGMA = np.array([0.5e-3, 1e-3, 1e-3, 5e-3, 20e-3, 20e-3])      # the bench's sensor noise
+
+
+def _force(t):
+    """A rich open-loop excitation from hanging at rest: square wave plus a faster sine, N."""
+    return 15.0 * math.copysign(1.0, math.sin(2 * math.pi * 1.5 * t)) + 8.0 * math.sin(2 * math.pi * 4.0 * t)
+
+
+@pytest.fixture(scope="module")
+def data():
+    """States at t_k = k dt (DOP853 on the sympy model of TRUE) and the force held over each period."""
+    K = 160
+    xs, us = [np.zeros(6)], []
+    for k in range(K):
+        u = _force(k * DT)
+        sol = solve_ivp(lambda t, y: ref.state_derivative(TRUE, y, u), (0.0, DT), xs[-1],
+                        method="DOP853", rtol=1e-10, atol=1e-10)
+        xs.append(sol.y[:, -1])
+        us.append(u)
+    xs = np.array(xs)
+    assert np.max(np.abs(xs[:, 4:])) > 5.0          # the arms really swing
+    return xs, np.array(us)
+
+
+def _run(est, xs, us, noise=None):
+    for k in range(len(xs)):
+        x = xs[k] if noise is None else xs[k] + noise[k]
+        est.add(k * DT, x, 0.0 if k == 0 else us[k - 1])
+    return est.constants()
+
+
+def _errors(k):
+    truth = np.array(TRUE.lumped)
+    return np.abs(k[:7] / truth[:7] - 1.0)
+
+
+def test_noise_free_data_give_the_true_constants(data):
+    est = PredictionErrorEstimator(LAB, dt=DT, sigma=SIGMA, prior=3.0, window=10)
+    k = _run(est, *data)
+    nominal = _errors(np.array(LAB.lumped))
+    assert nominal.max() > 0.10                      # the design is > 10 % off in some constant
+    # M, P1, P2, J1, J2, X, G within 0.5 %; the springs stay the design's (zero)
+    assert _errors(k).max() < 5e-3, dict(zip(THETA_NAMES, _errors(k)))
+    assert k[10] == k[11] == 0.0
+    assert est.windows == 16 and est.refused == 0
+
+
+def test_noisy_data_move_every_constant_towards_the_truth(data):
+    """With the bench's sensor noise: the estimate is closer to the truth than the design in every
+    one of M, P1, P2, J1, J2, X, G, and within 4 % of it (seeded)."""
+    rng = np.random.default_rng(11)
+    noise = rng.normal(size=data[0].shape) * SIGMA
+    est = PredictionErrorEstimator(LAB, dt=DT, sigma=SIGMA, prior=0.3, window=10)
+    k = _run(est, *data, noise=noise)
+    e, nominal = _errors(k), _errors(np.array(LAB.lumped))
+    assert np.all(e < nominal), dict(zip(THETA_NAMES, zip(e, nominal)))
+    assert e.max() < 0.04, dict(zip(THETA_NAMES, e))
+
+
+def test_a_gap_or_a_non_finite_sample_restarts_the_window(data):
+    xs, us = data
+    est = PredictionErrorEstimator(LAB, dt=DT, sigma=SIGMA, window=10)
+    for k in range(9):
+        assert not est.add(k * DT, xs[k], 0.0 if k == 0 else us[k - 1])
+    assert not est.add(9 * DT, np.full(6, np.nan), us[8])       # refused, nothing integrated
+    assert not est.add(20 * DT, xs[20], us[19])                 # after the gap: a new start
+    for k in range(21, 30):
+        assert not est.add(k * DT, xs[k], us[k - 1])
+    assert est.add(30 * DT, xs[30], us[29]) and est.windows == 1
+    est.reset()
+    assert est.windows == 0 and np.array_equal(est.constants(), np.array(LAB.lumped))
+
+
+def test_an_implausible_estimate_is_refused_and_the_previous_one_stays(data):
+    xs, us = data
+    est = PredictionErrorEstimator(LAB, dt=DT, sigma=SIGMA * 1e-3, prior=10.0, window=10)
+    before = est.constants()
+    # the arms' states with a force 50 times too large: the constants that would explain them are
+    # far outside [0.5, 2] of the design
+    for k in range(11):
+        est.add(k * DT, xs[k], 0.0 if k == 0 else 50.0 * us[k - 1])
+    assert est.refused == 1 and np.array_equal(est.constants(), before)
+
+
+def test_mass_matrix_check():
+    theta = np.array(LAB.lumped[:10])
+    assert mass_matrix_is_definite(theta)
+    bad = theta.copy()
+    bad[5] = 1.01 * math.sqrt(theta[3] * theta[4])               # X^2 > J1 J2
+    assert not mass_matrix_is_definite(bad)
+
+
+@pytest.mark.parametrize("kw, words", [
+    (dict(sigma=[0.1] * 5), "sigma must be six"),
+    (dict(sigma=[0.0] * 6), "sigma must be six"),
+    (dict(sigma=SIGMA, prior=0.0), "prior must be"),
+    (dict(sigma=SIGMA, window=0), "window must be"),
+    (dict(sigma=SIGMA, dt=0.0), "dt must be"),
+])
+def test_invalid_arguments_are_rejected(kw, words):
+    kw = {"dt": DT, **kw}
+    with pytest.raises(ValueError, match=words):
+        PredictionErrorEstimator(LAB, **kw)
