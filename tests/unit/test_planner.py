@@ -165,13 +165,25 @@ def test_swing_up_from_rest_along_the_cached_minimum_time_plan(ctrl):
     T = ctrl.rest_solution.duration
     rep = ctrl.rest_solution.settings["report"]
     assert rep["force_bound"] == pytest.approx(32.0) and rep["rail_bound"] == pytest.approx(0.4)
-    assert T < 1.0                                  # measured 0.925 s (the elbow a turn round)
+    assert T < 1.0                                  # measured 0.831 s (the elbow a turn round)
     ctrl.plans.clear()
     tr = closed_loop(ctrl, np.zeros(6), T + 2.6)
     ts = swingup_time(tr.t, tr.x)
-    assert ts <= T + 0.05                           # measured 0.90 s
+    assert ts <= T + 0.05                           # measured 0.81 s
     assert np.max(np.abs(tr.x[:, 0])) < 0.45 and np.max(np.abs(tr.force)) <= FORCE
     assert ctrl.status().phase == "balance" and ctrl.plans == []
+
+
+def test_the_time_varying_lqr_still_tracks_the_rest_plan(rest_cache, monkeypatch):
+    """``tracker: tvlqr`` (the TVLQR along the rest plan, the tracker before nmpc_rti)."""
+    monkeypatch.setenv("CARTPEND_CACHE_DIR", str(rest_cache))
+    c = ReplanSwingup(LAB, {"replan_swingup.tracker": "tvlqr"}, dt=DT, force_limit=FORCE,
+                      rail_length=RAIL)
+    assert c.loaded_from_cache and c.tracker is None
+    T = c.rest_solution.duration
+    tr = closed_loop(c, np.zeros(6), T + 2.6)
+    assert swingup_time(tr.t, tr.x) <= T + 0.05                     # measured 0.81 s
+    assert c.status().phase == "balance" and c.plans == []
 
 
 def test_nmpc_rti_tracks_the_minimum_time_rest_plan_within_the_force_limit(ctrl, rest_cache,
@@ -189,12 +201,46 @@ def test_nmpc_rti_tracks_the_minimum_time_rest_plan_within_the_force_limit(ctrl,
     assert np.array_equal(c.reference.plan.P, ctrl.rest_plan.P)
     T = ctrl.rest_solution.duration
     tr, steps = swing_up_counting_sqp_steps(c, LAB, T + 2.2, DT, FORCE, RAIL)
-    assert swingup_time(tr.t, tr.x) <= T + 0.05                     # measured 0.905 s (T 0.925 s)
+    assert swingup_time(tr.t, tr.x) <= T + 0.05                     # measured 0.81 s (T 0.831 s)
     assert np.max(np.abs(tr.force)) <= FORCE and np.max(np.abs(tr.x[:, 0])) < 0.45
     assert c.status().phase == "balance" and c.solver_failures == 0
     assert set(steps[1:]) == {1}
     with pytest.raises(ParameterError, match="nmpc_rti.reference must be one of trajopt.*mintime"):
         NMPCRTI(LAB, {"nmpc_rti.reference": "plan"}, dt=DT, force_limit=FORCE, rail_length=RAIL)
+
+
+#: a Monte Carlo plant that the design model loses near the force limit: arms 8 and 7 % long,
+#: gravity 5 % low, bob 5 % heavy, cart 7 % light (tests/unit/test_identify.py identifies it)
+LONG_ARMS = PlantParams(
+    cart_mass=1.116, link1_length=0.324, link1_mass=0.10, link1_com=0.15, link1_inertia=7.5e-4,
+    link2_length=0.2675, link2_mass=0.08, link2_com=0.125, link2_inertia=4.1667e-4, bob_mass=0.105,
+    bob_inertia=9.0e-6, gravity=9.3195, cart_friction=4.0, joint1_friction=2.0e-4,
+    joint2_friction=2.0e-4)
+
+
+@pytest.mark.parametrize("identify", [True, False])
+def test_identification_rescues_the_fast_swing_up_of_a_plant_with_long_arms(ctrl, rest_cache,
+                                                                            monkeypatch, identify):
+    """The default tracker (nmpc_rti along the rest plan) with one period of transport delay in the
+    loop, declared (``nmpc_rti.latency`` = dt): identifying the plant during the swing-up it swings
+    up LONG_ARMS in the nominal's time, its prediction model within 1 % of the plant's constants;
+    with the design model it loses that plant (re-plans, not upright within 3.5 s)."""
+    from cartpend_bringup.evaluate_run import closed_loop as delayed_loop
+
+    monkeypatch.setenv("CARTPEND_CACHE_DIR", str(rest_cache))     # the rest plan ctrl solved
+    c = ReplanSwingup(LAB, {"nmpc_rti.latency": DT, "replan_swingup.identify": identify},
+                      dt=DT, force_limit=FORCE, rail_length=RAIL)
+    assert c.loaded_from_cache and c.tracker is not None
+    x, f = delayed_loop(LONG_ARMS, c, 3.5, dt=DT, substeps=5, force_limit=FORCE, rail=RAIL, delay=1)
+    ts = swingup_time(np.arange(len(x)) * DT, x, hold=1.0)
+    model = c.tracker.model_constants[:7] / np.array(LONG_ARMS.lumped[:7]) - 1.0
+    if identify:
+        assert ts <= c.rest_solution.duration + 0.05          # measured 0.81 s (plan 0.831 s)
+        assert c.plans == [] and c.status().phase == "balance"
+        assert np.max(np.abs(model)) < 0.01                   # measured 0.6 %
+    else:
+        assert ts == math.inf and len(c.plans) >= 1          # measured: 5 re-plans
+        assert np.max(np.abs(model)) > 0.1                    # the design's constants
 
 
 @pytest.fixture(scope="module")

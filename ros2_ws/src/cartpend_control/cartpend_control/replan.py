@@ -140,7 +140,7 @@ class ReplanSwingup(Controller):
         "force_fraction": Param(0.8, "", "plans use at most this fraction of force_limit",
                                 low=0.0, low_open=True, high=1.0),
         "rail_margin": Param(0.1, "m", "rail kept free at each end by the plans", low=0.0),
-        "cart_end": Param("centre", "", "where plans end the cart: centre (q1 = 0) or free "
+        "cart_end": Param("free", "", "where plans end the cart: centre (q1 = 0) or free "
                           "(anywhere on the usable rail)", kind="str", choices=("centre", "free")),
         "end_margin": Param(0.2, "m", "with cart_end free: the plan's end keeps the cart this "
                             "far from the rail ends (room to balance)", low=0.0),
@@ -200,6 +200,12 @@ class ReplanSwingup(Controller):
         "plan_tries": Param(1, "", "a re-plan keeps the shortest of the first this many "
                             "converged (end, guess) tries", kind="int", low=1, high=12),
         "cache": Param(True, "", "load/store the rest plan in the cache directory", kind="bool"),
+        "tracker": Param("nmpc_rti", "", "what tracks the rest plan (from hanging at rest): nmpc_rti "
+                         "(the real-time-iteration MPC along it, configured by nmpc_rti.*) or tvlqr "
+                         "(the time-varying LQR); re-plans are tracked by the TVLQR",
+                         kind="str", choices=("nmpc_rti", "tvlqr")),
+        "identify": Param(True, "", "tracker nmpc_rti: identify the plant's lumped constants during "
+                          "the swing-up and predict with them (sets nmpc_rti.identify)", kind="bool"),
     }
 
     def __init__(self, plant: PlantParams, params: Mapping[str, Any], *, dt: float,
@@ -230,6 +236,15 @@ class ReplanSwingup(Controller):
         self.loaded_from_cache = False
         self.rest_solution = self._rest_solution()
         self.rest_plan = self._design(self.rest_solution)
+        #: the MPC along the rest plan (tracker nmpc_rti), None with the TVLQR
+        self.tracker = None
+        if p["tracker"] == "nmpc_rti":
+            from .nmpc import MintimeReference
+            from .nmpc_rti import NMPCRTI
+            mpc = {k: v for k, v in params.items() if k.startswith(NMPCRTI.name + ".")}
+            mpc.update({f"{NMPCRTI.name}.reference": "mintime", f"{NMPCRTI.name}.identify": p["identify"]})
+            self.tracker = NMPCRTI(plant, mpc, dt=self.dt, force_limit=self.force_limit,
+                                   rail_length=self.rail_length, reference=MintimeReference.of(self))
         self._executor: concurrent.futures.ThreadPoolExecutor | None = None
         self._realtime = False
         self._solve_wall = None
@@ -574,6 +589,8 @@ class ReplanSwingup(Controller):
         self._phase = "swingup"
         self._message = ""
         self._damping = False        # hold_law auto: a plan came too late or failed since the last adoption
+        self._mpc_on = False         # the tracker (nmpc_rti) tracks the rest plan
+        self._mpc_fresh = False      # ... and must be reset at its first call
 
     def reset(self, t0: float, x0: np.ndarray) -> None:
         x0 = np.asarray(x0, dtype=float)
@@ -613,6 +630,7 @@ class ReplanSwingup(Controller):
     def _adopt(self, k_from: int, sol: SwingupSolution, plan: TVLQRPlan) -> None:
         self._mode = "track"
         self._damping = False
+        self._mpc_on = self._mpc_fresh = self.tracker is not None and sol is self.rest_solution
         self.solution, self.plan = sol, plan
         self._k_plan = k_from
         self._x_final = sol.x[-1].copy()
@@ -632,7 +650,11 @@ class ReplanSwingup(Controller):
             return 0.0
         k = int(round((t - self._t0) / self.dt))
         if self._mode in ("track", "balance"):
-            why = rail_danger(x, self.rail_half, self.params["rail_guard"], self.force_limit / self.plant.mass.M,
+            # the MPC predicts the rail over its horizon and brakes the cart itself: only the
+            # guard band then (the stopping-distance test, made for the TVLQR, fired on the
+            # cart_end free plan at 3.5 m/s 0.26 m short of the end, which the MPC stops in time)
+            a_max = math.inf if self._mpc_on else self.force_limit / self.plant.mass.M
+            why = rail_danger(x, self.rail_half, self.params["rail_guard"], a_max,
                               self._mode == "track")
             if why:
                 return self._lost(k, x, f"{why} at t = {t - self._t0:.3f} s")
@@ -640,6 +662,8 @@ class ReplanSwingup(Controller):
             u = self._hold(k, t, x)
             if u is not None:
                 return u
+        if self._mode == "track" and self._mpc_on:
+            return self._track_mpc(k, t, x)
         if self._mode == "track":
             j = k - self._k_plan
             if j < self.plan.n_steps:
@@ -662,7 +686,32 @@ class ReplanSwingup(Controller):
         self._phase = "balance" if dev < _BALANCED else "catch"
         return float(-(self._K_final @ e)[0])
 
+    def _track_mpc(self, k: int, t: float, x: np.ndarray) -> float:
+        """The rest plan tracked by the MPC (tracker nmpc_rti), then its balance; the same re-plan
+        triggers as the TVLQR's (``replan_deviation`` along the plan, ``balance_exit`` after it),
+        and an MPC fault (its max_deviation, failed QPs) re-plans too."""
+        if self._mpc_fresh:
+            self.tracker.reset(self._t0 + self._k_plan * self.dt, x)
+            self._mpc_fresh = False
+        j = k - self._k_plan
+        along = j < self.plan.n_steps
+        e = state_error(x, self.plan.x[max(j, 0)] if along else self._x_final)
+        dev = float(np.max(np.abs(e[1:3])))
+        limit = self.params["replan_deviation" if along else "balance_exit"]
+        if dev > limit:
+            what = "tracking error" if along else "arm from upright"
+            return self._lost(k, x, f"{what} {dev:.3g} rad > "
+                              f"{'replan_deviation' if along else 'balance_exit'} {limit:g} rad at "
+                              f"t = {t - self._t0:.3f} s")
+        u = self.tracker(t, x)
+        status = self.tracker.status()
+        if status.phase == "fault":
+            return self._lost(k, x, f"nmpc_rti: {status.message}")
+        self._phase = "swingup" if along else ("balance" if dev < _BALANCED else "catch")
+        return float(u)
+
     def _lost(self, k: int, x: np.ndarray, why: str) -> float:
+        self._mpc_on = False
         self._start(k, x, why)
         if self._mode == "balance":
             self._phase = "catch"
@@ -759,6 +808,7 @@ def _worker_solve(spec: tuple, x_start, budget: float | None = None):
     if ctrl is None:
         plant_items, param_items, dt, force_limit, rail_length = spec
         params = {f"{ReplanSwingup.name}.{k}": (list(v) if isinstance(v, tuple) else v) for k, v in param_items}
+        params[f"{ReplanSwingup.name}.tracker"] = "tvlqr"      # the worker only plans
         ctrl = ReplanSwingup(PlantParams.from_ros_params(dict(plant_items)), params, dt=dt,
                              force_limit=force_limit, rail_length=rail_length)
         _WORKER.clear()
