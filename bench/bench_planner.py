@@ -53,7 +53,7 @@ for _pkg in ("cartpend_sim", "cartpend_control", "cartpend_bringup"):
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_trajopt import (DT, LAB_FORCE, LAB_RAIL, NOISE_SIGMA, SUBSTEPS, closed_loop,  # noqa: E402
-                           lab_plant, perturbed, swingup_time)
+                           lab_plant, swingup_time)
 
 from cartpend_control import metrics  # noqa: E402
 from cartpend_control.mintime import MinTimePlanner  # noqa: E402
@@ -195,101 +195,82 @@ def monte_carlo(lab, runs: int = 40, seed: int = 20251213, params=None, label="d
             "runs_with_replans": sum(1 for r in rows if r["replans"] not in ("", "0"))}
 
 
-class RestPlanTracker:
-    """The tracking law of replan_swingup's ``track`` mode alone, on its rest plan, with no re-plan:
-    u = u*_k - K_k (x - x*_k) along the plan (TVLQR), then the upright LQR of the plan's end.  What the
-    trade-off measures: how well the plan is tracked near the force limit (a run that loses the plan
-    stays lost), at the cost of a plain loop (no IPOPT), so that 200 runs per point are affordable."""
+#: the tracker of the trade-off: replan_swingup's rest-plan tracker alone (nmpc_rti along the
+#: minimum-time rest plan, the plant identified during the swing-up), no re-plan; in the Monte
+#: Carlo the loop's one period of delay is declared (latency = dt), in the nominal run there is none
+TRACKER = {"nmpc_rti.reference": "mintime", "nmpc_rti.identify": True}
 
-    name = "rest_plan_tvlqr"
-
-    def __init__(self, ctrl: ReplanSwingup):
-        self.plan, self.dt, self.limit = ctrl.rest_plan, ctrl.dt, ctrl.force_limit
-
-    def reset(self, t0, x0):
-        self._t0 = float(t0)
-
-    def __call__(self, t, x):
-        from cartpend_control.tvlqr import state_error
-        j = int(round((t - self._t0) / self.dt))
-        if j < self.plan.n_steps:
-            u = self.plan.u[j] - (self.plan.K[j] @ state_error(x, self.plan.x[j]))[0]
-        else:
-            u = -(self.plan.K_final @ state_error(x, self.plan.x[-1]))[0]
-        return float(min(max(u, -self.limit), self.limit))
-
-
-def tracking_mc(lab, ctrl, runs: int, seed: int = 20251213) -> dict:
-    """Monte Carlo of the tracking law alone (RestPlanTracker), the draws of monte_carlo()."""
-    tr = RestPlanTracker(ctrl)
-    rng = np.random.default_rng(seed)
-    ts, on_rail = [], []
-    for _ in range(runs):
-        p = perturbed(lab, rng, 0.10)
-        x, f = closed_loop(p, tr, ctrl.rest_solution.duration + 3.0, force_limit=LAB_FORCE, rail=LAB_RAIL,
-                           noise=NOISE_SIGMA, delay=1, rng=rng)
-        ts.append(swingup_time(x))
-        on_rail.append(np.max(np.abs(x[:, 0])) < LAB_RAIL / 2)
-    ts, on_rail = np.array(ts), np.array(on_rail)
-    ok = (ts <= 2.5) & on_rail
-    fin = ts[np.isfinite(ts)]
-    lo, hi = metrics.wilson_interval(int(ok.sum()), runs)
-    return {"runs": runs, "success_rate": float(ok.mean()), "wilson95": f"[{lo:.3f}, {hi:.3f}]",
-            "swingup_median_s": float(np.median(fin)) if fin.size else math.nan}
-
-
-#: (label, replan_swingup parameters) of the trade-off's points; "trajopt_swingup" is the reference:
-#: that controller itself (fixed 2 s, minimum effort, the same TVLQR law) in the same loop
+#: (label, replan_swingup parameters of the rest plan) of the trade-off's points; "trajopt_swingup"
+#: is the reference: that controller itself (fixed 2 s, minimum effort, its TVLQR)
 TRADEOFF_POINTS = [(f"force_fraction {ff:g}", {"replan_swingup.force_fraction": ff})
-                   for ff in (1.0, 0.9, 0.8, 0.7, 0.6, 0.5, 0.45, 0.4, 0.35)] + [
-    ("force_fraction 0.8, cart_end free", {"replan_swingup.cart_end": "free"}),
-    ("trajopt_swingup", None),
-    ("force_fraction 0.8, rail_margin 0.2", {"replan_swingup.rail_margin": 0.2}),
-    ("force_fraction 0.5, cart_end free", {"replan_swingup.force_fraction": 0.5,
-                                           "replan_swingup.cart_end": "free"})]
+                   for ff in (1.0, 0.9, 0.8, 0.7, 0.6, 0.5)] + [
+    ("force_fraction 0.8, cart_end centre", {"replan_swingup.cart_end": "centre"}),
+    ("force_fraction 0.9, cart_end centre", {"replan_swingup.force_fraction": 0.9,
+                                             "replan_swingup.cart_end": "centre"}),
+    ("force_fraction 1, no rail margins", {"replan_swingup.force_fraction": 1.0,
+                                           "replan_swingup.rail_margin": 0.0,
+                                           "replan_swingup.end_margin": 0.0, "nmpc_rti.rail_margin": 0.0}),
+    ("trajopt_swingup", None)]
 
 
-def tradeoff_point(lab, label, params, runs: int, t_min_s: float) -> dict:
-    """One point of the trade-off: the rest plan (T, end, force bound), the nominal swing-up of the
-    controller, and the Monte Carlo success of its tracking law alone (tracking_mc); for
-    ``trajopt_swingup`` the controller itself in the Monte Carlo loop."""
-    if params is None:
-        c = make_controller(label, {}, lab, dt=DT, force_limit=LAB_FORCE, rail_length=LAB_RAIL)
-        T = c.plan.duration
-        x, f = closed_loop(lab, c, T + 3.0, force_limit=LAB_FORCE, rail=LAB_RAIL)
-        nom = swingup_time(x)
-        rng = np.random.default_rng(20251213)
-        ts, ok = [], []
-        for _ in range(runs):
-            p = perturbed(lab, rng, 0.10)
-            x, f = closed_loop(p, c, T + 3.0, force_limit=LAB_FORCE, rail=LAB_RAIL, noise=NOISE_SIGMA,
-                               delay=1, rng=rng)
-            ts.append(swingup_time(x))
-            ok.append(ts[-1] <= 2.5 and np.max(np.abs(x[:, 0])) < LAB_RAIL / 2)
-        ts = np.array(ts)
-        lo, hi = metrics.wilson_interval(int(np.sum(ok)), runs)
-        fin = ts[np.isfinite(ts)]
-        mc = {"runs": runs, "success_rate": float(np.mean(ok)), "wilson95": f"[{lo:.3f}, {hi:.3f}]",
-              "swingup_median_s": float(np.median(fin)) if fin.size else math.nan}
-        end, bound = "[3.142 0.]", float(c.params["force_fraction"]) * LAB_FORCE \
-            if "force_fraction" in c.params else math.nan
-    else:
+def _campaign_rows(controllers, runs: int, perturbed: bool, workers: int) -> tuple[dict, list]:
+    """cartpend evaluate's library on lab from hanging at rest: the bench's Monte Carlo (perturbed)
+    or one nominal run without noise or delay; (summary, runs.csv rows)."""
+    from cartpend_bringup import evaluate
+    pert = dict(plant=0.10, noise=1.0, delay=1) if perturbed else dict(plant=0.0, noise=0.0, delay=0)
+    camp = evaluate.load_campaign(None, preset="lab", runs=runs, seed=20251213, stream="sequential",
+                                  controllers=controllers, t_final=MC_T_FINAL, initial="hanging",
+                                  within=2.5, **pert)
+    with tempfile.TemporaryDirectory(prefix="cartpend_bench_tradeoff_") as out:
+        s = evaluate.run_campaign(camp, out, workers=workers, progress=False, figures=False,
+                                  log=lambda m: None)
+        _, rows = evaluate.read_runs(Path(out) / "runs.csv")
+    return s, rows
+
+
+def tradeoff_rows(lab, points, runs: int, t_min_s: float, workers: int = 2) -> list:
+    """Every point: its rest plan (T, end, force bound), the nominal swing-up (no noise, no delay)
+    and the Monte Carlo (the bench's 200 draws; the delay declared to the MPC) of TRACKER along it;
+    ``trajopt_swingup`` as itself."""
+    ctl_nom, ctl_mc, plans = [], [], {}
+    for label, params in points:
+        if params is None:
+            ctl_nom.append({"name": label, "label": label, "params": {}})
+            ctl_mc.append({"name": label, "label": label, "params": {}})
+            c = make_controller(label, {}, lab, dt=DT, force_limit=LAB_FORCE, rail_length=LAB_RAIL)
+            plans[label] = (c.plan.duration, "[3.142 0.]", 0.8 * LAB_FORCE)
+            continue
         try:
-            c = ReplanSwingup(lab, dict(params), dt=DT, force_limit=LAB_FORCE, rail_length=LAB_RAIL)
+            c = ReplanSwingup(lab, dict(params, **{"replan_swingup.tracker": "tvlqr"}), dt=DT,
+                              force_limit=LAB_FORCE, rail_length=LAB_RAIL)
         except TrajectoryOptimizationError as exc:
-            return {"point": label, "plan_T_s": math.nan, "error": str(exc)[:160]}
+            plans[label] = None
+            print({"point": label, "error": str(exc)[:160]}, flush=True)
+            continue
         rep = c.rest_solution.settings["report"]
-        T, end, bound = c.rest_solution.duration, str(np.round(rep["end"], 3)), rep["force_bound"]
-        x, f = closed_loop(lab, c, T + 3.0, force_limit=LAB_FORCE, rail=LAB_RAIL)
-        nom = swingup_time(x)
-        mc = tracking_mc(lab, c, runs)
-    return {"point": label, "plan_T_s": T, "plan_end": end, "force_bound_N": bound,
-            "nominal_swingup_s": nom, "ratio_to_T_min": nom / t_min_s, "mc_runs": mc["runs"],
-            "mc_success": mc["success_rate"], "mc_wilson95": mc["wilson95"],
-            "mc_swingup_median_s": mc["swingup_median_s"]}
+        plans[label] = (c.rest_solution.duration, str(np.round(rep["end"], 3)), rep["force_bound"])
+        ctl_nom.append({"name": "nmpc_rti", "label": label, "params": dict(TRACKER, **params)})
+        ctl_mc.append({"name": "nmpc_rti", "label": label,
+                       "params": dict(TRACKER, **params, **{"nmpc_rti.latency": DT})})
+    nom, _ = _campaign_rows(ctl_nom, 1, False, workers)
+    mc, _ = _campaign_rows(ctl_mc, runs, True, workers)
+    rows = []
+    for label, _ in points:
+        if plans.get(label) is None:
+            rows.append({"point": label, "plan_T_s": math.nan, "error": "no rest plan"})
+            continue
+        T, end, bound = plans[label]
+        n, m = nom["controllers"][label], mc["controllers"][label]
+        ts = n["swingup_time_median_s"] if n["successes"] else math.nan
+        lo, hi = m["success_rate_wilson95"]
+        rows.append({"point": label, "plan_T_s": T, "plan_end": end, "force_bound_N": bound,
+                     "nominal_swingup_s": ts, "ratio_to_T_min": ts / t_min_s, "mc_runs": m["runs"],
+                     "mc_success": m["success_rate"], "mc_wilson95": f"[{lo:.3f}, {hi:.3f}]",
+                     "mc_swingup_median_s": m["swingup_time_median_s"] or math.nan})
+    return rows
 
 
-def plot_tradeoff(rows, png: Path) -> None:
+def plot_tradeoff(rows, png: Path, t_min_s: float = 0.6793) -> None:
     """Monte Carlo success (Wilson 95 % bars) against the nominal swing-up time."""
     import matplotlib
     matplotlib.use("Agg")
@@ -298,6 +279,7 @@ def plot_tradeoff(rows, png: Path) -> None:
     pts = [r for r in rows if math.isfinite(r.get("nominal_swingup_s", math.nan))]
     line = sorted((r for r in pts if r["point"].startswith("force_fraction")
                    and "," not in r["point"]), key=lambda r: r["nominal_swingup_s"])
+    ax.axvline(t_min_s, color="0.5", ls=":", lw=0.8, label=f"T_min = {t_min_s:.3f} s")
     labels: dict = {}          # points at the same place share one label
     for r in pts:
         lo, hi = (float(v) for v in r["mc_wilson95"].strip("[]").split(","))
@@ -325,8 +307,8 @@ def plot_tradeoff(rows, png: Path) -> None:
     ax.axvline(0.85, color="C2", ls="--", lw=0.8, label="target: nominal <= 0.85 s")
     ax.set_xlabel("nominal swing-up time (s), lab, from hanging at rest")
     ax.set_ylabel(f"Monte Carlo success (%), {pts[0]['mc_runs']} runs, Wilson 95 %")
-    ax.set_title("replan_swingup rest plans tracked by TVLQR (no re-plan): headroom trade-off",
-                 fontsize=9)
+    ax.set_title("replan_swingup rest plans tracked by nmpc_rti with identification (no re-plan):\n"
+                 "headroom trade-off; Monte Carlo with the one period of delay declared", fontsize=9)
     ax.legend(fontsize=7, loc="center left")
     fig.tight_layout()
     fig.savefig(png, dpi=110)
@@ -334,29 +316,39 @@ def plot_tradeoff(rows, png: Path) -> None:
 
 
 def tradeoff(lab, points=None, runs: int = 200, png: Path | None = None, t_min_s: float = 0.6793) -> list:
-    """Every point of TRADEOFF_POINTS (tradeoff_point), and the PNG (plot_tradeoff)."""
-    rows = []
-    for label, params in (points or TRADEOFF_POINTS):
-        rows.append(tradeoff_point(lab, label, params, runs, t_min_s))
-        print(rows[-1], flush=True)
+    """Every point of TRADEOFF_POINTS (tradeoff_rows), and the PNG (plot_tradeoff)."""
+    rows = tradeoff_rows(lab, points or TRADEOFF_POINTS, runs, t_min_s)
+    for r in rows:
+        print(r, flush=True)
     if png is not None:
-        plot_tradeoff(rows, png)
+        plot_tradeoff([r for r in rows if "error" not in r], png, t_min_s)
     return rows
+
+
+#: (label, controller, parameters) of the leaderboard; "best mode": replan_swingup without margins
+#: (40 N, the whole rail, the cart's end free; the rail guard 1 cm: the plan passes 3 cm from an end)
+BEST_MODE = {"replan_swingup.force_fraction": 1.0, "replan_swingup.rail_margin": 0.0,
+             "replan_swingup.end_margin": 0.0, "replan_swingup.rail_guard": 0.01,
+             "nmpc_rti.rail_margin": 0.0}
+LEADERBOARD = [(n, n, {}) for n in ("energy_swingup", "trajopt_swingup", "nmpc", "nmpc_rti")] + [
+    ("replan_swingup", "replan_swingup", {}),
+    ("replan_swingup, tracker tvlqr", "replan_swingup", {"replan_swingup.tracker": "tvlqr"}),
+    ("replan_swingup, best mode (no margins)", "replan_swingup", BEST_MODE)]
 
 
 def leaderboard(lab, t_min_s: float) -> list[dict]:
     rows = []
     from cartpend_control.registry import ControllerUnavailableError
-    for name in ("energy_swingup", "trajopt_swingup", "nmpc", "nmpc_rti", "replan_swingup"):
+    for label, name, params in LEADERBOARD:
         try:
-            c = make_controller(name, {}, lab, dt=DT, force_limit=LAB_FORCE, rail_length=LAB_RAIL)
+            c = make_controller(name, params, lab, dt=DT, force_limit=LAB_FORCE, rail_length=LAB_RAIL)
         except (ControllerUnavailableError, ValueError) as exc:     # not registered or not built
-            rows.append({"controller": name, "success": f"unavailable: {str(exc)[:60]}"})
+            rows.append({"controller": label, "success": f"unavailable: {str(exc)[:60]}"})
             continue
         t_final = 8.0 if name == "energy_swingup" else 5.0
         x, f = closed_loop(lab, c, t_final, force_limit=LAB_FORCE, rail=LAB_RAIL)
         m = metrics.run_metrics(x, f, DT, force_limit=LAB_FORCE, rail_length=LAB_RAIL, criterion="final")
-        rows.append({"controller": name, "success": m["success"], "swingup_time_s": m["swingup_time_s"],
+        rows.append({"controller": label, "success": m["success"], "swingup_time_s": m["swingup_time_s"],
                      "ratio_to_T_min": m["swingup_time_s"] / t_min_s, "energy_J": m["energy_J"],
                      "int_F2_dt_N2s": m["force_squared_integral_N2s"],
                      "force_smoothness_N": m["force_smoothness_N"], "velocity_cost": m["velocity_cost"],
