@@ -297,9 +297,8 @@ def plot_tradeoff(rows, png: Path, t_min_s: float = 0.6793) -> None:
         if not variant:
             blue += 1
         ax.annotate(" = ".join(names), (x, y), textcoords="offset points", fontsize=7,
-                    xytext=(-6, 4) if variant else (6, 6 if blue % 2 else -12),
-                    ha="right" if variant else "left")
-    ax.set_xlim(min(r["nominal_swingup_s"] for r in pts) - 0.2,
+                    xytext=(8, -10 if variant else (6 if blue % 2 else -12)), ha="left")
+    ax.set_xlim(min(r["nominal_swingup_s"] for r in pts) - 0.1,
                 max(r["nominal_swingup_s"] for r in pts) + 0.45)
     ax.plot([r["nominal_swingup_s"] for r in line], [100 * r["mc_success"] for r in line], "-",
             color="C0", lw=0.8)

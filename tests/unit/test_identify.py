@@ -100,7 +100,7 @@ def test_a_gap_or_a_non_finite_sample_restarts_the_window(data):
     assert not est.add(20 * DT, xs[20], us[19])                 # after the gap: a new start
     for k in range(21, 30):
         assert not est.add(k * DT, xs[k], us[k - 1])
-    assert est.add(30 * DT, xs[30], us[29]) and est.windows == 1
+    assert est.add(30 * DT, xs[30], us[29]) and est.windows == 1 and est.gaps == 1
     est.reset()
     assert est.windows == 0 and np.array_equal(est.constants(), np.array(LAB.lumped))
 

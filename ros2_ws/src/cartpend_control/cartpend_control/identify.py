@@ -35,6 +35,10 @@ __all__ = ["PredictionErrorEstimator", "THETA_NAMES", "mass_matrix_is_definite"]
 
 #: the estimated constants, in this order (equations.constants' first ten)
 THETA_NAMES = ("M", "P1", "P2", "J1", "J2", "X", "G", "beta_C", "beta_A", "beta_B")
+#: a sample further than this fraction of dt from one period after the previous one starts a new
+#: window (a gap, a late state): the prediction integrates whole periods (1 %: 50 us at 200 Hz,
+#: 1.5e-3 rad at the swing's 30 rad/s, about the sensor noise)
+_JITTER = 0.01
 #: arm angles (shoulder, elbow) at which an estimate's mass matrix must be positive definite
 _GRID = np.linspace(-math.pi, math.pi, 9)
 
@@ -66,7 +70,8 @@ class PredictionErrorEstimator:
 
     ``add(t, x, force)``: x the measured state at t, ``force`` the force that acted since the previous
     sample (one value per period: ZOH).  Samples must be one control period ``dt`` apart (offline,
-    lockstep); a gap restarts the window.
+    lockstep, a driver stamping its samples on the control grid, within 1 % of dt); a gap restarts
+    the window (counted in ``gaps``).
     """
 
     def __init__(self, plant: PlantParams, *, dt: float, sigma, prior: float = 0.1,
@@ -110,6 +115,7 @@ class PredictionErrorEstimator:
         self.theta = self.theta0.copy()
         self.windows = 0
         self.refused = 0
+        self.gaps = 0
 
     def add(self, t: float, x, force: float) -> bool:
         """One sample; True when it completed a window (the estimate was updated)."""
@@ -117,7 +123,9 @@ class PredictionErrorEstimator:
         if not (np.all(np.isfinite(x)) and math.isfinite(force) and math.isfinite(t)):
             self._start, self._u = None, []
             return False
-        if self._start is None or abs(t - self._t_last - self.dt) > 1e-6 * self.dt:
+        if self._start is None or abs(t - self._t_last - self.dt) > _JITTER * self.dt:
+            if self._start is not None:
+                self.gaps += 1
             self._start, self._t_last, self._u = x, float(t), []
             return False
         self._t_last = float(t)
