@@ -121,6 +121,8 @@ class PredictionErrorEstimator:
         """One sample; True when it completed a window (the estimate was updated)."""
         x = np.asarray(x, dtype=float).reshape(6)
         if not (np.all(np.isfinite(x)) and math.isfinite(force) and math.isfinite(t)):
+            if self._start is not None:
+                self.gaps += 1
             self._start, self._u = None, []
             return False
         if self._start is None or abs(t - self._t_last - self.dt) > _JITTER * self.dt:
