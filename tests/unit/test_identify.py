@@ -91,6 +91,24 @@ def test_noisy_data_move_every_constant_towards_the_truth(data):
     assert e.max() < 0.04, dict(zip(THETA_NAMES, e))
 
 
+def test_samples_at_a_driver_rate_off_the_control_grid_identify_too():
+    """States every 2 or 3 ms (a 500 Hz driver, jittered), the force held over each interval: the
+    prediction steps over each interval as it was; noise-free, within 1 % of the truth."""
+    xs, us, ts = [np.zeros(6)], [], [0.0]
+    for hk in [0.002, 0.003] * 160:                        # 0.8 s, as the data fixture
+        u = _force(ts[-1])
+        sol = solve_ivp(lambda t, y: ref.state_derivative(TRUE, y, u), (0.0, hk), xs[-1],
+                        method="DOP853", rtol=1e-10, atol=1e-10)
+        xs.append(sol.y[:, -1])
+        us.append(u)
+        ts.append(ts[-1] + hk)
+    est = PredictionErrorEstimator(LAB, dt=DT, sigma=SIGMA, prior=3.0, window=10)
+    for k in range(len(xs)):
+        est.add(ts[k], xs[k], 0.0 if k == 0 else us[k - 1])
+    assert est.windows == 32 and est.gaps == 0
+    assert _errors(est.constants()).max() < 0.01, dict(zip(THETA_NAMES, _errors(est.constants())))
+
+
 def test_a_gap_or_a_non_finite_sample_restarts_the_window(data):
     xs, us = data
     est = PredictionErrorEstimator(LAB, dt=DT, sigma=SIGMA, window=10)

@@ -35,10 +35,10 @@ __all__ = ["PredictionErrorEstimator", "THETA_NAMES", "mass_matrix_is_definite"]
 
 #: the estimated constants, in this order (equations.constants' first ten)
 THETA_NAMES = ("M", "P1", "P2", "J1", "J2", "X", "G", "beta_C", "beta_A", "beta_B")
-#: a sample further than this fraction of dt from one period after the previous one starts a new
-#: window (a gap, a late state): the prediction integrates whole periods (1 %: 50 us at 200 Hz,
-#: 1.5e-3 rad at the swing's 30 rad/s, about the sensor noise)
-_JITTER = 0.01
+#: sample intervals outside [_MIN_STEP, _MAX_STEP] x dt start a new window (a gap, a repeated or
+#: out-of-order stamp); within, the prediction takes one RK4 step over each interval as it was
+#: (a driver at 500 Hz, states that arrive off the control grid)
+_MIN_STEP, _MAX_STEP = 0.1, 2.0
 #: arm angles (shoulder, elbow) at which an estimate's mass matrix must be positive definite
 _GRID = np.linspace(-math.pi, math.pi, 9)
 
@@ -68,17 +68,17 @@ class PredictionErrorEstimator:
     prior : float           the prior's relative standard deviation of each constant
     window : int            control periods per window
 
-    ``add(t, x, force)``: x the measured state at t, ``force`` the force that acted since the previous
-    sample (one value per period: ZOH).  Samples must be one control period ``dt`` apart (offline,
-    lockstep, a driver stamping its samples on the control grid, within 1 % of dt); a gap restarts
-    the window (counted in ``gaps``).
+    ``add(t, x, force)``: x the measured state at t, ``force`` the (mean) force that acted since the
+    previous sample.  Samples may come at any spacing from 0.1 to 2 control periods ``dt`` (offline
+    and in lockstep one period; from a driver, at its rate, jittered); a window is ``window``
+    samples; a longer gap, a repeated stamp or a non-finite sample restarts it (counted in
+    ``gaps``).
     """
 
     def __init__(self, plant: PlantParams, *, dt: float, sigma, prior: float = 0.1,
                  window: int = 10):
         import casadi as ca
 
-        from .nmpc import rk4_flow
         from .trajopt import casadi_model
 
         self.design = np.array(plant.lumped, dtype=float)
@@ -99,11 +99,15 @@ class PredictionErrorEstimator:
         self._weight = 1.0 / (2.0 * sigma ** 2)
         ks = ca.SX.sym("k", 12)
         fk = casadi_model(plant, ks)["state_derivative"]
-        xs, us = ca.SX.sym("x", 6), ca.SX.sym("u", self.window)
+        xs, us, hs = ca.SX.sym("x", 6), ca.SX.sym("u", self.window), ca.SX.sym("h", self.window)
         xe = xs
-        for i in range(self.window):
-            xe = rk4_flow(lambda x, u: fk(x, u, ks), xe, us[i], self.dt)
-        self._flow = ca.Function("window_flow", [xs, us, ks], [xe, ca.jacobian(xe, ks)[:, :10]])
+        for i in range(self.window):       # one RK4 step per sample interval (of any length)
+            k1 = fk(xe, us[i], ks)
+            k2 = fk(xe + 0.5 * hs[i] * k1, us[i], ks)
+            k3 = fk(xe + 0.5 * hs[i] * k2, us[i], ks)
+            k4 = fk(xe + hs[i] * k3, us[i], ks)
+            xe = xe + hs[i] / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        self._flow = ca.Function("window_flow", [xs, us, hs, ks], [xe, ca.jacobian(xe, ks)[:, :10]])
         self.reset()
 
     def reset(self) -> None:
@@ -112,6 +116,7 @@ class PredictionErrorEstimator:
         self._start = None
         self._t_last = None
         self._u: list[float] = []
+        self._h: list[float] = []
         self.theta = self.theta0.copy()
         self.windows = 0
         self.refused = 0
@@ -123,19 +128,21 @@ class PredictionErrorEstimator:
         if not (np.all(np.isfinite(x)) and math.isfinite(force) and math.isfinite(t)):
             if self._start is not None:
                 self.gaps += 1
-            self._start, self._u = None, []
+            self._start, self._u, self._h = None, [], []
             return False
-        if self._start is None or abs(t - self._t_last - self.dt) > _JITTER * self.dt:
+        h = t - self._t_last if self._start is not None else math.nan
+        if not (_MIN_STEP * self.dt <= h <= _MAX_STEP * self.dt):
             if self._start is not None:
                 self.gaps += 1
-            self._start, self._t_last, self._u = x, float(t), []
+            self._start, self._t_last, self._u, self._h = x, float(t), [], []
             return False
         self._t_last = float(t)
         self._u.append(float(force))
+        self._h.append(float(h))
         if len(self._u) < self.window:
             return False
         k = self.constants()
-        pred, S = self._flow(self._start, np.array(self._u), k)
+        pred, S = self._flow(self._start, np.array(self._u), np.array(self._h), k)
         pred, S = np.asarray(pred).ravel(), np.asarray(S)
         e = x - pred
         e[1:3] = (e[1:3] + math.pi) % (2.0 * math.pi) - math.pi
@@ -143,7 +150,7 @@ class PredictionErrorEstimator:
         W = self._weight
         self._A += S.T @ (W[:, None] * S)
         self._b += S.T @ (W * z)
-        self._start, self._u = x, []
+        self._start, self._u, self._h = x, [], []
         self.windows += 1
         self._update()
         return True

@@ -369,8 +369,16 @@ class NMPCRTI(TrackingMPC):
             self.estimator.reset()
             self.set_model(self.estimator.design)
 
+    def set_realtime(self, flag: bool, priority: int = 0) -> None:
+        """In real time (the node) the identification is off and the MPC predicts with the design
+        model: the calls there get the state predicted to when their force acts, at times that
+        follow the state's age, not the measured states on a grid (measured on 18 Dec: the fast
+        swing-up over topics then 4 / 4 on the nominal plant; an identification fed with the
+        measured states through the node's core scored 2 / 4, work on a branch)."""
+        self._identify_live = not flag
+
     def _observe(self, t: float, x: np.ndarray) -> None:
-        if self.estimator is None or self._balancing:
+        if self.estimator is None or self._balancing or not getattr(self, "_identify_live", True):
             return
         # the force that acted over the last period: the one returned two calls ago for the first
         # `latency` of it, then the last one (ZOH, one value: the mean)
