@@ -28,6 +28,10 @@ weights, force bound and soft rail with its exact L1 penalty.  What differs is h
   numpy arrays (a few microseconds per call instead of tens of microseconds for argument
   conversion).
 
+The model's twelve lumped constants are an input of the preparation: ``set_model`` changes the
+prediction without a rebuild, and with ``nmpc_rti.identify`` the controller estimates them during
+the swing-up (:mod:`cartpend_control.identify`; offline and in lockstep, not in real time).
+
 The QP solver (``nmpc_rti.qp_solver``) is one of CasADi's dense QP interfaces: ``qpoases``
 (default; primal active set) or ``daqp`` (dual active set, faster here).
 

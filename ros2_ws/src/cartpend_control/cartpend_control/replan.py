@@ -4,9 +4,11 @@ What it does (docs/planner.md has the figures)
 -----------------------------------------------
 * From hanging at rest it follows the minimum-time swing-up of :mod:`cartpend_control.mintime`
   under the headroom ``force_fraction`` x force_limit and ``rail_margin`` (solved at
-  construction over every upright end and several guesses, cached on disk), tracked by the
-  time-varying LQR of :mod:`cartpend_control.tvlqr`, then balances with the upright discrete
-  LQR (the TVLQR's terminal cost).
+  construction over every upright end and several guesses, cached on disk), tracked by
+  ``nmpc_rti`` along it (``tracker: nmpc_rti``, the default: the MPC predicts with the plant's
+  lumped constants identified during the swing-up, ``identify``; not in real time, see
+  ``NMPCRTI.set_realtime``), which then balances; or (``tracker: tvlqr``) by the time-varying
+  LQR of :mod:`cartpend_control.tvlqr`, then the upright discrete LQR (its terminal cost).
 * From any other state (a reset mid-swing, a restarted controller, a push, a state gap) it
   plans a minimum-time swing-up from where the plant will be: the plan is requested at t_r
   from the state x(t_r) predicted ``planning_latency`` ahead with the nominal model under
