@@ -29,6 +29,7 @@ import math
 
 import numpy as np
 
+from cartpend_sim.model import equations as eq
 from cartpend_sim.model.params import PlantParams
 
 __all__ = ["PredictionErrorEstimator", "THETA_NAMES", "mass_matrix_is_definite"]
@@ -45,12 +46,8 @@ _GRID = np.linspace(-math.pi, math.pi, 9)
 
 def mass_matrix_is_definite(theta: np.ndarray) -> bool:
     """H(q) of the constants theta positive definite at every (q2, q3) of a 9 x 9 grid."""
-    M, P1, P2, J1, J2, X = theta[:6]
     a, b = np.meshgrid(_GRID, _GRID)
-    c2, c3, c23 = np.cos(a), np.cos(b), np.cos(a + b)
-    h12, h13 = P1 * c2 + P2 * c23, P2 * c23
-    h22, h23, h33 = J1 + J2 + 2.0 * X * c3, J2 + X * c3, J2
-    d1 = M
+    d1, h12, h13, h22, h23, h33 = eq.mass_matrix(theta, np.cos(a), np.cos(b), np.cos(a + b))
     d2 = h22 - h12 * h12 / d1
     l32 = (h23 - h13 * h12 / d1) / np.where(d2 > 0, d2, 1.0)
     d3 = h33 - h13 * h13 / d1 - l32 * l32 * d2
@@ -79,6 +76,7 @@ class PredictionErrorEstimator:
                  window: int = 10):
         import casadi as ca
 
+        from .nmpc import rk4_step
         from .trajopt import casadi_model
 
         self.design = np.array(plant.lumped, dtype=float)
@@ -102,11 +100,7 @@ class PredictionErrorEstimator:
         xs, us, hs = ca.SX.sym("x", 6), ca.SX.sym("u", self.window), ca.SX.sym("h", self.window)
         xe = xs
         for i in range(self.window):       # one RK4 step per sample interval (of any length)
-            k1 = fk(xe, us[i], ks)
-            k2 = fk(xe + 0.5 * hs[i] * k1, us[i], ks)
-            k3 = fk(xe + 0.5 * hs[i] * k2, us[i], ks)
-            k4 = fk(xe + hs[i] * k3, us[i], ks)
-            xe = xe + hs[i] / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+            xe = rk4_step(lambda x, u: fk(x, u, ks), xe, us[i], hs[i])
         self._flow = ca.Function("window_flow", [xs, us, hs, ks], [xe, ca.jacobian(xe, ks)[:, :10]])
         self.reset()
 

@@ -70,7 +70,8 @@ from cartpend_sim.model.params import PlantParams
 from .base import Controller, Param, ParameterError
 from .tvlqr import state_error
 
-__all__ = ["MintimeReference", "NMPC", "PROBLEM_PARAMS", "SolveInfo", "TrackingMPC", "rk4_flow"]
+__all__ = ["MintimeReference", "NMPC", "PROBLEM_PARAMS", "SolveInfo", "TrackingMPC", "rk4_flow",
+           "rk4_step"]
 
 _ACCEPTED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 #: s, the longest RK4 step of the prediction (the fastest upright mode of lab is 16.7 1/s:
@@ -87,17 +88,23 @@ class SolveInfo(NamedTuple):
     cost: float         # optimal objective value
 
 
+def rk4_step(f, x, u, h):
+    """One classical RK4 step of x' = f(x, u) over h with u held (CasADi expressions; h may be a
+    symbol)."""
+    k1 = f(x, u)
+    k2 = f(x + 0.5 * h * k1, u)
+    k3 = f(x + 0.5 * h * k2, u)
+    k4 = f(x + h * k3, u)
+    return x + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
 def rk4_flow(f, x, u, length: float):
     """CasADi expression of the state after ``length`` s from x under the force u held, by RK4
     steps of at most :data:`_RK4_STEP` (f: the model's ``state_derivative`` Function)."""
     steps = max(1, int(math.ceil(length / _RK4_STEP - 1e-9)))
     h = length / steps
     for _ in range(steps):
-        k1 = f(x, u)
-        k2 = f(x + 0.5 * h * k1, u)
-        k3 = f(x + 0.5 * h * k2, u)
-        k4 = f(x + h * k3, u)
-        x = x + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        x = rk4_step(f, x, u, h)
     return x
 
 
@@ -234,10 +241,9 @@ class TrackingMPC(Controller):
         self._P_ref = np.concatenate([plan.P, np.repeat(plan.P[-1:], pad, axis=0)])
         self._n_steps = n
         self._target_energy = float(dyn.total_energy(plant, plan.x[-1]))
-        self._f = casadi_model(plant)["state_derivative"]
         #: the prediction model's twelve lumped constants (equations.constants order): the design
-        #: plant's; ``set_model`` replaces them (an identified plant) where a subclass predicts
-        #: with ``self._fk``, the same model with the constants as its last argument
+        #: plant's; ``set_model`` replaces them (an identified plant) where a subclass passes them
+        #: at run time; ``self._fk`` is the model with the constants as its last argument
         self.model_constants = np.array(plant.lumped, dtype=float)
         self._ks = ca.SX.sym("k", 12)
         self._fk = casadi_model(plant, self._ks)["state_derivative"]
@@ -364,7 +370,12 @@ class NMPC(TrackingMPC):
         pr = self.params
         N, Q, R = self._N, self._Q, self._R
         xs, us = ca.SX.sym("x", 6), ca.SX.sym("u")
-        flows = {length: ca.Function("flow", [xs, us], [rk4_flow(self._f, xs, us, length)])
+        design = ca.DM(self.model_constants)          # IPOPT's problem keeps the design model
+
+        def f(x, u):
+            return self._fk(x, u, design)
+
+        flows = {length: ca.Function("flow", [xs, us], [rk4_flow(f, xs, us, length)])
                  for length in set(self.lengths.tolist())}
         X = ca.SX.sym("X", 6, N + 1)
         U = ca.SX.sym("U", N)

@@ -213,6 +213,7 @@ class NMPCRTI(TrackingMPC):
         self._prepare = _Buffered(prepare, [self._X, self._U, self._Xr, self._Ur, self._P,
                                             self._shift, self._K], [self._Xb, self._Ub] + self._qp)
         self._bind_feedback(feedback)
+        self._identify_live = True          # set_realtime(True): off
         self.estimator = None
         if pr["identify"]:
             from .identify import PredictionErrorEstimator
@@ -369,7 +370,7 @@ class NMPCRTI(TrackingMPC):
     def reset(self, t0: float, x0: np.ndarray) -> None:
         super().reset(t0, x0)
         self._u_history = [0.0, 0.0]        # the forces returned one and two calls ago
-        if getattr(self, "estimator", None) is not None:
+        if self.estimator is not None:
             self.estimator.reset()
             self.set_model(self.estimator.design)
 
@@ -382,7 +383,7 @@ class NMPCRTI(TrackingMPC):
         self._identify_live = not flag
 
     def _observe(self, t: float, x: np.ndarray) -> None:
-        if self.estimator is None or self._balancing or not getattr(self, "_identify_live", True):
+        if self.estimator is None or self._balancing or not self._identify_live:
             return
         # the force that acted over the last period: the one returned two calls ago for the first
         # `latency` of it, then the last one (ZOH, one value: the mean)
@@ -390,11 +391,6 @@ class NMPCRTI(TrackingMPC):
         force = a * self._u_history[0] + (1.0 - a) * self._u_history[1]
         if self.estimator.add(t, x, force):
             self.set_model(self.estimator.constants())
-
-    def _solve_and_record(self, x0, xr, ur, P, s: float) -> float:
-        u = self._solve_rti(x0, xr, ur, P, s)
-        self._u_history = [self._u_history[1], u]
-        return u
 
     # -- the iteration -----------------------------------------------------
     def _reset_solver(self) -> None:
@@ -421,7 +417,9 @@ class NMPCRTI(TrackingMPC):
         self._s_prep = s
 
     def _solve(self, x0, xr, ur, P, s: float) -> float:
-        return self._solve_and_record(x0, xr, ur, P, s)
+        u = self._solve_rti(x0, xr, ur, P, s)
+        self._u_history = [self._u_history[1], u]         # what the identification feeds on
+        return u
 
     def _solve_rti(self, x0, xr, ur, P, s: float) -> float:
         started = time.perf_counter()
