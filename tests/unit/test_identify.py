@@ -19,7 +19,7 @@ pytest.importorskip("casadi")
 from cartpend_sim.model.params import PlantParams  # noqa: E402
 
 from cartpend_control.identify import (PredictionErrorEstimator, THETA_NAMES,  # noqa: E402
-                                       mass_matrix_is_definite)
+                                       _bounded_solve, mass_matrix_is_definite)
 from _support import reference_model as ref  # noqa: E402
 
 LAB = PlantParams(
@@ -109,6 +109,50 @@ def test_samples_at_a_driver_rate_off_the_control_grid_identify_too():
     assert _errors(est.constants()).max() < 0.01, dict(zip(THETA_NAMES, _errors(est.constants())))
 
 
+def _delayed_loop(tau, steps):
+    """States at the sample times (DOP853 on the sympy model of TRUE) when the command over each
+    sample interval acts ``tau`` s later; the commands, and the times."""
+    ts = np.r_[0.0, np.cumsum(steps)]
+    cmds = np.array([_force(t) for t in ts[:-1]])              # command j over (t_j, t_j+1]
+    acts = [(t + tau, c) for t, c in zip(ts[:-1], cmds)]         # and when it acts
+    edges = sorted({*ts, *(a for a, _ in acts if a < ts[-1])})
+    x, xs = np.zeros(6), [np.zeros(6)]
+    for a, b in zip(edges[:-1], edges[1:]):
+        u = next((c for s, c in reversed(acts) if s <= a + 1e-12), cmds[0])
+        x = solve_ivp(lambda t, y: ref.state_derivative(TRUE, y, u), (a, b), x, method="DOP853",
+                      rtol=1e-10, atol=1e-10).y[:, -1]
+        if np.isclose(b, ts[len(xs)], rtol=0.0, atol=1e-12):
+            xs.append(x)
+    return ts, np.array(xs), cmds
+
+
+@pytest.mark.parametrize("tau, steps", [(0.005, [DT] * 160),               # one period, offline
+                                        (0.0023, [0.002, 0.003] * 160),    # a driver at 500 Hz
+                                        (0.0, [DT] * 160)])
+def test_the_loops_delay_is_identified_with_the_constants(tau, steps):
+    """Commands that act tau later than they are handed in (one period of transport; a driver that
+    applies them at its next physics step): from a prior at half a period, the delay within 0.1 ms
+    and the constants within 1 % (noise-free; the design is up to 15 % off), the one-period delay on
+    the bound of the range.  The first window only starts the command schedule."""
+    ts, xs, cmds = _delayed_loop(tau, steps)
+    est = PredictionErrorEstimator(LAB, dt=DT, sigma=SIGMA, prior=0.3, window=10, delay=0.0025,
+                                   delay_max=DT)
+    for k in range(len(xs)):
+        est.add(ts[k], xs[k], cmds[0] if k == 0 else cmds[k - 1])
+    assert est.delay == pytest.approx(tau, abs=1e-4)
+    assert _errors(est.constants()).max() < 0.01, dict(zip(THETA_NAMES, _errors(est.constants())))
+
+
+def test_an_unmodelled_delay_biases_the_constants():
+    """The reason the delay is estimated: the same one-period data with the delay taken as zero
+    (the forces handed in as if they acted at once) put some constant more than 5 % off."""
+    ts, xs, cmds = _delayed_loop(0.005, [DT] * 160)
+    est = PredictionErrorEstimator(LAB, dt=DT, sigma=SIGMA, prior=0.3, window=10)
+    for k in range(len(xs)):
+        est.add(ts[k], xs[k], cmds[0] if k == 0 else cmds[k - 1])
+    assert _errors(est.constants()).max() > 0.05
+
+
 def test_a_gap_or_a_non_finite_sample_restarts_the_window(data):
     xs, us = data
     est = PredictionErrorEstimator(LAB, dt=DT, sigma=SIGMA, window=10)
@@ -123,15 +167,54 @@ def test_a_gap_or_a_non_finite_sample_restarts_the_window(data):
     assert est.windows == 0 and np.array_equal(est.constants(), np.array(LAB.lumped))
 
 
-def test_an_implausible_estimate_is_refused_and_the_previous_one_stays(data):
+def test_an_estimate_beyond_the_plausible_range_is_held_on_its_bounds(data):
+    """Forces 5 times too large: the constants that would explain them lie beyond [0.5, 2] of the
+    design; those are held on the bound they cross, the others solved again, and nothing leaves
+    the range."""
+    xs, us = data
+    est = PredictionErrorEstimator(LAB, dt=DT, sigma=SIGMA * 1e-3, prior=10.0, window=10)
+    for k in range(11):
+        est.add(k * DT, xs[k], 0.0 if k == 0 else 5.0 * us[k - 1])
+    ratio = est.theta / est.theta0
+    assert est.refused == 0 and est.windows == 1
+    assert np.all(ratio >= 0.5) and np.all(ratio <= 2.0)
+    assert np.sum(ratio == 2.0) >= 3                    # measured: P1, P2, J1, X, G, beta_C, beta_B
+
+
+def test_an_estimate_with_an_indefinite_mass_matrix_is_refused(data):
+    """Forces 100 times too large: held on their bounds the constants give a mass matrix that is
+    not positive definite (X on its upper bound with J2 lower); refused, the previous estimate
+    stays."""
     xs, us = data
     est = PredictionErrorEstimator(LAB, dt=DT, sigma=SIGMA * 1e-3, prior=10.0, window=10)
     before = est.constants()
-    # the arms' states with a force 50 times too large: the constants that would explain them are
-    # far outside [0.5, 2] of the design
     for k in range(11):
-        est.add(k * DT, xs[k], 0.0 if k == 0 else 50.0 * us[k - 1])
+        est.add(k * DT, xs[k], 0.0 if k == 0 else 100.0 * us[k - 1])
     assert est.refused == 1 and np.array_equal(est.constants(), before)
+
+
+def test_bounded_solve_holds_the_unknowns_that_cross_and_solves_the_rest():
+    """The active set of ``_bounded_solve``: the result lies in the box, and its free unknowns are
+    the unconstrained minimum given the held ones (a random positive definite problem)."""
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        Q = rng.normal(size=(6, 6))
+        A = Q @ Q.T + 0.1 * np.eye(6)
+        b = rng.normal(size=6) * 3.0
+        lo, hi = -np.ones(6), np.ones(6)
+        x = _bounded_solve(A, b, lo, hi)
+        assert np.all(x >= lo) and np.all(x <= hi)
+        free = (x > lo) & (x < hi)
+        assert np.allclose((A @ x - b)[free], 0.0, atol=1e-9)
+
+
+def test_windows_beyond_max_windows_keep_counting(data):
+    """With two windows kept the older ones stay in the normal equations at their last
+    linearisation: noise-free, the constants still within 1 %."""
+    est = PredictionErrorEstimator(LAB, dt=DT, sigma=SIGMA, prior=3.0, window=10, max_windows=2)
+    k = _run(est, *data)
+    assert len(est._wins) == 2 and est.windows == 16
+    assert _errors(k).max() < 0.01, dict(zip(THETA_NAMES, _errors(k)))
 
 
 def test_mass_matrix_check():
@@ -148,6 +231,11 @@ def test_mass_matrix_check():
     (dict(sigma=SIGMA, prior=0.0), "prior must be"),
     (dict(sigma=SIGMA, window=0), "window must be"),
     (dict(sigma=SIGMA, dt=0.0), "dt must be"),
+    (dict(sigma=SIGMA, delay=-0.001), "delay must be a time in"),
+    (dict(sigma=SIGMA, delay=0.006), "delay must be a time in"),
+    (dict(sigma=SIGMA, delay=0.001, delay_sd=0.0), "delay_sd must be"),
+    (dict(sigma=SIGMA, delay=0.001, delay_max=math.nan), "delay_max must be"),
+    (dict(sigma=SIGMA, max_windows=0), "max_windows must be"),
 ])
 def test_invalid_arguments_are_rejected(kw, words):
     kw = {"dt": DT, **kw}

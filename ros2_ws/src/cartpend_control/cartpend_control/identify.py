@@ -8,13 +8,34 @@ ten from the motion as it happens (the joint springs, zero on lab, are taken as 
 
 Method: windows of ``window`` control periods.  Each compares the measured state at its end with
 the model's prediction from the measured state at its start under the forces that acted (RK4 steps
-of one period, CasADi, with the Jacobian S in the constants): e = x_b - Phi(x_a, u; k) = S dk to
-first order, the sensor noise additive.  Recursive Gauss-Newton about the running estimate (the
-pseudo-measurement e + S k accumulated as normal equations, so an update costs the same at any
-time) under a Gaussian prior at the design plant with relative standard deviation ``prior``; a
-constant that is zero in the design stays zero.  Directions the motion has not excited stay at the
-prior.  An estimate outside [0.5, 2] of the design, or whose mass matrix is not positive definite on
-a grid of arm angles, is refused (the previous one stays).
+over the sample intervals, CasADi, with the Jacobian S in the constants): e = x_b - Phi(x_a, u; k)
+= S dk to first order, the sensor noise additive.  Gauss-Newton under a Gaussian prior at the design
+plant with relative standard deviation ``prior`` (a constant that is zero in the design stays
+zero); directions the motion has not excited stay at the prior.
+
+* **Re-linearised windows.**  The last ``max_windows`` windows are kept and re-linearised at the
+  running estimate, two of them per sample (so each once per window, and each new estimate is a
+  full Gauss-Newton step over all of them); an older window stays in the normal equations at its
+  last linearisation.  A recursive form that linearises each window once, at the estimate of its
+  time, was tried first: the early windows, linearised at estimates 10-25 % off, then bias the end
+  (measured on a Monte Carlo plant, noise-free: 9 % off in every arm constant; re-linearised, 0.1 %).
+* **The loop's delay** (``delay``, optional).  The force handed in with a sample is then the one
+  *commanded* over the interval before it, and it acts tau later (transport, a solve, a driver
+  that applies a command at its next physics step).  The mean force over an interval [a, b] is
+  (U(b - tau) - U(a - tau)) / (b - a), U the integral of the command schedule, and its derivative in
+  tau is (u(a - tau) - u(b - tau)) / (b - a): tau joins the constants as an eleventh unknown, with a
+  Gaussian prior (mean ``delay``, sd ``delay_sd``) within [0, ``delay_max``].  Near the force limit
+  the estimate needs it: a swing-up switches between +-40 N within a period, and an unmodelled
+  period of delay there is explained by wrong constants (the Monte Carlo of the tracker with the
+  constants identified but the delay neither known nor estimated: 13 %).  The first window after a
+  restart only starts the command schedule (the commands before it are unknown).
+* **Plausible range.**  Each constant is held within [0.5, 2] of the design (a constant that would
+  leave it stays on the bound and the others are solved again; the joint frictions, 2e-4 N m s on
+  lab, are barely excited and leave it first); an estimate whose mass matrix is not positive
+  definite on a grid of arm angles is refused (the previous one stays).
+
+Cost: one window's prediction with its Jacobians, 0.1 ms compiled (``compiled``: C code
+generated and cached like ``nmpc_rti``'s), 0.6 ms in CasADi's virtual machine; two per sample.
 
 Why not the linear regression in the generalised momentum (p(t_b) - p(t_a) = int of the
 generalised forces, linear in the constants with gravity folded in, no accelerations): tried here
@@ -54,6 +75,38 @@ def mass_matrix_is_definite(theta: np.ndarray) -> bool:
     return bool(d1 > 0 and np.all(d2 > 0) and np.all(d3 > 0))
 
 
+def _bounded_solve(A: np.ndarray, b: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """argmin of x'Ax/2 - b'x (A positive definite) with the unknowns that leave [lo, hi] held on
+    the bound they crossed and the others solved again (an active set that only grows: at most one
+    pass per unknown)."""
+    n = b.size
+    x = np.zeros(n)
+    free = np.ones(n, dtype=bool)
+    for _ in range(n):
+        held = ~free
+        x[free] = np.linalg.solve(A[np.ix_(free, free)], b[free] - A[np.ix_(free, held)] @ x[held])
+        out = free & ((x < lo) | (x > hi))
+        if not out.any():
+            break
+        x[out] = np.clip(x[out], lo[out], hi[out])
+        free &= ~out
+    return x
+
+
+def _delayed(T: np.ndarray, V: np.ndarray, n: int, tau: float) -> tuple[np.ndarray, np.ndarray]:
+    """The mean forces over the last ``n`` intervals of the sample times T when the command V[i]
+    (over (T[i], T[i+1]]) acts tau later, and their derivatives in tau (module doc); T reaches back
+    by at least tau before the first of the n intervals."""
+    cum = np.r_[0.0, np.cumsum(V * np.diff(T))]
+    edges = T[-n - 1:] - tau
+    i = np.clip(np.searchsorted(T, edges, side="right") - 1, 0, V.size - 1)
+    U = cum[i] + V[i] * (edges - T[i])               # U(s) = int_T0^s u
+    h = np.diff(T[-n - 1:])
+    j = np.clip(np.searchsorted(T, edges, side="left") - 1, 0, V.size - 1)
+    u_at = V[j]                                      # u(s - 0): the command acting just before s
+    return np.diff(U) / h, (u_at[:-1] - u_at[1:]) / h
+
+
 class PredictionErrorEstimator:
     """The plant's lumped constants from measured states and the applied force (module doc).
 
@@ -64,16 +117,24 @@ class PredictionErrorEstimator:
     sigma : (6,)            standard deviation of the measured state's noise (the weights)
     prior : float           the prior's relative standard deviation of each constant
     window : int            control periods per window
+    delay : float or None   s, the prior mean of the loop's delay, estimated (None: not estimated,
+                            the forces handed in are those that acted)
+    delay_sd : float        s, the prior's standard deviation of the delay
+    delay_max : float       s, the largest delay (the estimate is kept within [0, delay_max])
+    max_windows : int       windows kept and re-linearised
+    compiled : bool         generate C code of the window's prediction and compile it (cached)
 
     ``add(t, x, force)``: x the measured state at t, ``force`` the (mean) force that acted since the
-    previous sample.  Samples may come at any spacing from 0.1 to 2 control periods ``dt`` (offline
+    previous sample (with ``delay``: the force commanded since the previous sample).  Samples may
+    come at any spacing from 0.1 to 2 control periods ``dt`` (offline
     and in lockstep one period; from a driver, at its rate, jittered); a window is ``window``
     samples; a longer gap, a repeated stamp or a non-finite sample restarts it (counted in
     ``gaps``).
     """
 
     def __init__(self, plant: PlantParams, *, dt: float, sigma, prior: float = 0.1,
-                 window: int = 10):
+                 window: int = 10, delay: float | None = None, delay_sd: float | None = None,
+                 delay_max: float | None = None, max_windows: int = 20, compiled: bool = False):
         import casadi as ca
 
         from .nmpc import rk4_step
@@ -92,26 +153,70 @@ class PredictionErrorEstimator:
         if sigma.size != 6 or not (np.all(np.isfinite(sigma)) and np.all(sigma > 0)):
             raise ValueError(f"sigma must be six finite state deviations > 0, got {sigma}")
         scale = np.abs(self.theta0) * prior
-        self._prior_precision = np.where(scale > 0, 1.0 / np.where(scale > 0, scale, 1.0) ** 2, 1e24)
-        # the start's noise propagates roughly unchanged over a short window: both ends count
-        self._weight = 1.0 / (2.0 * sigma ** 2)
-        ks = ca.SX.sym("k", 12)
+        precision = np.where(scale > 0, 1.0 / np.where(scale > 0, scale, 1.0) ** 2, 1e24)
+        self.delay0 = None if delay is None else float(delay)
+        if self.delay0 is not None:
+            self.delay_max = self.dt if delay_max is None else float(delay_max)
+            self.delay_sd = 0.5 * self.dt if delay_sd is None else float(delay_sd)
+            if not (math.isfinite(self.delay_max) and self.delay_max >= 0):
+                raise ValueError(f"delay_max must be a finite time >= 0 s, got {delay_max!r}")
+            if not (math.isfinite(self.delay0) and 0 <= self.delay0 <= self.delay_max):
+                raise ValueError(f"delay must be a time in [0, delay_max = {self.delay_max:g}] s, "
+                                 f"got {delay!r}")
+            if not (math.isfinite(self.delay_sd) and self.delay_sd > 0):
+                raise ValueError(f"delay_sd must be a finite time > 0 s, got {delay_sd!r}")
+            precision = np.r_[precision, 1.0 / self.delay_sd ** 2]
+        self._prior_precision = precision
+        self._prior_mean = self.theta0 if self.delay0 is None else np.r_[self.theta0, self.delay0]
+        # the plausible range of each unknown: [0.5, 2] of the design (a zero stays zero)
+        lo, hi = np.minimum(0.5 * self.theta0, 2.0 * self.theta0), np.maximum(0.5 * self.theta0, 2.0 * self.theta0)
+        if self.delay0 is not None:
+            lo, hi = np.r_[lo, 0.0], np.r_[hi, self.delay_max]
+        self._lo, self._hi = lo, hi
+        self._n = self._prior_mean.size
+        self._var = sigma ** 2
+        self.max_windows = int(max_windows)
+        if self.max_windows < 1:
+            raise ValueError(f"max_windows must be >= 1, got {max_windows!r}")
+        # one RK4 step over an interval of any length with its Jacobians; a window chains them (the
+        # generated code stays one step's size: it compiles in a second)
+        ks, xs, us, hs = ca.SX.sym("k", 12), ca.SX.sym("x", 6), ca.SX.sym("u"), ca.SX.sym("h")
         fk = casadi_model(plant, ks)["state_derivative"]
-        xs, us, hs = ca.SX.sym("x", 6), ca.SX.sym("u", self.window), ca.SX.sym("h", self.window)
-        xe = xs
-        for i in range(self.window):       # one RK4 step per sample interval (of any length)
-            xe = rk4_step(lambda x, u: fk(x, u, ks), xe, us[i], hs[i])
-        self._flow = ca.Function("window_flow", [xs, us, hs, ks], [xe, ca.jacobian(xe, ks)[:, :10]])
+        xn = rk4_step(lambda x, u: fk(x, u, ks), xs, us, hs)
+        step = ca.Function("identify_step", [xs, us, hs, ks],
+                           [xn, ca.jacobian(xn, xs), ca.jacobian(xn, us), ca.jacobian(xn, ks)[:, :10]])
+        X, U = ca.MX.sym("x", 6), ca.MX.sym("u", self.window)
+        Hs, K = ca.MX.sym("h", self.window), ca.MX.sym("k", 12)
+        x, S, Su, Phi = X, ca.MX(6, 10), [], ca.MX.eye(6)
+        for i in range(self.window):
+            x, A, B, Fk = step(x, U[i], Hs[i], K)
+            S = A @ S + Fk
+            Su = [A @ c for c in Su] + [B]
+            Phi = A @ Phi
+        flow = ca.Function("identify_window", [X, U, Hs, K], [x, S, ca.horzcat(*Su), Phi])
+        if compiled:
+            from .nmpc_rti import _compile
+            flow = _compile(flow, "nmpc_rti")
+        self._flow = flow
         self.reset()
 
     def reset(self) -> None:
-        self._A = np.zeros((10, 10))
-        self._b = np.zeros(10)
+        n = self._n
+        # the windows kept (re-linearised at the running estimate) and the normal equations of
+        # those that left (at their last linearisation)
+        self._wins: list[dict] = []
+        self._frozen_A = np.zeros((n, n))
+        self._frozen_b = np.zeros(n)
+        self._version = 0                    # estimates made; a window records the one it used
         self._start = None
         self._t_last = None
         self._u: list[float] = []
         self._h: list[float] = []
+        # the command schedule (with ``delay``): sample times and the force commanded up to each
+        self._sched_t: list[float] = []
+        self._sched_u: list[float] = []
         self.theta = self.theta0.copy()
+        self.delay = self.delay0
         self.windows = 0
         self.refused = 0
         self.gaps = 0
@@ -120,49 +225,102 @@ class PredictionErrorEstimator:
         """One sample; True when it completed a window (the estimate was updated)."""
         x = np.asarray(x, dtype=float).reshape(6)
         if not (np.all(np.isfinite(x)) and math.isfinite(force) and math.isfinite(t)):
-            if self._start is not None:
-                self.gaps += 1
-            self._start, self._u, self._h = None, [], []
+            self._restart(None, None)
             return False
         h = t - self._t_last if self._start is not None else math.nan
         if not (_MIN_STEP * self.dt <= h <= _MAX_STEP * self.dt):
-            if self._start is not None:
-                self.gaps += 1
-            self._start, self._t_last, self._u, self._h = x, float(t), [], []
+            self._restart(x, float(t))
             return False
         self._t_last = float(t)
         self._u.append(float(force))
         self._h.append(float(h))
+        if self.delay0 is not None:
+            self._sched_t.append(float(t))
+            self._sched_u.append(float(force))
+        self._refresh(2)
         if len(self._u) < self.window:
             return False
-        k = self.constants()
-        pred, S = self._flow(self._start, np.array(self._u), np.array(self._h), k)
-        pred, S = np.asarray(pred).ravel(), np.asarray(S)
-        e = x - pred
-        e[1:3] = (e[1:3] + math.pi) % (2.0 * math.pi) - math.pi
-        z = e + S @ self.theta                     # pseudo-measurement: z = S theta + noise
-        W = self._weight
-        self._A += S.T @ (W[:, None] * S)
-        self._b += S.T @ (W * z)
+        w = {"xa": self._start, "xb": x, "h": np.array(self._h), "u": np.array(self._u)}
+        if self.delay0 is not None:
+            if self._sched_t[-self.window - 1] - self.delay_max < self._sched_t[0] - 1e-12:
+                # the forces that acted early in this window were commanded before the schedule's
+                # start (the first window after a restart): unknown, so the window only starts the
+                # schedule
+                self._start, self._u, self._h = x, [], []
+                return False
+            # the commands that can have acted in it (reaching back by delay_max)
+            first = int(np.searchsorted(self._sched_t, self._sched_t[-self.window - 1]
+                                        - self.delay_max, side="right")) - 1
+            w["T"] = np.array(self._sched_t[first:])
+            w["V"] = np.array(self._sched_u[first:])
+            del self._sched_t[:first], self._sched_u[:first]
+        self._linearise(w)
+        self._wins.append(w)
+        if len(self._wins) > self.max_windows:
+            old = self._wins.pop(0)
+            self._frozen_A += old["A"]
+            self._frozen_b += old["b"]
         self._start, self._u, self._h = x, [], []
         self.windows += 1
         self._update()
         return True
 
+    def _linearise(self, w: dict) -> None:
+        """Window w's normal equations at the running estimate: the end state's prediction error
+        e = x_b - Phi(x_a, u; k, tau) = S d(k, tau), as the pseudo-measurement e + S (k, tau)."""
+        if self.delay0 is None:
+            u, du = w["u"], None
+        else:
+            u, du = _delayed(w["T"], w["V"], self.window, self.delay)
+        pred, S, Su, Phi = self._flow(w["xa"], u, w["h"], self.constants())
+        pred, S, Phi = np.asarray(pred).ravel(), np.asarray(S), np.asarray(Phi)
+        est = self.theta
+        if du is not None:
+            S = np.hstack([S, (np.asarray(Su) @ du)[:, None]])
+            est = np.r_[est, self.delay]
+        e = w["xb"] - pred
+        e[1:3] = (e[1:3] + math.pi) % (2.0 * math.pi) - math.pi
+        z = e + S @ est                            # pseudo-measurement: z = S theta + noise
+        # the error's covariance: the end's noise and the start's carried through the flow
+        C = np.diag(self._var) + (Phi * self._var) @ Phi.T
+        W = np.linalg.inv(C)
+        w["A"] = S.T @ W @ S
+        w["b"] = S.T @ (W @ z)
+        w["at"] = self._version
+
+    def _refresh(self, count: int) -> None:
+        """Re-linearise up to ``count`` kept windows whose linearisation is older than the
+        estimate, the oldest first (two per sample: each once per window)."""
+        for w in sorted((w for w in self._wins if w["at"] < self._version),
+                        key=lambda w: w["at"])[:count]:
+            self._linearise(w)
+
+    def _restart(self, x, t) -> None:
+        """A new window from the sample (x, t) (None: from the next sample): a gap, a repeated or
+        non-finite sample; the command schedule starts anew at it."""
+        if self._start is not None:
+            self.gaps += 1
+        self._start, self._t_last, self._u, self._h = x, t, [], []
+        self._sched_t = [] if t is None else [t]
+        self._sched_u = []
+
     def _update(self) -> None:
         L = self._prior_precision
+        A = self._frozen_A + sum(w["A"] for w in self._wins) + np.diag(L)
+        b = self._frozen_b + sum(w["b"] for w in self._wins) + L * self._prior_mean
         try:
-            theta = np.linalg.solve(self._A + np.diag(L), self._b + L * self.theta0)
+            est = _bounded_solve(A, b, self._lo, self._hi)
         except np.linalg.LinAlgError:
             self.refused += 1
             return
-        ratio = theta / np.where(self.theta0 != 0, self.theta0, 1.0)
-        ok = (np.all(np.isfinite(theta)) and np.all(ratio[self.theta0 != 0] > 0.5)
-              and np.all(ratio[self.theta0 != 0] < 2.0) and mass_matrix_is_definite(theta))
-        if not ok:
+        theta = est[:10]
+        if not (np.all(np.isfinite(est)) and mass_matrix_is_definite(theta)):
             self.refused += 1
             return
         self.theta = theta
+        if self.delay0 is not None:
+            self.delay = float(est[10])
+        self._version += 1
 
     def constants(self) -> np.ndarray:
         """The twelve lumped constants of the estimate (equations.constants order)."""
