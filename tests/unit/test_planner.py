@@ -249,6 +249,27 @@ def test_identification_rescues_the_fast_swing_up_of_a_plant_with_long_arms(ctrl
     c.tracker.set_realtime(False)
 
 
+def test_the_loops_delay_need_not_be_declared(ctrl, rest_cache, monkeypatch):
+    """The defaults (nothing declared) with one period of transport delay in the loop: the tracker
+    estimates the delay with the constants and starts its problem after it; LONG_ARMS swings up in
+    the nominal's time, the delay within 0.3 ms of the period, the model within 1 %."""
+    from cartpend_bringup.evaluate_run import closed_loop as delayed_loop
+
+    monkeypatch.setenv("CARTPEND_CACHE_DIR", str(rest_cache))
+    c = ReplanSwingup(LAB, {}, dt=DT, force_limit=FORCE, rail_length=RAIL)
+    assert c.tracker.params["latency"] == 0.0 and c.tracker.latency == 0.0
+    x, f = delayed_loop(LONG_ARMS, c, 3.5, dt=DT, substeps=5, force_limit=FORCE, rail=RAIL, delay=1)
+    ts = swingup_time(np.arange(len(x)) * DT, x, hold=1.0)
+    assert ts <= c.rest_solution.duration + 0.05 and c.plans == []      # measured 0.81 s
+    assert c.tracker.latency == pytest.approx(DT, abs=3e-4)             # measured 4.96 ms
+    model = c.tracker.model_constants[:7] / np.array(LONG_ARMS.lumped[:7]) - 1.0
+    assert np.max(np.abs(model)) < 0.01
+    c.reset(0.0, np.zeros(6))             # the tracking after a reset starts from the design
+    c(0.0, np.zeros(6))
+    assert c.tracker.latency == 0.0
+    assert np.array_equal(c.tracker.model_constants, np.array(LAB.lumped))
+
+
 @pytest.fixture(scope="module")
 def mid_swing(ctrl):
     """The state 0.3 s into the nominal swing-up (arms moving fast, far from upright)."""

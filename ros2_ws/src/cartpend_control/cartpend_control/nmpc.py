@@ -247,13 +247,32 @@ class TrackingMPC(Controller):
         self.model_constants = np.array(plant.lumped, dtype=float)
         self._ks = ca.SX.sym("k", 12)
         self._fk = casadi_model(plant, self._ks)["state_derivative"]
+        #: s, the latency the problem starts at (``latency``; ``set_latency`` changes it)
+        self.latency = float(pr["latency"])
         self._latency_flow = None
-        if pr["latency"] > 0:
-            xs, us = ca.SX.sym("x", 6), ca.SX.sym("u")
-            self._latency_flow = ca.Function(
-                "latency_flow", [xs, us, self._ks],
-                [rk4_flow(lambda x, u: self._fk(x, u, self._ks), xs, us, pr["latency"])])
+        longest = self.dt if self._variable_latency() else self.latency
+        if longest > 0:
+            # RK4 steps of at most _RK4_STEP over the longest latency, the length an argument
+            xs, us, ls = ca.SX.sym("x", 6), ca.SX.sym("u"), ca.SX.sym("latency")
+            steps = max(1, int(math.ceil(longest / _RK4_STEP - 1e-9)))
+            xe = xs
+            for _ in range(steps):
+                xe = rk4_step(lambda x, u: self._fk(x, u, self._ks), xe, us, ls / steps)
+            self._latency_flow = ca.Function("latency_flow", [xs, us, self._ks, ls], [xe])
         self.solver_failures = 0
+
+    def _variable_latency(self) -> bool:
+        """Can ``set_latency`` change the latency at run time (an identified delay)?"""
+        return False
+
+    def set_latency(self, latency: float) -> None:
+        """Start the problem ``latency`` s after the state's stamp from now on (0 to one period)."""
+        L = float(latency)
+        if not 0.0 <= L <= self.dt * (1.0 + 1e-9):
+            raise ValueError(f"{self.name}: latency must be in [0, {self.dt:g}] s, got {latency!r}")
+        if L > 0 and self._latency_flow is None:
+            raise ValueError(f"{self.name}: built without a latency prediction (latency 0)")
+        self.latency = L
 
     # -- the interface -------------------------------------------------
     def reset(self, t0: float, x0: np.ndarray) -> None:
@@ -303,11 +322,11 @@ class TrackingMPC(Controller):
             self._u_acting = 0.0
             return 0.0
         self._observe(t, x)
-        latency = self.params["latency"]
-        if self._latency_flow is not None:
+        latency = self.latency
+        if latency > 0:
             # the force computed now acts from t + latency: start from the state predicted there,
             # under the force acting until then
-            x = np.asarray(self._latency_flow(x, self._u_acting, self.model_constants),
+            x = np.asarray(self._latency_flow(x, self._u_acting, self.model_constants, latency),
                            dtype=float).ravel()
             if not np.all(np.isfinite(x)):
                 raise FloatingPointError(f"{self.name}: the latency prediction is not finite")

@@ -181,6 +181,12 @@ class NMPCRTI(TrackingMPC):
                                  low=1, high=100),
         "identify_prior": Param(0.3, "", "relative standard deviation of the identification's prior "
                                 "(the design plant)", low=0.0, low_open=True),
+        "identify_delay": Param(True, "", "with identify: estimate the loop's delay too (prior "
+                                "mean: latency; at most one period) and start the problem after it",
+                                kind="bool"),
+        "identify_delay_sd": Param(lambda p, dt: 0.5 * dt, "s", "standard deviation of the "
+                                   "identification's prior on the delay (default: half a period)",
+                                   low=0.0, low_open=True),
         "identify_sigma": Param([0.5e-3, 1e-3, 1e-3, 5e-3, 20e-3, 20e-3], "m, rad, rad, m/s, rad/s, rad/s",
                                 "standard deviation of the measured state's noise (the "
                                 "identification's weights)", kind="vector", length=6, low=0.0,
@@ -217,9 +223,11 @@ class NMPCRTI(TrackingMPC):
         self.estimator = None
         if pr["identify"]:
             from .identify import PredictionErrorEstimator
+            delay = pr["latency"] if pr["identify_delay"] else None
             self.estimator = PredictionErrorEstimator(
                 plant, dt=self.dt, sigma=pr["identify_sigma"], prior=pr["identify_prior"],
-                window=pr["identify_window"])
+                window=pr["identify_window"], delay=delay, delay_sd=pr["identify_delay_sd"],
+                delay_max=self.dt, compiled=self.compiled)
         self.reset(0.0, np.zeros(6))
         self._t0 = None          # until reset() is called, the first call resets at its own t and x
 
@@ -359,6 +367,9 @@ class NMPCRTI(TrackingMPC):
         return prepare, feedback
 
     # -- identification --------------------------------------------------
+    def _variable_latency(self) -> bool:
+        return bool(self.params["identify"] and self.params["identify_delay"])
+
     def set_model(self, constants) -> None:
         """Predict with these twelve lumped constants from the next preparation on."""
         k = np.asarray(constants, dtype=float).reshape(12)
@@ -373,6 +384,7 @@ class NMPCRTI(TrackingMPC):
         if self.estimator is not None:
             self.estimator.reset()
             self.set_model(self.estimator.design)
+            self.set_latency(self.params["latency"])
 
     def set_realtime(self, flag: bool, priority: int = 0) -> None:
         """In real time (the node) the identification is off and the MPC predicts with the design
@@ -385,12 +397,19 @@ class NMPCRTI(TrackingMPC):
     def _observe(self, t: float, x: np.ndarray) -> None:
         if self.estimator is None or self._balancing or not self._identify_live:
             return
-        # the force that acted over the last period: the one returned two calls ago for the first
-        # `latency` of it, then the last one (ZOH, one value: the mean)
-        a = self.params["latency"] / self.dt
-        force = a * self._u_history[0] + (1.0 - a) * self._u_history[1]
+        if self.estimator.delay0 is not None:
+            # the force commanded over the last period (the last one returned): the estimator
+            # delays it by its estimate of the loop's delay
+            force = self._u_history[1]
+        else:
+            # the force that acted over the last period: the one returned two calls ago for the
+            # first `latency` of it, then the last one (ZOH, one value: the mean)
+            a = self.params["latency"] / self.dt
+            force = a * self._u_history[0] + (1.0 - a) * self._u_history[1]
         if self.estimator.add(t, x, force):
             self.set_model(self.estimator.constants())
+            if self.estimator.delay0 is not None:
+                self.set_latency(self.estimator.delay)
 
     # -- the iteration -----------------------------------------------------
     def _reset_solver(self) -> None:
