@@ -46,6 +46,7 @@ No rclpy.
 """
 from __future__ import annotations
 
+import bisect
 import math
 
 import numpy as np
@@ -93,18 +94,24 @@ def _bounded_solve(A: np.ndarray, b: np.ndarray, lo: np.ndarray, hi: np.ndarray)
     return x
 
 
-def _delayed(T: np.ndarray, V: np.ndarray, n: int, tau: float) -> tuple[np.ndarray, np.ndarray]:
+def _delayed(T: list, V: list, n: int, tau: float) -> tuple[list, list]:
     """The mean forces over the last ``n`` intervals of the sample times T when the command V[i]
     (over (T[i], T[i+1]]) acts tau later, and their derivatives in tau (module doc); T reaches back
-    by at least tau before the first of the n intervals."""
-    cum = np.r_[0.0, np.cumsum(V * np.diff(T))]
-    edges = T[-n - 1:] - tau
-    i = np.clip(np.searchsorted(T, edges, side="right") - 1, 0, V.size - 1)
-    U = cum[i] + V[i] * (edges - T[i])               # U(s) = int_T0^s u
-    h = np.diff(T[-n - 1:])
-    j = np.clip(np.searchsorted(T, edges, side="left") - 1, 0, V.size - 1)
-    u_at = V[j]                                      # u(s - 0): the command acting just before s
-    return np.diff(U) / h, (u_at[:-1] - u_at[1:]) / h
+    by at least tau before the first of the n intervals.  Plain floats: a dozen of them."""
+    cum = [0.0]
+    for i in range(len(V)):
+        cum.append(cum[-1] + V[i] * (T[i + 1] - T[i]))
+    last = len(V) - 1
+    Us, u_at = [], []
+    for t in T[-n - 1:]:
+        s = t - tau
+        i = min(max(bisect.bisect_right(T, s) - 1, 0), last)
+        Us.append(cum[i] + V[i] * (s - T[i]))          # U(s) = int_T0^s u
+        u_at.append(V[min(max(bisect.bisect_left(T, s) - 1, 0), last)])   # u(s - 0)
+    ts = T[-n - 1:]
+    hs = [b - a for a, b in zip(ts[:-1], ts[1:])]
+    return ([(Us[i + 1] - Us[i]) / hs[i] for i in range(n)],
+            [(u_at[i] - u_at[i + 1]) / hs[i] for i in range(n)])
 
 
 class PredictionErrorEstimator:
@@ -185,19 +192,38 @@ class PredictionErrorEstimator:
         xn = rk4_step(lambda x, u: fk(x, u, ks), xs, us, hs)
         step = ca.Function("identify_step", [xs, us, hs, ks],
                            [xn, ca.jacobian(xn, xs), ca.jacobian(xn, us), ca.jacobian(xn, ks)[:, :10]])
-        X, U = ca.MX.sym("x", 6), ca.MX.sym("u", self.window)
-        Hs, K = ca.MX.sym("h", self.window), ca.MX.sym("k", 12)
+        n, m = self.window, self._n
+        X, Xb, U, dU = ca.MX.sym("xa", 6), ca.MX.sym("xb", 6), ca.MX.sym("u", n), ca.MX.sym("du", n)
+        Hs, K, E = ca.MX.sym("h", n), ca.MX.sym("k", 12), ca.MX.sym("est", m)
         x, S, Su, Phi = X, ca.MX(6, 10), [], ca.MX.eye(6)
-        for i in range(self.window):
+        for i in range(n):
             x, A, B, Fk = step(x, U[i], Hs[i], K)
             S = A @ S + Fk
             Su = [A @ c for c in Su] + [B]
             Phi = A @ Phi
-        flow = ca.Function("identify_window", [X, U, Hs, K], [x, S, ca.horzcat(*Su), Phi])
+        if self.delay0 is not None:
+            S = ca.horzcat(S, ca.horzcat(*Su) @ dU)        # the delay's column: d u / d tau
+        # the normal equations of the window (a small SX Function: the 6 x 6 solve in closed form)
+        Ss, Ps, es = ca.SX.sym("S", 6, m), ca.SX.sym("Phi", 6, 6), ca.SX.sym("e", 6)
+        ests = ca.SX.sym("est", m)
+        wrap = ca.vertcat(es[0], es[1:3] - 2 * math.pi * ca.floor((es[1:3] + math.pi) / (2 * math.pi)),
+                          es[3:])
+        z = wrap + Ss @ ests                       # pseudo-measurement: z = S (k, tau) + noise
+        # the error's covariance: the end's noise and the start's carried through the flow
+        var = ca.DM(self._var)
+        C = ca.diag(var) + (Ps @ ca.diag(var)) @ Ps.T
+        WS = ca.solve(C, Ss)
+        normal = ca.Function("identify_normal", [Ss, Ps, es, ests], [Ss.T @ WS, WS.T @ z])
+        Aw, bw = normal(S, Phi, Xb - x, E)
+        fn = ca.Function("identify_window", [X, Xb, U, dU, Hs, K, E], [Aw, bw])
         if compiled:
             from .nmpc_rti import _compile
-            flow = _compile(flow, "nmpc_rti")
-        self._flow = flow
+            fn = _compile(fn, "nmpc_rti")
+        from .nmpc import _Buffered
+        F = lambda *shape: np.zeros(shape, order="F")       # noqa: E731
+        self._io = [F(6), F(6), F(n), F(n), F(n), F(12), F(m)]
+        self._out = [F(m, m), F(m)]
+        self._window_fn = _Buffered(fn, self._io, self._out)
         self.reset()
 
     def reset(self) -> None:
@@ -205,8 +231,8 @@ class PredictionErrorEstimator:
         # the windows kept (re-linearised at the running estimate) and the normal equations of
         # those that left (at their last linearisation)
         self._wins: list[dict] = []
-        self._frozen_A = np.zeros((n, n))
-        self._frozen_b = np.zeros(n)
+        self._sum_A = np.zeros((n, n))
+        self._sum_b = np.zeros(n)
         self._version = 0                    # estimates made; a window records the one it used
         self._start = None
         self._t_last = None
@@ -249,17 +275,15 @@ class PredictionErrorEstimator:
                 self._start, self._u, self._h = x, [], []
                 return False
             # the commands that can have acted in it (reaching back by delay_max)
-            first = int(np.searchsorted(self._sched_t, self._sched_t[-self.window - 1]
-                                        - self.delay_max, side="right")) - 1
-            w["T"] = np.array(self._sched_t[first:])
-            w["V"] = np.array(self._sched_u[first:])
+            first = bisect.bisect_right(self._sched_t, self._sched_t[-self.window - 1]
+                                        - self.delay_max) - 1
+            w["T"] = self._sched_t[first:]
+            w["V"] = self._sched_u[first:]
             del self._sched_t[:first], self._sched_u[:first]
         self._linearise(w)
         self._wins.append(w)
         if len(self._wins) > self.max_windows:
-            old = self._wins.pop(0)
-            self._frozen_A += old["A"]
-            self._frozen_b += old["b"]
+            self._wins.pop(0)        # stays in the sums at its last linearisation
         self._start, self._u, self._h = x, [], []
         self.windows += 1
         self._update()
@@ -267,25 +291,22 @@ class PredictionErrorEstimator:
 
     def _linearise(self, w: dict) -> None:
         """Window w's normal equations at the running estimate: the end state's prediction error
-        e = x_b - Phi(x_a, u; k, tau) = S d(k, tau), as the pseudo-measurement e + S (k, tau)."""
+        e = x_b - Phi(x_a, u; k, tau) = S d(k, tau), as the pseudo-measurement e + S (k, tau),
+        weighted by the error's covariance; kept in the running sums."""
+        xa, xb, u, du, h, k, est = self._io
+        xa[:], xb[:], h[:], k[:] = w["xa"], w["xb"], w["h"], self.constants()
         if self.delay0 is None:
-            u, du = w["u"], None
+            u[:], est[:] = w["u"], self.theta
         else:
-            u, du = _delayed(w["T"], w["V"], self.window, self.delay)
-        pred, S, Su, Phi = self._flow(w["xa"], u, w["h"], self.constants())
-        pred, S, Phi = np.asarray(pred).ravel(), np.asarray(S), np.asarray(Phi)
-        est = self.theta
-        if du is not None:
-            S = np.hstack([S, (np.asarray(Su) @ du)[:, None]])
-            est = np.r_[est, self.delay]
-        e = w["xb"] - pred
-        e[1:3] = (e[1:3] + math.pi) % (2.0 * math.pi) - math.pi
-        z = e + S @ est                            # pseudo-measurement: z = S theta + noise
-        # the error's covariance: the end's noise and the start's carried through the flow
-        C = np.diag(self._var) + (Phi * self._var) @ Phi.T
-        W = np.linalg.inv(C)
-        w["A"] = S.T @ W @ S
-        w["b"] = S.T @ (W @ z)
+            u[:], du[:] = _delayed(w["T"], w["V"], self.window, self.delay)
+            est[:10], est[10] = self.theta, self.delay
+        self._window_fn.call()
+        if "A" in w:
+            self._sum_A -= w["A"]
+            self._sum_b -= w["b"]
+        w["A"], w["b"] = self._out[0].copy(), self._out[1].copy()
+        self._sum_A += w["A"]
+        self._sum_b += w["b"]
         w["at"] = self._version
 
     def _refresh(self, count: int) -> None:
@@ -306,8 +327,8 @@ class PredictionErrorEstimator:
 
     def _update(self) -> None:
         L = self._prior_precision
-        A = self._frozen_A + sum(w["A"] for w in self._wins) + np.diag(L)
-        b = self._frozen_b + sum(w["b"] for w in self._wins) + L * self._prior_mean
+        A = self._sum_A + np.diag(L)
+        b = self._sum_b + L * self._prior_mean
         try:
             est = _bounded_solve(A, b, self._lo, self._hi)
         except np.linalg.LinAlgError:

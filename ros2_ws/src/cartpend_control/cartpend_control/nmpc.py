@@ -108,6 +108,22 @@ def rk4_flow(f, x, u, length: float):
     return x
 
 
+class _Buffered:
+    """A CasADi Function called through its zero-copy buffer on numpy arrays (one per argument and
+    result, column-major), so that a call costs microseconds."""
+
+    def __init__(self, fn, args: list[np.ndarray], results: list[np.ndarray]):
+        self.fn = fn
+        self.buffer, self.call = fn.buffer()
+        for i, a in enumerate(args):
+            assert a.flags["F_CONTIGUOUS"] and a.size == fn.nnz_in(i), (fn.name(), i)
+            self.buffer.set_arg(i, memoryview(a.reshape(-1, order="F")))
+        for i, r in enumerate(results):
+            assert r.flags["F_CONTIGUOUS"] and r.size == fn.nnz_out(i), (fn.name(), i)
+            self.buffer.set_res(i, memoryview(r.reshape(-1, order="F")))
+        self._keep = (args, results)
+
+
 #: the parameters of the problem, shared by ``nmpc`` (IPOPT) and ``nmpc_rti`` (real-time iteration)
 PROBLEM_PARAMS = {
     "intervals": Param(10, "", "N, prediction intervals (the first is one control period)",
@@ -258,7 +274,11 @@ class TrackingMPC(Controller):
             xe = xs
             for _ in range(steps):
                 xe = rk4_step(lambda x, u: self._fk(x, u, self._ks), xe, us, ls / steps)
-            self._latency_flow = ca.Function("latency_flow", [xs, us, self._ks, ls], [xe])
+            F = lambda *shape: np.zeros(shape, order="F")       # noqa: E731
+            self._lat_io = [F(6), F(1), F(12), F(1)]
+            self._lat_x = F(6)
+            self._latency_flow = _Buffered(ca.Function("latency_flow", [xs, us, self._ks, ls], [xe]),
+                                           self._lat_io, [self._lat_x])
         self.solver_failures = 0
 
     def _variable_latency(self) -> bool:
@@ -326,8 +346,10 @@ class TrackingMPC(Controller):
         if latency > 0:
             # the force computed now acts from t + latency: start from the state predicted there,
             # under the force acting until then
-            x = np.asarray(self._latency_flow(x, self._u_acting, self.model_constants, latency),
-                           dtype=float).ravel()
+            xs, us, ks, ls = self._lat_io
+            xs[:], us[0], ks[:], ls[0] = x, self._u_acting, self.model_constants, latency
+            self._latency_flow.call()
+            x = self._lat_x.copy()
             if not np.all(np.isfinite(x)):
                 raise FloatingPointError(f"{self.name}: the latency prediction is not finite")
         s = (t + latency - self._t0) / self.dt           # time in control periods
