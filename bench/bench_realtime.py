@@ -11,6 +11,8 @@ latency      state-to-command latency seen by an observer process: receive time 
              receive time of the joint_states whose stamp it carries (p50, p99, ms).
 commands     force commands received per control period due (control_rate x run time).
 success      both arms within 0.05 rad of upright and the cart within the rail over the last 2 s.
+swingup_s    from the first command to the first stamp from which both arms stay within 0.05 rad of
+             upright for 2 s (the table: the slowest run that got there).
 
 Rows (each ``--runs`` times, interleaved so that the drifting load of a shared machine hits all alike):
 ``baseline``  the controller node of the commit named by ``BASELINE`` (extracted from git into a temporary
@@ -301,6 +303,11 @@ def closed_loop(controller_cmd: list[str], *, driver_seed: int | None, hogs: int
             lat.append((rx - srx) * 1e-6)
     lat = np.array(lat) if lat else np.array([np.nan])
     extra = {}
+    if not disturb:
+        # from the first command (control starts) to upright for 2 s; None: never
+        t_first = obs.cmd[0][0] * 1e-9
+        tu = upright_from(obs.states, t_first)
+        extra["swingup_s"] = None if tu is None else round(tu - t_first, 3)
     if disturb:
         tu = upright_from(obs.states, t_disturb) if t_disturb is not None else None
         extra = {"recovered_s": None if tu is None else round(tu - t_disturb, 3)}
@@ -336,7 +343,8 @@ def _summarise(rows, keys):
         row["success"] = f"{sum(bool(r['success']) for r in sel)}/{len(sel)}"
         rec = [r["recovered_s"] for r in sel if r.get("recovered_s") is not None and r["recovered_s"] <= 5.0]
         row["recovered_5s"] = f"{len(rec)}/{len(sel)}" if any("recovered_s" in r for r in sel) else None
-        for key, agg in (("cpu_ctrl", np.median), ("cpu_sim", np.median), ("lat_p50_ms", np.median),
+        for key, agg in (("swingup_s", np.max), ("cpu_ctrl", np.median), ("cpu_sim", np.median),
+                         ("lat_p50_ms", np.median),
                          ("lat_p99_ms", np.max), ("cmd_per_period", np.median)):
             vals = [r[key] for r in ok if r.get(key) is not None and np.isfinite(r[key])]
             row[key] = round(float(agg(vals)), 3) if vals else None

@@ -241,12 +241,6 @@ def test_identification_rescues_the_fast_swing_up_of_a_plant_with_long_arms(ctrl
     else:
         assert ts == math.inf and len(c.plans) >= 1          # measured: 5 re-plans
         assert np.max(np.abs(model)) > 0.1                    # the design's constants
-    # in real time (the node) the tracker does not identify: it predicts with the design model
-    c.tracker.set_realtime(True)
-    c.reset(0.0, np.zeros(6))
-    delayed_loop(LONG_ARMS, c, 0.5, dt=DT, substeps=5, force_limit=FORCE, rail=RAIL, delay=1)
-    assert np.array_equal(c.tracker.model_constants, np.array(LAB.lumped))
-    c.tracker.set_realtime(False)
 
 
 def test_the_loops_delay_need_not_be_declared(ctrl, rest_cache, monkeypatch):

@@ -30,7 +30,8 @@ weights, force bound and soft rail with its exact L1 penalty.  What differs is h
 
 The model's twelve lumped constants are an input of the preparation: ``set_model`` changes the
 prediction without a rebuild, and with ``nmpc_rti.identify`` the controller estimates them during
-the swing-up (:mod:`cartpend_control.identify`; offline and in lockstep, not in real time).
+the swing-up (:mod:`cartpend_control.identify`), with the loop's delay (``identify_delay``):
+the problem then starts that long after the state's stamp (``latency``, estimated).
 
 The QP solver (``nmpc_rti.qp_solver``) is one of CasADi's dense QP interfaces: ``qpoases``
 (default; primal active set) or ``daqp`` (dual active set, faster here).
@@ -63,7 +64,7 @@ import numpy as np
 from cartpend_sim.model.params import PlantParams
 
 from .base import Param, ParameterError
-from .nmpc import PROBLEM_PARAMS, TrackingMPC, rk4_flow
+from .nmpc import PROBLEM_PARAMS, TrackingMPC, _Buffered, rk4_flow
 
 __all__ = ["NMPCRTI", "RTIInfo", "QP_SOLVERS"]
 
@@ -136,22 +137,6 @@ def _compile(fn, label: str):
     return ca.external(fn.name(), str(so))
 
 
-class _Buffered:
-    """A CasADi Function called through its zero-copy buffer on numpy arrays (one per argument and
-    result, column-major), so that a call costs microseconds."""
-
-    def __init__(self, fn, args: list[np.ndarray], results: list[np.ndarray]):
-        self.fn = fn
-        self.buffer, self.call = fn.buffer()
-        for i, a in enumerate(args):
-            assert a.flags["F_CONTIGUOUS"] and a.size == fn.nnz_in(i), (fn.name(), i)
-            self.buffer.set_arg(i, memoryview(a.reshape(-1, order="F")))
-        for i, r in enumerate(results):
-            assert r.flags["F_CONTIGUOUS"] and r.size == fn.nnz_out(i), (fn.name(), i)
-            self.buffer.set_res(i, memoryview(r.reshape(-1, order="F")))
-        self._keep = (args, results)
-
-
 class NMPCRTI(TrackingMPC):
     """``nmpc``'s problem by real-time iteration (module doc): one Gauss-Newton SQP step per
     period on the condensed QP, preparation (compiled C) and feedback split.
@@ -219,7 +204,6 @@ class NMPCRTI(TrackingMPC):
         self._prepare = _Buffered(prepare, [self._X, self._U, self._Xr, self._Ur, self._P,
                                             self._shift, self._K], [self._Xb, self._Ub] + self._qp)
         self._bind_feedback(feedback)
-        self._identify_live = True          # set_realtime(True): off
         self.estimator = None
         if pr["identify"]:
             from .identify import PredictionErrorEstimator
@@ -386,16 +370,12 @@ class NMPCRTI(TrackingMPC):
             self.set_model(self.estimator.design)
             self.set_latency(self.params["latency"])
 
-    def set_realtime(self, flag: bool, priority: int = 0) -> None:
-        """In real time (the node) the identification is off and the MPC predicts with the design
-        model: the calls there get the state predicted to when their force acts, at times that
-        follow the state's age, not the measured states on a grid (measured on 18 Dec: the fast
-        swing-up over topics then 4 / 4 on the nominal plant; an identification fed with the
-        measured states through the node's core scored 2 / 4, work on a branch)."""
-        self._identify_live = not flag
-
     def _observe(self, t: float, x: np.ndarray) -> None:
-        if self.estimator is None or self._balancing or not self._identify_live:
+        # the calls' states and times: offline and in lockstep the measured states on the control
+        # grid; in real time (the node) the states predicted to when each force acts, at the
+        # times of the calls, so that the delay estimated is what is left after the node's own
+        # compensation (a driver applying a command at its next physics step, the transport)
+        if self.estimator is None or self._balancing:
             return
         if self.estimator.delay0 is not None:
             # the force commanded over the last period (the last one returned): the estimator

@@ -6,8 +6,8 @@ What it does (docs/planner.md has the figures)
   under the headroom ``force_fraction`` x force_limit and ``rail_margin`` (solved at
   construction over every upright end and several guesses, cached on disk), tracked by
   ``nmpc_rti`` along it (``tracker: nmpc_rti``, the default: the MPC predicts with the plant's
-  lumped constants identified during the swing-up, ``identify``; not in real time, see
-  ``NMPCRTI.set_realtime``), which then balances; or (``tracker: tvlqr``) by the time-varying
+  lumped constants and the loop's delay identified during the swing-up, ``identify``), which
+  then balances; or (``tracker: tvlqr``) by the time-varying
   LQR of :mod:`cartpend_control.tvlqr`, then the upright discrete LQR (its terminal cost).
 * From any other state (a reset mid-swing, a restarted controller, a push, a state gap) it
   plans a minimum-time swing-up from where the plant will be: the plan is requested at t_r
@@ -284,7 +284,7 @@ class ReplanSwingup(Controller):
         self._realtime = bool(flag)
         self._worker_priority = int(priority) if flag else 0
         if self.tracker is not None:
-            self.tracker.set_realtime(flag)          # no identification in real time (nmpc_rti)
+            self.tracker.set_realtime(flag)
         if self._realtime:
             # start the worker and let it build its controller now (seconds: a new interpreter, the
             # imports, the cached rest plan), not when the first re-plan is needed, and wait for it: a
