@@ -147,6 +147,22 @@ def test_replay_resimulates_a_run_from_its_seed(campaign_file, tmp_path):
     assert out.returncode == 0, out.stderr
     assert "matches runs.csv" in out.stdout
     assert (tmp_path / "r2.csv").read_text().startswith("t,q1,q2,q3,q1d,q2d,q3d,effort\n")
+    # a figure 1 % off in runs.csv: the replay says so and fails
+    runs = tmp_path / "r" / "runs.csv"
+    lines = runs.read_text().splitlines()
+    head = lines[0].split(",")
+    i_run, i_energy = head.index("run"), head.index("energy_J")
+    for j, line in enumerate(lines[1:], start=1):
+        cells = line.split(",")
+        if cells[i_run] == "2":
+            cells[i_energy] = repr(float(cells[i_energy]) * 1.01)
+            lines[j] = ",".join(cells)
+    runs.write_text("\n".join(lines) + "\n")
+    out = subprocess.run([sys.executable, "-m", "cartpend_bringup.evaluate", "--replay",
+                          str(tmp_path / "r"), "--run", "2"], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 1 and "DIFFERS from runs.csv" in out.stdout
+    assert "largest relative difference 1.0e-02" in out.stdout
 
 
 def _reference_loop(p, ctrl, x0, K, dt, sub, F, rail, z):

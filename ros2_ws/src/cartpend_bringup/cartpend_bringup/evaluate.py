@@ -979,19 +979,38 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+#: replay: the largest relative difference of a run's figures from runs.csv that still matches
+REPLAY_RTOL = 1e-3
+
+
 def _replay_main(a, ap) -> int:
     if a.run is None:
         ap.error("--replay needs --run K")
     t, x, f, row, recorded = replay(a.replay, a.run, a.controller)
     keys = ("success", "swingup_time_s", "energy_J", "force_squared_integral_N2s", "peak_force_N",
             "max_abs_q1_m")
-    same = recorded is not None and all(_cell(row[k]) == recorded[k] for k in keys)
     print(f"run {a.run} ({row['controller']}): " + ", ".join(f"{k} {row[k]}" for k in keys))
+    same = False
     if recorded is None:
         print("runs.csv has no row for this run yet")
     else:
-        print("matches runs.csv" if same else "DIFFERS from runs.csv: " + ", ".join(
-            f"{k} {recorded[k]}" for k in keys))
+        # the outcome exactly; the figures to REPLAY_RTOL: the last bits of a float differ with
+        # the process's history (numpy's kernels depend on the arrays' alignment, a controller
+        # reused in a worker keeps its solvers' memory), and a swing-up amplifies them (measured:
+        # 1e-11 relative along a clean swing-up, 2e-5 in runs that re-plan)
+        rel = 0.0
+        for k in keys[2:]:
+            now, then = float(row[k]), _f(recorded[k])
+            if now != then:                   # equal infinities are a match
+                d = abs(then - now) / max(abs(now), 1e-12)
+                rel = max(rel, d if math.isfinite(d) else math.inf)
+        outcome = all(_cell(row[k]) == recorded[k] for k in keys[:2])
+        same = outcome and rel <= REPLAY_RTOL
+        if same:
+            print(f"matches runs.csv (the same outcome; the figures within {rel:.1e} relative)")
+        else:
+            print("DIFFERS from runs.csv: " + ", ".join(f"{k} {recorded[k]}" for k in keys)
+                  + f" (largest relative difference {rel:.1e})")
     effort = np.append(f, f[-1])
     if a.csv:
         with open(a.csv, "w", newline="") as fh:
