@@ -126,6 +126,14 @@ class Observer:
         self.states: list[tuple[float, list[float]]] = []
         node.create_subscription(JointState, "joint_states", self._on_state, qos)
         node.create_subscription(ForceCommand, "force_command", self._on_cmd, qos)
+        from cartpend_msgs.msg import ControllerStatus
+        #: the controller's phases in the order seen, each with the first message it had
+        self.phases: list[tuple[str, str]] = []
+        node.create_subscription(ControllerStatus, "controller/status", self._on_status, qos)
+
+    def _on_status(self, msg) -> None:
+        if not self.phases or self.phases[-1] != (msg.phase, msg.message[:160]):
+            self.phases.append((msg.phase, msg.message[:160]))
 
     def _on_state(self, msg) -> None:
         now = time.monotonic_ns()
@@ -302,7 +310,8 @@ def closed_loop(controller_cmd: list[str], *, driver_seed: int | None, hogs: int
         if srx is not None:
             lat.append((rx - srx) * 1e-6)
     lat = np.array(lat) if lat else np.array([np.nan])
-    extra = {}
+    phases = [p for i, (p, _) in enumerate(obs.phases) if i == 0 or obs.phases[i - 1][0] != p]
+    extra = {"phases": " > ".join(phases[-12:]), "messages": [m for _, m in obs.phases if m][-6:]}
     if not disturb:
         # from the first command (control starts) to upright for 2 s; None: never
         t_first = obs.cmd[0][0] * 1e-9
