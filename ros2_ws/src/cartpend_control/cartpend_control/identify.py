@@ -133,10 +133,9 @@ class PredictionErrorEstimator:
 
     ``add(t, x, force)``: x the measured state at t, ``force`` the (mean) force that acted since the
     previous sample (with ``delay``: the force commanded since the previous sample).  Samples may
-    come at any spacing from 0.1 to 2 control periods ``dt`` (offline
-    and in lockstep one period; from a driver, at its rate, jittered); a window is ``window``
-    samples; a longer gap, a repeated stamp or a non-finite sample restarts it (counted in
-    ``gaps``).
+    come at any spacing from 0.1 to 2 control periods ``dt`` (offline and in lockstep one period;
+    from a driver, at its rate, jittered); a window is ``window`` samples; a longer gap, a repeated
+    stamp or a non-finite sample restarts it (counted in ``gaps``).
     """
 
     def __init__(self, plant: PlantParams, *, dt: float, sigma, prior: float = 0.1,
@@ -203,7 +202,7 @@ class PredictionErrorEstimator:
             Phi = A @ Phi
         if self.delay0 is not None:
             S = ca.horzcat(S, ca.horzcat(*Su) @ dU)        # the delay's column: d u / d tau
-        # the normal equations of the window (a small SX Function: the 6 x 6 solve in closed form)
+        # the normal equations of the window (a small SX Function; the 6 x 6 solve by symbolic QR)
         Ss, Ps, es = ca.SX.sym("S", 6, m), ca.SX.sym("Phi", 6, 6), ca.SX.sym("e", 6)
         ests = ca.SX.sym("est", m)
         wrap = ca.vertcat(es[0], es[1:3] - 2 * math.pi * ca.floor((es[1:3] + math.pi) / (2 * math.pi)),
@@ -228,8 +227,8 @@ class PredictionErrorEstimator:
 
     def reset(self) -> None:
         n = self._n
-        # the windows kept (re-linearised at the running estimate) and the normal equations of
-        # those that left (at their last linearisation)
+        # the windows kept (re-linearised at the running estimate) and the sums of the normal
+        # equations of every window (those that left at their last linearisation)
         self._wins: list[dict] = []
         self._sum_A = np.zeros((n, n))
         self._sum_b = np.zeros(n)
