@@ -264,13 +264,16 @@ def test_the_loops_delay_need_not_be_declared(ctrl, rest_cache, monkeypatch):
     assert np.array_equal(c.tracker.model_constants, np.array(LAB.lumped))
 
 
-def _realtime_loop(ctrl, plant, t_final, *, age=2e-4, compute=7e-4, transport=2e-4, extra_tick=1):
+def _realtime_loop(ctrl, plant, t_final, *, age=2e-4, compute=7e-4, transport=2e-4, extra_tick=1,
+                   burst=False):
     """The node's realtime path without a middleware: a plant stepped by RK4 at 1 kHz that
     publishes its state every 2 ms (age ``age`` on arrival), the node's ControllerCore in
     realtime mode, and each command applied at the plant's first physics tick after it arrives
     (``compute`` + ``transport`` after its state's arrival) plus ``extra_tick`` ticks (the bench's
-    driver).  Returns the states (one per tick) and the delay from each command's t_act (the time
-    the core computed it for) to the tick it acted from."""
+    driver).  ``burst``: as the simulator node paces itself, the two steps of each 2 ms period are
+    taken at its end with the commands that arrived by then (a command acts from the start of the
+    period it arrived in, plus ``extra_tick``).  Returns the states (one per tick) and the delay
+    from each command's t_act (the time the core computed it for) to the tick it acted from."""
     from cartpend_sim.integrate.stepper import rk4_step
     from cartpend_control.controller_core import ControllerCore, CoreConfig
 
@@ -287,7 +290,11 @@ def _realtime_loop(ctrl, plant, t_final, *, age=2e-4, compute=7e-4, transport=2e
             now[0] = k * h + age
             cmd = core.on_state(2_000_000 * (k // 2), x[:3], x[3:], force, now=now[0])
             if cmd is not None and cmd.evaluated:
-                tick = math.ceil((now[0] + compute + transport) / h - 1e-9) + extra_tick
+                arrive = (now[0] + compute + transport) / h
+                if burst:
+                    tick = max(2 * math.ceil(arrive / 2 - 1e-9) - 2 + extra_tick, k + 1)
+                else:
+                    tick = math.ceil(arrive - 1e-9) + extra_tick
                 pending.append((tick, cmd.force))
                 delays.append(tick * h - (k * h + core.last_horizon))
         xs.append(x)
@@ -295,19 +302,22 @@ def _realtime_loop(ctrl, plant, t_final, *, age=2e-4, compute=7e-4, transport=2e
     return np.array(xs), np.array(delays)
 
 
+@pytest.mark.parametrize("burst, delay", [(False, 2.6e-3), (True, 0.6e-3)])
 def test_the_realtime_path_identifies_the_plant_and_what_is_left_of_the_delay(ctrl, rest_cache,
-                                                                               monkeypatch):
+                                                                               monkeypatch, burst,
+                                                                               delay):
     """In the node (realtime, states at 500 Hz off the control grid, each call given the state
     predicted to when its force acts) the tracker identifies from its calls: LONG_ARMS swings up in
     the nominal's time, the model within 1 %, and the delay it estimates is what the core's
-    compensation leaves (the plant applies a command at its next physics tick, plus one)."""
+    compensation leaves (the plant applies a command at its next physics tick, plus one; or, as
+    the simulator node, at the end of the 2 ms period it arrived in, from that period's start)."""
     monkeypatch.setenv("CARTPEND_CACHE_DIR", str(rest_cache))
     c = ReplanSwingup(LAB, {}, dt=DT, force_limit=FORCE, rail_length=RAIL)
-    xs, delays = _realtime_loop(c, LONG_ARMS, 2.5)
+    xs, delays = _realtime_loop(c, LONG_ARMS, 2.5, burst=burst)
     ts = swingup_time(np.arange(len(xs)) * 1e-3, xs, hold=1.0)
     assert ts <= c.rest_solution.duration + 0.05 and c.plans == []      # measured 0.807 s
-    assert delays.min() == pytest.approx(delays.max(), abs=1e-9)          # 1.6 ms, every command
-    assert c.tracker.latency == pytest.approx(delays[0], abs=2e-4)        # measured 1.61 ms
+    assert delays == pytest.approx(delay, abs=1e-9)                       # every command alike
+    assert c.tracker.latency == pytest.approx(delay, abs=2e-4)
     model = c.tracker.model_constants[:7] / np.array(LONG_ARMS.lumped[:7]) - 1.0
     assert np.max(np.abs(model)) < 0.01
 
