@@ -126,6 +126,26 @@ def test_latency_compensation_hands_the_controller_the_state_when_the_command_ac
     assert min(stale) > 1e3 * max(errs)
 
 
+def test_a_reset_is_made_at_the_state_predicted_to_when_the_first_command_acts():
+    """The first state a node reads can be old (measured: 94 ms at a controller's start).  The
+    controller is reset at the first evaluation's (t_act, x_pred), not at the stale stamp, so its
+    first call comes at its reset time (a plan in time starts when its force starts acting); the
+    state is the flow over the age (DOP853), a moving arm's too."""
+    c, probe = core(lockstep=False, control_rate=200.0)
+    x = np.array([0.01, 0.3, -0.2, 0.1, 1.5, -1.0])
+    c.on_state(0, x[:3], x[3:], 2.0, now=0.094)          # 94 ms old; the driver applies 2 N
+    (t0, x0), = probe.resets
+    (t1, x1), = probe.calls
+    assert t0 == t1 == pytest.approx(0.094 + min(0.094, 0.005))     # age + transport bound
+    assert np.array_equal(x0, x1)
+    assert np.allclose(x0, exact_flow(x, 0.0, t0, 2.0), atol=1e-6)
+    assert not np.allclose(x0, x, atol=1e-2)               # the arm moved meanwhile
+    # lockstep: the plant waits, the reset is at the state itself
+    c, probe = core(lockstep=True, control_rate=200.0)
+    c.on_state(0, x[:3], x[3:], 2.0, now=0.094)
+    assert probe.resets[0][0] == 0.0 and np.array_equal(probe.resets[0][1], x)
+
+
 def test_realtime_horizon_covers_the_age_of_the_state():
     c, probe = core(lockstep=False, control_rate=200.0, latency_extra=0.002)
     x = np.array([0.0, 0.2, 0.0, 0.0, 1.0, 0.0])

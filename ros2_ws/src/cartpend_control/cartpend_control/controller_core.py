@@ -29,7 +29,9 @@ The state path (:meth:`ControllerCore.on_state`, one call per received ``joint_s
    stamps with a clock of its own; lockstep: 0, the plant waits), ``latency_extra`` a known further
    delay of the plant (actuator, driver, the simulator's ``command_delay``).  The state is predicted from
    its stamp to ``t_act`` with the nominal model (:class:`cartpend_control.predict.Predictor`) under the
-   commands in flight, and the controller is evaluated at ``(t_act, x_pred)``.
+   commands in flight, and the controller is evaluated at ``(t_act, x_pred)``.  A reset (of any cause)
+   is made the same way, at the first evaluation's ``(t_act, x_pred)``: a controller that follows a
+   plan in time starts it when its first force acts, however old the state it was reset at.
 
 Faults
 ------
@@ -388,7 +390,7 @@ class ControllerCore:
             self.counts["stale_answers"] += 1
             return self._command(False)
         if self.need_reset:
-            self._reset_at_current()
+            self._reset_at_current(now)
         ns = self.stamp_ns
         if ns >= self._next_eval_ns - self._grid_tol_ns:
             self._evaluate(self.t, self.x, now)
@@ -438,12 +440,29 @@ class ControllerCore:
         """The stamp the control grid starts at, s (the state the controller was last reset at)."""
         return self._grid0_ns * 1e-9
 
-    def _reset_at_current(self) -> None:
+    def _reset_at_current(self, now: float) -> None:
+        """Reset the controller at the current state, as predicted to when the command computed now
+        will act (the first evaluation's t_act and state): a controller that follows a plan in time
+        starts it when its force starts acting, however old the state was (measured: the first
+        state a node read after its start was 94 ms old, and a swing-up reset at its stamp began
+        20 periods into its plan with the plant at rest, and was lost)."""
         self.counts["resets"] += 1
-        self.ctrl.reset(self.t, self.x.copy())
+        self._inflight.clear()
+        t0, x0 = self.t, self.x.copy()
+        h = self._horizon(self.t, now)
+        if h > 0.0:
+            try:
+                if self._estimator is not None:
+                    x0 = np.asarray(self._estimator.predict(self.t + h), dtype=float)
+                else:
+                    x0 = self._predictor.predict(self.x, self.t, self.t + h,
+                                                 self._schedule(self.t, self._applied))
+                t0 = self.t + h
+            except (ValueError, FloatingPointError):
+                t0, x0 = self.t, self.x.copy()
+        self.ctrl.reset(t0, x0)
         self.need_reset = False
         self._grid0_ns = self._next_eval_ns = self.stamp_ns
-        self._inflight.clear()
 
     def _horizon(self, t_state: float, now: float) -> float:
         """Time (s) from the state's stamp to when the command computed now will act."""
