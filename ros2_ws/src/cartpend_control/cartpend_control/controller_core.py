@@ -452,17 +452,19 @@ class ControllerCore:
         h = self._horizon(self.t, now)
         if h > 0.0:
             try:
-                if self._estimator is not None:
-                    x0 = np.asarray(self._estimator.predict(self.t + h), dtype=float)
-                else:
-                    x0 = self._predictor.predict(self.x, self.t, self.t + h,
-                                                 self._schedule(self.t, self._applied))
-                t0 = self.t + h
+                t0, x0 = self.t + h, self._predict_to(self.t, self.x, self.t + h)
             except (ValueError, FloatingPointError):
                 t0, x0 = self.t, self.x.copy()
         self.ctrl.reset(t0, x0)
         self.need_reset = False
         self._grid0_ns = self._next_eval_ns = self.stamp_ns
+
+    def _predict_to(self, t_state: float, x: np.ndarray, t_act: float) -> np.ndarray:
+        """The state at ``t_act`` from ``x`` at ``t_state``: the estimator's prediction where it runs,
+        else the nominal model under the applied force and our commands in flight."""
+        if self._estimator is not None:
+            return np.asarray(self._estimator.predict(t_act), dtype=float)
+        return self._predictor.predict(x, t_state, t_act, self._schedule(t_state, self._applied))
 
     def _horizon(self, t_state: float, now: float) -> float:
         """Time (s) from the state's stamp to when the command computed now will act."""
@@ -486,10 +488,7 @@ class ControllerCore:
         t_act = t_state + h
         try:
             if h > 0.0:
-                if self._estimator is not None:
-                    x = np.asarray(self._estimator.predict(t_act), dtype=float)
-                else:
-                    x = self._predictor.predict(x, t_state, t_act, self._schedule(t_state, self._applied))
+                x = self._predict_to(t_state, x, t_act)
             f = float(self.ctrl(t_act, x))
             if not math.isfinite(f):
                 raise FloatingPointError(f"non-finite force {f!r}")
