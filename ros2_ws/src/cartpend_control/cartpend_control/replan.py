@@ -283,8 +283,6 @@ class ReplanSwingup(Controller):
         """
         self._realtime = bool(flag)
         self._worker_priority = int(priority) if flag else 0
-        if self.tracker is not None:
-            self.tracker.set_realtime(flag)
         if self._realtime:
             # start the worker and let it build its controller now (seconds: a new interpreter, the
             # imports, the cached rest plan), not when the first re-plan is needed, and wait for it: a
