@@ -218,8 +218,7 @@ class PredictionErrorEstimator:
         if compiled:
             from .nmpc_rti import _compile
             fn = _compile(fn, "nmpc_rti")
-        from .nmpc import _Buffered
-        F = lambda *shape: np.zeros(shape, order="F")       # noqa: E731
+        from .nmpc import _Buffered, _fzeros as F
         self._io = [F(6), F(6), F(n), F(n), F(n), F(12), F(m)]
         self._out = [F(m, m), F(m)]
         self._window_fn = _Buffered(fn, self._io, self._out)

@@ -108,6 +108,11 @@ def rk4_flow(f, x, u, length: float):
     return x
 
 
+def _fzeros(*shape) -> np.ndarray:
+    """A column-major array of zeros: an argument or result bound to a :class:`_Buffered` call."""
+    return np.zeros(shape, order="F")
+
+
 class _Buffered:
     """A CasADi Function called through its zero-copy buffer on numpy arrays (one per argument and
     result, column-major), so that a call costs microseconds."""
@@ -274,7 +279,7 @@ class TrackingMPC(Controller):
             xe = xs
             for _ in range(steps):
                 xe = rk4_step(lambda x, u: self._fk(x, u, self._ks), xe, us, ls / steps)
-            F = lambda *shape: np.zeros(shape, order="F")       # noqa: E731
+            F = _fzeros
             self._lat_io = [F(6), F(1), F(12), F(1)]
             self._lat_x = F(6)
             self._latency_flow = _Buffered(ca.Function("latency_flow", [xs, us, self._ks, ls], [xe]),

@@ -64,7 +64,7 @@ import numpy as np
 from cartpend_sim.model.params import PlantParams
 
 from .base import Param, ParameterError
-from .nmpc import PROBLEM_PARAMS, TrackingMPC, _Buffered, rk4_flow
+from .nmpc import PROBLEM_PARAMS, TrackingMPC, _Buffered, _fzeros, rk4_flow
 
 __all__ = ["NMPCRTI", "RTIInfo", "QP_SOLVERS"]
 
@@ -188,7 +188,7 @@ class NMPCRTI(TrackingMPC):
         if self.compiled:
             prepare = _compile(prepare, self.name)
         N, nz = self._N, self._nz
-        F = lambda *shape: np.zeros(shape, order="F")       # noqa: E731
+        F = _fzeros
         # the solution (feedback's result, the preparation's argument) and the linearisation point
         self._X, self._U = F(6, N + 1), F(N)
         self._Xb, self._Ub = F(6, N + 1), F(N)
