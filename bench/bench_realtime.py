@@ -317,9 +317,9 @@ def closed_loop(controller_cmd: list[str], *, driver_seed: int | None, hogs: int
         t_first = obs.cmd[0][0] * 1e-9
         tu = upright_from(obs.states, t_first)
         extra["swingup_s"] = None if tu is None else round(tu - t_first, 3)
-    if disturb:
+    else:
         tu = upright_from(obs.states, t_disturb) if t_disturb is not None else None
-        extra = {"recovered_s": None if tu is None else round(tu - t_disturb, 3)}
+        extra["recovered_s"] = None if tu is None else round(tu - t_disturb, 3)
         if t_disturb is not None:
             # how much the arms still moved when control resumed: the range of the shoulder angle over the
             # last second before (a restart that takes long finds them calmed by friction)
