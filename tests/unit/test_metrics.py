@@ -124,3 +124,37 @@ def test_wilson_interval():
     lo, hi = M.wilson_interval(50, 100)            # symmetric about 1/2
     assert (lo + hi) / 2 == pytest.approx(0.5) and hi - lo == pytest.approx(2 * 0.09615, abs=1e-4)
     assert M.wilson_interval(0, 0) == (0.0, 1.0)
+
+
+def _brute_time_to_upright(t, x, hold=2.0, tol=0.05):
+    """Independent oracle: for each sample, look at every sample in its window."""
+    up = [abs((a - math.pi + math.pi) % (2 * math.pi) - math.pi) < tol and
+          abs((b + math.pi) % (2 * math.pi) - math.pi) < tol for a, b in zip(x[:, 1], x[:, 2])]
+    for k in range(len(t)):
+        if t[-1] < t[k] + hold - 1e-9:
+            return math.inf
+        if all(up[j] for j in range(k, len(t)) if t[j] <= t[k] + hold + 1e-9):
+            return float(t[k])
+    return math.inf
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_time_to_upright_on_irregular_samples_matches_a_brute_force_oracle(seed):
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(2, 600))
+    t = np.cumsum(rng.uniform(0.002, 0.03, n))
+    t -= t[0]
+    x = np.zeros((n, 6))
+    x[:, 1] = np.pi + 2 * np.pi * rng.integers(-1, 2, n)      # whole turns are upright too
+    bad = rng.random(n) < rng.uniform(0.0, 0.03)
+    x[bad, 2] = 0.2
+    assert M.time_to_upright(t, x) == _brute_time_to_upright(t, x)
+
+
+def test_time_to_upright_needs_data_to_reach_the_end_of_the_hold():
+    t = np.arange(0, 2.5, 0.01)
+    x = np.tile([0.0, np.pi, 0.0, 0.0, 0.0, 0.0], (t.size, 1))
+    assert M.time_to_upright(t, x) == 0.0
+    assert M.time_to_upright(t, x, hold=2.6) == math.inf
+    with pytest.raises(ValueError, match="one time per state"):
+        M.time_to_upright(t[:-1], x)

@@ -16,11 +16,11 @@ the benchmarks):
 Integrals are the left Riemann sums of the sampled signals, ``sum_k g(x_k, f_k) dt``: exact for the
 force terms under the zero-order hold, and the same rule as the benchmarks' ``energy_used_J``.
 
-Swing-up criterion (the project's, tests/_support/swingup_criterion.py): the swing-up time is the first
-sample time from which ``|wrap(q2 - pi)|`` and ``|wrap(q3)|`` stay below ``tol`` (0.05 rad) for
-``hold`` (2 s) (inf if never). The leaderboards' own criterion is a height threshold on the bob that
-must hold to the end; :func:`run_metrics` reports both ways of ending upright: ``upright_at_end``
-(the last ``hold`` seconds upright) next to the swing-up time.
+Swing-up criterion (the project's one, :func:`time_to_upright`, used by the benchmarks, the command line
+and the tests): the swing-up time is the first sample time from which ``|wrap(q2 - pi)|`` and
+``|wrap(q3)|`` stay below ``tol`` (0.05 rad) for ``hold`` (2 s) (inf if never).  The leaderboards' own
+criterion is a height threshold on the bob that must hold to the end; :func:`run_metrics` reports both
+ways of ending upright: ``upright_at_end`` (the last ``hold`` seconds upright) next to the swing-up time.
 
 Success (``success``): ``criterion="within"``: swung up (the time above) no later than ``within``
 seconds and the cart never at an end stop (``max |q1| < rail_length / 2``); ``criterion="final"``:
@@ -77,17 +77,33 @@ def upright_mask(x, tol: float = 0.05) -> np.ndarray:
     return (np.abs(_wrap(x[:, 1] - math.pi)) < tol) & (np.abs(_wrap(x[:, 2])) < tol)
 
 
-def swingup_time(x, dt: float, hold: float = 2.0, tol: float = 0.05) -> float:
-    """First ``t_k = k dt`` from which :func:`upright_mask` holds for ``hold`` s (k..k+n, n = hold/dt);
-    ``inf`` if never. Identical to the benchmarks' and the tests' criterion."""
+def time_to_upright(t, x, hold: float = 2.0, tol: float = 0.05) -> float:
+    """The swing-up criterion: the first sample time ``t_k`` from which every sample in
+    ``[t_k, t_k + hold]`` has both arms within ``tol`` rad of upright (:func:`upright_mask`) and the
+    data reach ``t_k + hold``; ``inf`` if there is none.
+
+    ``t`` (n,) increasing sample times, s (any spacing: a recorded bag, a resampled run); ``x`` (n, 6)
+    the states there.  The window's end is taken with a tolerance of 1e-9 of ``hold`` so that equally
+    spaced samples ``t_k = k dt`` close it at sample ``k + round(hold / dt)``.
+    """
+    t = np.asarray(t, dtype=float)
     ok = upright_mask(x, tol)
-    n = int(round(hold / dt))
-    if ok.size < n + 1:
-        return math.inf
-    # upright samples in every window k..k+n (a cumulative count): the first full window
+    if t.shape != ok.shape:
+        raise ValueError(f"t must have one time per state: {t.shape} times, {ok.shape[0]} states")
+    slack = 1e-9 * max(hold, 1.0)
+    # the window of sample k ends at the last sample within t_k + hold; it must reach t_k + hold
+    end = np.searchsorted(t, t + hold + slack, side="right")
+    reaches = t[-1] >= t + hold - slack if t.size else np.zeros(0, dtype=bool)
     count = np.concatenate(([0], np.cumsum(ok, dtype=np.int64)))
-    full = np.flatnonzero(count[n + 1:] - count[:-(n + 1)] == n + 1)
-    return float(full[0] * dt) if full.size else math.inf
+    full = ok & reaches & (count[end] - count[np.arange(t.size)] == end - np.arange(t.size))
+    k = np.flatnonzero(full)
+    return float(t[k[0]]) if k.size else math.inf
+
+
+def swingup_time(x, dt: float, hold: float = 2.0, tol: float = 0.05) -> float:
+    """:func:`time_to_upright` of states sampled at ``t_k = k dt``."""
+    x = np.asarray(x, dtype=float)
+    return time_to_upright(np.arange(x.shape[0]) * float(dt), x, hold, tol)
 
 
 def upright_at_end(x, dt: float, hold: float = 2.0, tol: float = 0.05) -> bool:
