@@ -32,10 +32,9 @@ Methods
 Right-hand side
 ---------------
 ``model.dynamics.state_derivative`` (plus the end-stop force), evaluated by
-the compiled twin in ``model.fast`` when numba is installed (the same
-equations, checked against the numpy model in tests/unit/test_fast.py;
-about 1 us instead of 50 us per evaluation) and by numpy otherwise
-(``USE_COMPILED = False`` forces numpy).  ``"rk4"`` is ``stepper.rk4_step``
+the compiled twin in ``model.fast`` (the same equations, checked against
+the numpy model in tests/unit/test_fast.py; about 1 us instead of 50 us per
+evaluation; ``USE_COMPILED = False`` takes the numpy path).  ``"rk4"`` is ``stepper.rk4_step``
 (or ``fast.rk4_step``, its compiled twin) with the force held over the step;
 an open-loop signal is evaluated at the stage times instead.
 
@@ -54,20 +53,18 @@ from __future__ import annotations
 
 import math
 import numbers
-from dataclasses import dataclass
-from pathlib import Path
 from typing import Callable, Optional
 
 import numpy as np
 import scipy.linalg
-from scipy.integrate import solve_ivp
 
 from ..model import dynamics as dyn
-from ..model.linearize import linearize
 from ..model.params import PlantParams
 from ..schema import positive
+from .run import Run
 from .signals import Constant
-from .stepper import EndStops, NonFiniteStateError, plant_rhs, rk4_step
+from .stepper import EndStops
+from .trajectory import CSV_HEADER, IntegrationError, Trajectory
 
 __all__ = [
     "simulate",
@@ -80,6 +77,8 @@ __all__ = [
     "DEFAULT_ATOL",
     "DEFAULT_RK4_STEP",
     "damping_step_cap",
+    "method_name",
+    "CSV_HEADER",
 ]
 
 #: scipy.integrate.solve_ivp methods accepted by name
@@ -96,135 +95,10 @@ DEFAULT_RK4_STEP = 1e-3
 _STEP_CAP_FACTOR = 2.5
 #: more output samples than this is certainly a mistake (memory)
 _MAX_SAMPLES = 20_000_000
-#: evaluate the right-hand side with the compiled kernels of model.fast when numba is
-#: there (same equations, checked against model.dynamics to ~1e-15 in tests/unit/test_fast.py;
-#: about 50x faster per evaluation); False: always the numpy reference path
+#: evaluate the right-hand side with the compiled kernels of model.fast (same equations, checked
+#: against model.dynamics to ~1e-15 in tests/unit/test_fast.py; about 50x faster per evaluation);
+#: False: the numpy reference path (bench/bench_accuracy.py and the tests compare the two)
 USE_COMPILED = True
-
-CSV_HEADER = "t,q1,q2,q3,q1d,q2d,q3d"
-
-
-class _Plant:
-    """Right-hand side and RK4 step of one plant: compiled (model.fast) or numpy (stepper)."""
-
-    def __init__(self, p: PlantParams, stops: Optional[EndStops]):
-        self.p, self.stops = p, stops
-        self.compiled = False
-        if USE_COMPILED:
-            try:
-                from ..model import fast
-            except ImportError:
-                fast = None
-            if fast is not None:
-                self.compiled = True
-                self._fast = fast
-                self._free = fast.pack(p)                 # no end stops: simulate adds its own
-                self._with_stops = fast.pack(p, stops) if stops is not None else self._free
-
-    def rhs(self, x, force: float) -> np.ndarray:
-        """x' without end stops (the caller adds the stop force to ``force``)."""
-        if self.compiled:
-            out = np.empty(6)
-            self._fast.rhs(self._free, np.ascontiguousarray(x, dtype=float), float(force), out)
-            return out
-        return dyn.state_derivative(self.p, x, force)
-
-    def rhs_stops(self, x, force: float) -> np.ndarray:
-        """x' with the end-stop law of ``EndStops.force`` (sign of the penetration)."""
-        if self.compiled:
-            out = np.empty(6)
-            self._fast.rhs(self._with_stops, np.ascontiguousarray(x, dtype=float), float(force), out)
-            return out
-        return plant_rhs(self.p, x, force, self.stops)
-
-    def rk4(self, x, force: float, h: float) -> np.ndarray:
-        """One RK4 step with the force held (stepper.rk4_step, or its compiled twin)."""
-        if self.compiled:
-            return np.asarray(self._fast.rk4_step(self._with_stops, np.ascontiguousarray(x, dtype=float),
-                                                  float(force), float(h)))
-        return rk4_step(self.p, x, force, h, self.stops)
-
-
-class IntegrationError(RuntimeError):
-    """The solver gave up (for example, step size underflow) with a finite state."""
-
-
-@dataclass
-class Trajectory:
-    """A sampled trajectory.
-
-    Attributes
-    ----------
-    t : ndarray (n,)
-        Sample times k dt_out, s, from 0 to t_final inclusive.
-    x : ndarray (n, 6)
-        States [q1 m, q2 rad, q3 rad, q1' m/s, q2' rad/s, q3' rad/s].
-    force : ndarray (n,)
-        Actuator force on the cart at each sample, after force_limit, N (the
-        held command for a closed loop; the end-stop force is not included).
-    method : str
-        Integration method used (``DOP853``, ``rk4``, ...).
-    nfev : int
-        Number of right-hand-side evaluations.
-    contact : ndarray (n,) of bool or None
-        Cart beyond an end stop (|q1| > half_length) at each sample; None
-        without end stops.
-    contact_onsets : tuple of float
-        Times (s) the cart hit an end stop (event times for the adaptive
-        methods, the end of the first step in contact for rk4).
-    rtol, atol, dt, max_step : float or None
-        Solver settings used (None where they do not apply).
-    default : bool
-        True if this is the accurate default method.
-    """
-
-    t: np.ndarray
-    x: np.ndarray
-    force: np.ndarray
-    method: str
-    nfev: int
-    contact: Optional[np.ndarray] = None
-    contact_onsets: tuple = ()
-    rtol: Optional[float] = None
-    atol: Optional[float] = None
-    dt: Optional[float] = None
-    max_step: Optional[float] = None
-    default: bool = False
-
-    @property
-    def q(self) -> np.ndarray:
-        """Positions (n, 3): m, rad, rad."""
-        return self.x[:, :3]
-
-    @property
-    def qd(self) -> np.ndarray:
-        """Velocities (n, 3): m/s, rad/s, rad/s."""
-        return self.x[:, 3:]
-
-    def describe_method(self) -> str:
-        """For example ``DOP853 (default) rtol=1e-10 atol=1e-10 max_step=0.0422 s``."""
-        parts = [self.method + (" (default)" if self.default else "")]
-        if self.rtol is not None:
-            parts.append(f"rtol={self.rtol:g} atol={self.atol:g}")
-        if self.max_step is not None and math.isfinite(self.max_step):
-            parts.append(f"max_step={self.max_step:.3g} s")
-        if self.dt is not None:
-            parts.append(f"dt={self.dt:g} s")
-        return " ".join(parts)
-
-    def to_csv(self, path) -> None:
-        """Write ``t,q1,q2,q3,q1d,q2d,q3d`` rows, one per sample, at full precision (repr).
-
-        ``path`` is a file name or an open text file.
-        """
-        lines = [CSV_HEADER]
-        for ti, xi in zip(self.t.tolist(), self.x.tolist()):
-            lines.append(",".join(repr(float(v)) for v in (ti, *xi)))
-        text = "\n".join(lines) + "\n"
-        if hasattr(path, "write"):
-            path.write(text)
-        else:
-            Path(path).write_text(text)
 
 
 # ---------------------------------------------------------------------------
@@ -244,7 +118,10 @@ def _state(x0) -> np.ndarray:
     return x
 
 
-def _method(method) -> Optional[str]:
+def method_name(method) -> Optional[str]:
+    """The canonical name of an integration method given in any case (None: the default).
+
+    Raises ValueError naming the allowed methods."""
     if method is None:
         return None
     if isinstance(method, str):
@@ -373,7 +250,7 @@ def simulate(p: PlantParams, x0, t_final: float, *, dt_out: float = 0.01,
         raise ValueError("control_period is only used with a controller")
 
     # method
-    name = _method(method)
+    name = method_name(method)
     if name is None and dt is not None and rtol is None and atol is None:
         name = "rk4"
     if name == "rk4":
@@ -390,7 +267,7 @@ def simulate(p: PlantParams, x0, t_final: float, *, dt_out: float = 0.01,
         if rtol is not None and rtol < 100 * np.finfo(float).eps:
             raise ValueError(f"rtol must be >= {100 * np.finfo(float).eps:.3g} (100 machine epsilons), got {rtol!r}")
 
-    run = _Run(p, x0, t_out, t_end, force, controller, control_period, force_limit, end_stops)
+    run = Run(p, x0, t_out, t_end, force, controller, control_period, force_limit, end_stops, USE_COMPILED)
     if name == "rk4":
         with np.errstate(all="ignore"):  # overflow is reported as NonFiniteStateError
             run.integrate_rk4(dt)
@@ -412,308 +289,3 @@ def simulate(p: PlantParams, x0, t_final: float, *, dt_out: float = 0.01,
     with np.errstate(all="ignore"):  # overflow is reported as NonFiniteStateError
         run.integrate_adaptive(name, float(rtol), float(atol), max_step)
     return run.trajectory(name, rtol=float(rtol), atol=float(atol), max_step=max_step, default=default)
-
-
-class _Run:
-    """State of one simulate() call: segments, outputs, counters."""
-
-    def __init__(self, p, x0, t_out, t_end, force, controller, control_period, force_limit, end_stops):
-        self.p = p
-        self.x0 = x0
-        self.t_out = t_out
-        self.t_end = t_end
-        self.force_fn = force
-        self.controller = controller
-        self.period = control_period
-        self.limit = force_limit
-        self.stops = end_stops
-        self.plant = _Plant(p, end_stops)
-        self.x_out = np.empty((t_out.size, 6))
-        self.x_out[0] = x0
-        self.f_out = np.zeros(t_out.size)
-        self.j = 1              # next output sample to fill with a state
-        self.jf = 0             # next output sample to fill with a force
-        self.nfev = 0
-        self.onsets: list[float] = []
-        self.failure: Optional[Exception] = None
-
-    # -- forces ------------------------------------------------------------
-    def _clip(self, u: float) -> float:
-        if self.limit is not None:
-            return min(max(u, -self.limit), self.limit)
-        return u
-
-    def _open_loop(self, t: float) -> float:
-        v = self.force_fn(t)
-        try:
-            v = float(v)
-        except (TypeError, ValueError):
-            raise ValueError(f"the force signal returned {v!r} at t = {t:.6g} s; it must return a number (N)") from None
-        if not math.isfinite(v):
-            raise ValueError(f"the force signal returned {v!r} at t = {t:.6g} s; it must be finite (N)")
-        return self._clip(v)
-
-    def _command(self, t: float, x: np.ndarray) -> float:
-        raw = self.controller(t, x.copy())
-        arr = np.asarray(raw, dtype=float)
-        if arr.size != 1:
-            raise ValueError(f"the controller returned {raw!r} at t = {t:.6g} s; it must return one force (N)")
-        u = float(arr.reshape(()))
-        if not math.isfinite(u):
-            raise ValueError(f"the controller returned a non-finite force {u!r} at t = {t:.6g} s")
-        return self._clip(u)
-
-    def segments(self):
-        """Yield (t_a, t_b, kind): kind "control" (a control instant at t_a), "open"
-        (open-loop signal, smooth on the segment) or "none" (no force)."""
-        t_end = self.t_end
-        if self.controller is not None:
-            reset = getattr(self.controller, "reset", None)
-            if callable(reset):
-                reset(0.0, self.x0.copy())
-            n = max(1, math.ceil(t_end / self.period - 1e-9))
-            for k in range(n):
-                yield k * self.period, (t_end if k == n - 1 else (k + 1) * self.period), "control"
-        elif self.force_fn is not None:
-            breaks = sorted({float(b) for b in getattr(self.force_fn, "discontinuities", ())
-                             if 0.0 < float(b) < t_end})
-            edges = [0.0] + breaks + [t_end]
-            for t_a, t_b in zip(edges[:-1], edges[1:]):
-                yield t_a, t_b, "open"
-        else:
-            yield 0.0, t_end, "none"
-
-    def _segment_force(self, kind: str, t_a: float, x: np.ndarray) -> Optional[float]:
-        """Held force of a segment, N (None for an open-loop signal)."""
-        if kind == "control":
-            return self._command(t_a, x)
-        return None if kind == "open" else 0.0
-
-    def _segment_signal(self, t_b: float) -> Callable[[float], float]:
-        """The open-loop force on a segment ending at t_b, taken as its left limit at t_b.
-
-        A discontinuity at t_b (a step, the end of a chirp) belongs to the next
-        segment: the last stages of a step that ends at t_b must see the value
-        before the jump.
-        """
-        t_left = math.nextafter(t_b, -math.inf)
-        f = self._open_loop
-        return lambda t: f(t if t <= t_left else t_left)
-
-    def _fill_force(self, t_b: float, u: Optional[float], last: bool) -> None:
-        """Forces of the samples in [t_a, t_b) (and t_b itself on the last segment)."""
-        t_out, jf = self.t_out, self.jf
-        while jf < t_out.size and (t_out[jf] < t_b or (last and t_out[jf] <= t_b)):
-            self.f_out[jf] = self._open_loop(float(t_out[jf])) if u is None else u
-            jf += 1
-        self.jf = jf
-
-    # -- adaptive ----------------------------------------------------------
-    def integrate_adaptive(self, method: str, rtol: float, atol: float, max_step: float) -> None:
-        p, stops, rhs = self.p, self.stops, self.plant.rhs
-        x = self.x0.copy()
-        side = 0  # end stop in contact: +1 right, -1 left, 0 none
-        if stops is not None and abs(x[0]) > stops.half_length:
-            side = 1 if x[0] > 0 else -1
-        h_hint = None
-        implicit = method in ("Radau", "BDF", "LSODA")
-        for t_a, t_b, kind in self.segments():
-            u = self._segment_force(kind, t_a, x)
-            last = t_b >= self.t_end
-            self._fill_force(t_b, u, last)
-            force_at = self._segment_signal(t_b) if u is None else (lambda t, u=u: u)
-
-            def fun(t, y, force_at=force_at):
-                f = force_at(t)
-                if stops is not None:
-                    # the contact law in the phase the events located (EndStops.force with side), not
-                    # the sign of the penetration: each phase's right-hand side is smooth up to the event
-                    # that ends it, even when the located state sits a rounding error on the other side
-                    # of d = 0 (an implicit method fails on a jump at t0)
-                    f = f + stops.force(y, side)
-                dx = rhs(y, f)
-                if not np.all(np.isfinite(dx)):
-                    # scipy's step control loops forever on NaN: stop here and name the time.
-                    # (LSODA's Fortran loop swallows exceptions: _check raises it again.)
-                    self.failure = NonFiniteStateError(t, y)
-                    raise self.failure
-                return dx
-
-            options = dict(method=method, rtol=rtol, atol=atol)
-            if math.isfinite(max_step):
-                options["max_step"] = max_step
-            if implicit and stops is None:
-                options["jac"] = lambda t, y, force_at=force_at: linearize(p, y, force_at(t))[0]
-            t0 = t_a
-            stalled = 0
-            while t0 < t_b:
-                if side and side * x[0] < stops.half_length and side * x[3] <= 0.0:
-                    side = 0  # released without an event (a graze inside one step)
-                events = _contact_events(stops, side) if stops is not None else None
-                if h_hint is not None:
-                    options["first_step"] = min(h_hint, t_b - t0)
-                # dense output (3 more evaluations per DOP853 step) only for samples inside the interval
-                inside = self.t_out[self.j:]
-                inside = inside[inside <= t_b]
-                dense = bool(np.any(inside < t_b))  # (an event stop needs no more: t_stop < t_b)
-                sol = solve_ivp(fun, (t0, t_b), x, events=events, dense_output=dense, **options)
-                self.nfev += int(sol.nfev)
-                self._check(sol, method)
-                t_stop = float(sol.t[-1])
-                self._fill_states(sol, t_stop)
-                x = sol.y[:, -1].copy()
-                if sol.t.size > 2:
-                    h_hint = float(np.max(np.diff(sol.t[:-1])))
-                elif sol.t.size == 2:
-                    h_hint = max(h_hint or 0.0, float(sol.t[1] - sol.t[0]))
-                if sol.status == 1:  # a contact event
-                    if side == 0:
-                        side = 1 if x[0] > 0 else -1
-                        self.onsets.append(t_stop)
-                    else:
-                        side = 0
-                    stalled = stalled + 1 if t_stop <= t0 else 0
-                    if stalled > 3:
-                        raise IntegrationError(f"end-stop events do not advance at t = {t0:.9g} s")
-                t0 = t_stop
-            if last:  # (an event exactly at t_end leaves nothing to integrate)
-                self._fill_constant(x, t_b)
-
-    def _fill_constant(self, x: np.ndarray, t: float) -> None:
-        while self.j < self.t_out.size and self.t_out[self.j] <= t:
-            self.x_out[self.j] = x
-            self.j += 1
-
-    def _check(self, sol, method: str) -> None:
-        if self.failure is not None:
-            raise self.failure
-        y = sol.y
-        bad = ~np.all(np.isfinite(y), axis=0)
-        if np.any(bad):
-            i = int(np.flatnonzero(bad)[0])
-            raise NonFiniteStateError(sol.t[i], y[:, i])
-        if sol.status == -1:
-            t, x = float(sol.t[-1]), y[:, -1]
-            raise IntegrationError(f"{method} failed at t = {t:.9g} s with state {np.array2string(x, precision=4)}: "
-                                   f"{sol.message}")
-
-    def _fill_states(self, sol, t_stop: float) -> None:
-        """Samples in (t0, t_stop] of one solve_ivp call; the one at t_stop is its end state."""
-        t_out, j = self.t_out, self.j
-        k = j
-        while k < t_out.size and t_out[k] <= t_stop:
-            k += 1
-        if k > j:
-            if sol.sol is None:  # every sample is at t_stop
-                self.x_out[j:k] = sol.y[:, -1]
-            else:
-                self.x_out[j:k] = sol.sol(t_out[j:k]).T
-                if t_out[k - 1] == t_stop:
-                    self.x_out[k - 1] = sol.y[:, -1]
-            bad = ~np.all(np.isfinite(self.x_out[j:k]), axis=1)
-            if np.any(bad):
-                i = j + int(np.flatnonzero(bad)[0])
-                raise NonFiniteStateError(t_out[i], self.x_out[i])
-        self.j = k
-
-    # -- fixed step --------------------------------------------------------
-    def integrate_rk4(self, dt: float) -> None:
-        stops = self.stops
-        x = self.x0.copy()
-        t_out = self.t_out
-        was_in_contact = stops is not None and bool(stops.in_contact(x))
-        for t_a, t_b, kind in self.segments():
-            u = self._segment_force(kind, t_a, x)
-            last = t_b >= self.t_end
-            self._fill_force(t_b, u, last)
-            n = max(1, math.ceil((t_b - t_a) / dt - 1e-9))
-            f_seg = self._segment_signal(t_b) if u is None else None
-            for i in range(n):
-                t0 = t_a + i * dt
-                t1 = t_b if i == n - 1 else t_a + (i + 1) * dt
-                h = t1 - t0
-                if u is None:
-                    x1 = self._rk4_tv(t0, x, h, f_seg)
-                else:
-                    x1 = self.plant.rk4(x, u, h)
-                self.nfev += 4
-                if not np.all(np.isfinite(x1)):
-                    raise NonFiniteStateError(t1, x1)
-                # samples in (t0, t1]; one within rounding of t1 is the step state itself
-                j = self.j
-                t_hi = math.inf if (last and i == n - 1) else t1 + 1e-9 * h
-                k = j
-                while k < t_out.size and t_out[k] <= t_hi:
-                    k += 1
-                if k > j:
-                    self._hermite(t0, x, t1, x1, u if u is not None else f_seg, j, k)
-                    self.j = k
-                if stops is not None:
-                    now = bool(stops.in_contact(x1))
-                    if now and not was_in_contact:
-                        self.onsets.append(t1)
-                    was_in_contact = now
-                x = x1
-
-    def _rk4_tv(self, t: float, x: np.ndarray, h: float, f: Callable[[float], float]) -> np.ndarray:
-        """RK4 step with the open-loop force f(t) evaluated at the stage times."""
-        rhs = self.plant.rhs_stops
-        fm = f(t + 0.5 * h)
-        k1 = rhs(x, f(t))
-        k2 = rhs(x + 0.5 * h * k1, fm)
-        k3 = rhs(x + 0.5 * h * k2, fm)
-        k4 = rhs(x + h * k3, f(t + h))
-        return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-
-    def _hermite(self, t0, x0, t1, x1, u, j, k) -> None:
-        """Samples j..k-1 in (t0, t1]: exact on the step end, cubic Hermite inside.
-
-        ``u`` is the held force (N) or the segment's force signal f(t)."""
-        h = t1 - t0
-        ts = self.t_out[j:k]
-        s = (ts - t0) / h
-        on_end = np.abs(s - 1.0) <= 1e-9
-        if np.all(on_end):
-            self.x_out[j:k] = x1
-            return
-        rhs = self.plant.rhs_stops
-        f0 = rhs(x0, u(t0) if callable(u) else u)
-        f1 = rhs(x1, u(t1) if callable(u) else u)
-        self.nfev += 2
-        s = s[:, None]
-        h00 = (1 + 2 * s) * (1 - s) ** 2
-        h10 = s * (1 - s) ** 2
-        h01 = s * s * (3 - 2 * s)
-        h11 = s * s * (s - 1)
-        xs = h00 * x0 + h10 * h * f0 + h01 * x1 + h11 * h * f1
-        xs[on_end] = x1
-        self.x_out[j:k] = xs
-
-    # ----------------------------------------------------------------------
-    def trajectory(self, method: str, **settings) -> Trajectory:
-        if self.j != self.t_out.size or self.jf != self.t_out.size:  # pragma: no cover - internal check
-            raise AssertionError(f"filled {self.j} states and {self.jf} forces of {self.t_out.size} samples")
-        contact = None if self.stops is None else np.asarray(self.stops.in_contact(self.x_out), dtype=bool)
-        return Trajectory(t=self.t_out, x=self.x_out, force=self.f_out, method=method, nfev=self.nfev,
-                          contact=contact, contact_onsets=tuple(self.onsets), **settings)
-
-
-def _contact_events(stops: EndStops, side: int):
-    """solve_ivp events: contact onset on either stop (free), or release (in contact)."""
-    half = stops.half_length
-    if side == 0:
-        def right(t, y):
-            return y[0] - half
-
-        def left(t, y):
-            return -y[0] - half
-
-        for ev in (right, left):
-            ev.terminal, ev.direction = True, 1.0
-        return [right, left]
-
-    def release(t, y):
-        return side * y[0] - half
-
-    release.terminal, release.direction = True, -1.0
-    return [release]

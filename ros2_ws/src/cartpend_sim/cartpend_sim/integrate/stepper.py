@@ -14,7 +14,7 @@ from ..model import dynamics as dyn
 from ..model.params import PlantParams
 from ..schema import positive
 
-__all__ = ["EndStops", "plant_rhs", "rk4_step", "NonFiniteStateError"]
+__all__ = ["EndStops", "plant_rhs", "rk4", "rk4_step", "NonFiniteStateError"]
 
 
 class NonFiniteStateError(FloatingPointError):
@@ -113,13 +113,29 @@ def plant_rhs(p: PlantParams, x, force=0.0, end_stops: EndStops | None = None) -
     return dyn.state_derivative(p, x, force)
 
 
+def rk4(f, x, u, h, *, u_mid=None, u_end=None):
+    """One classical Runge-Kutta step of x' = f(x, u) over h.
+
+    The input is held at ``u`` over the step, or, for an input that varies in time, ``u`` at the
+    step's start, ``u_mid`` at its middle (stages 2 and 3) and ``u_end`` at its end (stage 4).
+
+    The one RK4 of the project's array backends: any arithmetic that has ``+`` and ``*`` -- numpy
+    (one state, or a batch (..., 6) with ``h`` broadcasting against it, e.g. (M, 1) for a step of
+    its own per row) and CasADi symbols (the controllers' prediction models, where ``h`` may be a
+    symbol).  The compiled scalar kernel of :mod:`cartpend_sim.model.fast` is its numba twin, with
+    the same operation order.
+    """
+    um = u if u_mid is None else u_mid
+    k1 = f(x, u)
+    k2 = f(x + 0.5 * h * k1, um)
+    k3 = f(x + 0.5 * h * k2, um)
+    k4 = f(x + h * k3, u if u_end is None else u_end)
+    return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
 def rk4_step(p: PlantParams, x, force, h: float, end_stops: EndStops | None = None) -> np.ndarray:
-    """One classical Runge-Kutta step of length h (s), force held constant.
+    """One classical Runge-Kutta step of length h (s) of the numpy model, force held constant.
 
     Works on one state (6,) or a batch (..., 6) with force scalar or (...).
     """
-    k1 = plant_rhs(p, x, force, end_stops)
-    k2 = plant_rhs(p, x + 0.5 * h * k1, force, end_stops)
-    k3 = plant_rhs(p, x + 0.5 * h * k2, force, end_stops)
-    k4 = plant_rhs(p, x + h * k3, force, end_stops)
-    return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return rk4(lambda xx, u: plant_rhs(p, xx, u, end_stops), x, force, h)

@@ -5,9 +5,10 @@ Coriolis vector C(q, q') q', gravity, viscous friction, joint springs, H q'' sol
 closed-form LDL^T factorisation, no inverse), the same functions the numpy model
 :mod:`cartpend_sim.model.dynamics` evaluates, registered with numba and inlined here into scalar
 code so that the hot loops allocate nothing; the RK4 step and rail end-stop law are those of
-:mod:`cartpend_sim.integrate.stepper`.  The numpy modules stay the reference: nothing in the
-project needs this module, and ``tests/unit/test_fast.py`` checks it against them to ~1e-12 (the
-differences are ~1e-15: rounding).
+:mod:`cartpend_sim.integrate.stepper`.  The numpy modules stay the reference:
+``tests/unit/test_fast.py`` checks this module against them to ~1e-12 (the differences are ~1e-15:
+rounding).  numba is a required dependency: the simulator, the controllers' predictions and the
+benchmarks run on these kernels.
 
 Kernels for one state use libm's sin and cos.  The batch kernels copy blocks
 of rows into structure-of-arrays scratch and use a sin/cos of their own
@@ -32,14 +33,13 @@ disk next to this file)::
     rk4_step_batch_serial(packed, X, forces, h, out) the same on one thread
     rk4_trajectory(packed, x0, force, h, n_steps)    (n_steps + 1, 6) states
 
+For other compiled code (the controllers' kernels): ``unpack(packed)`` gives the constants as a
+tuple ``c`` once per call, and ``rk4_scalar(c, x0, ..., x5, force, h)`` is one RK4 step on six
+scalars (no allocation).
+
 The batch kernels use ``numba.prange``; the number of threads is numba's,
 i.e. ``NUMBA_NUM_THREADS`` (default: the number of cores) or
 ``numba.set_num_threads``.  :class:`FastPlant` is a thin, checked wrapper.
-
-Raises
-------
-ImportError
-    On import, if numba is not installed.
 """
 from __future__ import annotations
 
@@ -47,15 +47,8 @@ import math
 import os
 
 import numpy as np
-
-try:
-    from numba import njit, prange
-    from numba.extending import register_jitable
-except ImportError as exc:  # pragma: no cover - numba is pinned in requirements.txt
-    raise ImportError(
-        "cartpend_sim.model.fast needs numba (pinned in requirements.txt as numba==0.68.1; "
-        "pip install numba); the numpy reference path (cartpend_sim.model.dynamics, "
-        "cartpend_sim.integrate.stepper) works without it") from exc
+from numba import njit, prange
+from numba.extending import register_jitable
 
 from . import equations as eq
 from .params import PlantParams
@@ -73,6 +66,8 @@ __all__ = [
     "sincos_batch",
     "TRIG_LIMIT",
     "FastPlant",
+    "unpack",
+    "rk4_scalar",
 ]
 
 # The kernels inline the one body of the equations (equations.py): registered here so that
@@ -209,7 +204,7 @@ def sincos_batch(x, s, c):
 # stepper.py) so that the two agree to rounding.
 
 @njit(cache=True, inline="always", error_model="numpy")
-def _consts(pk):
+def unpack(pk):
     """The packed vector as a tuple of scalars (read once per kernel call, outside the loops)."""
     if pk.shape[0] != PACKED_SIZE:
         raise ValueError("packed constants must have shape (16,): build them with fast.pack(p)")
@@ -257,7 +252,7 @@ def _accel_scalar(c, q1, q2, q3, v1, v2, v3, f):
 
 
 @njit(cache=True, error_model="numpy")
-def _rk4(c, x0, x1, x2, x3, x4, x5, f, h):
+def rk4_scalar(c, x0, x1, x2, x3, x4, x5, f, h):
     """One classical RK4 step (force held), 6 scalars in, 6 out; the stepper's operation order."""
     hh = 0.5 * h
     a0, a1, a2 = _accel_scalar(c, x0, x1, x2, x3, x4, x5, f)
@@ -286,8 +281,8 @@ def _rk4(c, x0, x1, x2, x3, x4, x5, f, h):
 # ----------------------------------------------------------------------------------------------
 # Blocks of a batch, in structure-of-arrays scratch (one row of ``buf`` per quantity) so that the
 # compiler vectorises the loops across rows (SIMD).  The RK4 stages are separate loops with the
-# same arithmetic, in the same order, as ``_rk4``, so a row differs from the one-state result only
-# through ``_sincos`` (~1e-16).  Rows with an angle beyond TRIG_LIMIT are redone with ``_rk4``
+# same arithmetic, in the same order, as ``rk4_scalar``, so a row differs from the one-state result only
+# through ``_sincos`` (~1e-16).  Rows with an angle beyond TRIG_LIMIT are redone with ``rk4_scalar``
 # itself.  All input is read before out is written, so out = X is safe.
 
 _BLOCK = 128
@@ -349,7 +344,7 @@ def _rk4_block(c, X, F, h, out, lo, hi):
             sj[i] = xj[i] + w * sj[i]
     for i in range(m):
         if not _small(buf[_X0 + 1, i], buf[_X0 + 2, i]):
-            r = _rk4(c, buf[_X0, i], buf[_X0 + 1, i], buf[_X0 + 2, i], buf[_X0 + 3, i],
+            r = rk4_scalar(c, buf[_X0, i], buf[_X0 + 1, i], buf[_X0 + 2, i], buf[_X0 + 3, i],
                      buf[_X0 + 4, i], buf[_X0 + 5, i], buf[_F, i], h)
             for j in range(6):
                 buf[_S0 + j, i] = r[j]
@@ -393,7 +388,7 @@ def rhs(packed, x, force, out):
     End stops are included when ``packed`` has them.  Shapes are checked;
     arrays must be float64.
     """
-    c = _consts(packed)
+    c = unpack(packed)
     if x.shape[0] != 6 or out.shape[0] != 6:
         raise ValueError("x and out must have shape (6,)")
     a0, a1, a2 = _accel_scalar(c, x[0], x[1], x[2], x[3], x[4], x[5], force)
@@ -408,7 +403,7 @@ def rhs(packed, x, force, out):
 @njit(cache=True, parallel=True, error_model="numpy")
 def rhs_batch(packed, X, forces, out):
     """x' for every row of X (N, 6) with forces (N,) (N), into out (N, 6); parallel."""
-    c = _consts(packed)
+    c = unpack(packed)
     _check_batch(X, forces, out)
     n = X.shape[0]
     nblocks = (n + _BLOCK - 1) // _BLOCK
@@ -419,7 +414,7 @@ def rhs_batch(packed, X, forces, out):
 @njit(cache=True, error_model="numpy")
 def rhs_batch_serial(packed, X, forces, out):
     """``rhs_batch`` on one thread (cheaper for small batches)."""
-    c = _consts(packed)
+    c = unpack(packed)
     _check_batch(X, forces, out)
     n = X.shape[0]
     for lo in range(0, n, _BLOCK):
@@ -429,11 +424,11 @@ def rhs_batch_serial(packed, X, forces, out):
 @njit(cache=True, error_model="numpy")
 def rk4_step(packed, x, force, h):
     """One classical RK4 step of length h (s) from x (6,), force (N) held; returns a new (6,)."""
-    c = _consts(packed)
+    c = unpack(packed)
     if x.shape[0] != 6:
         raise ValueError("x must have shape (6,)")
     out = np.empty(6)
-    out[0], out[1], out[2], out[3], out[4], out[5] = _rk4(
+    out[0], out[1], out[2], out[3], out[4], out[5] = rk4_scalar(
         c, x[0], x[1], x[2], x[3], x[4], x[5], force, h)
     return out
 
@@ -445,7 +440,7 @@ def rk4_step_batch(packed, X, forces, h, out):
     Rows are independent: blocks of rows run in parallel (numba prange), each vectorised.
     ``out`` may be ``X`` itself.
     """
-    c = _consts(packed)
+    c = unpack(packed)
     _check_batch(X, forces, out)
     n = X.shape[0]
     nblocks = (n + _BLOCK - 1) // _BLOCK
@@ -456,7 +451,7 @@ def rk4_step_batch(packed, X, forces, h, out):
 @njit(cache=True, error_model="numpy")
 def rk4_step_batch_serial(packed, X, forces, h, out):
     """``rk4_step_batch`` on one thread (cheaper for small batches)."""
-    c = _consts(packed)
+    c = unpack(packed)
     _check_batch(X, forces, out)
     n = X.shape[0]
     for lo in range(0, n, _BLOCK):
@@ -465,7 +460,7 @@ def rk4_step_batch_serial(packed, X, forces, h, out):
 
 @njit(cache=True, error_model="numpy")
 def _trajectory(packed, x0, forces, h, n_steps):
-    c = _consts(packed)
+    c = unpack(packed)
     if x0.shape[0] != 6:
         raise ValueError("x0 must have shape (6,)")
     if forces.shape[0] != 1 and forces.shape[0] != n_steps:
@@ -476,7 +471,7 @@ def _trajectory(packed, x0, forces, h, n_steps):
     const = forces.shape[0] == 1
     for k in range(n_steps):
         f = forces[0] if const else forces[k]
-        x0_, x1, x2, x3, x4, x5 = _rk4(c, x0_, x1, x2, x3, x4, x5, f, h)
+        x0_, x1, x2, x3, x4, x5 = rk4_scalar(c, x0_, x1, x2, x3, x4, x5, f, h)
         out[k + 1, 0], out[k + 1, 1], out[k + 1, 2] = x0_, x1, x2
         out[k + 1, 3], out[k + 1, 4], out[k + 1, 5] = x3, x4, x5
     return out
