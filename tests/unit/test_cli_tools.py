@@ -154,8 +154,7 @@ def test_csv_round_trip_and_errors(tmp_path):
 
 
 def test_plot_and_animate_from_csv(tmp_path):
-    pytest.importorskip("matplotlib")
-    Image = pytest.importorskip("PIL.Image")
+    from PIL import Image
 
     t = np.arange(0.0, 2.0 + 1e-9, 0.01)
     x = np.column_stack([0.1 * np.sin(t), np.pi * t / 2, 0.3 * np.sin(3 * t), 0.1 * np.cos(t),
@@ -218,7 +217,6 @@ def test_echo_text_and_csv_helpers():
 
 
 def test_bag_type_store_carries_the_cartpend_messages():
-    pytest.importorskip("rosbags")
     from cartpend_bringup import msgdefs
 
     store = msgdefs.typestore()
@@ -286,7 +284,6 @@ def _snapshot_and_recover(partial_dir, tmp_path, name, cut=None):
 def test_recorder_flushes_chunks_on_time_and_a_cut_file_recovers_to_its_last_chunk(tmp_path, monkeypatch):
     """The recorder's chunk flush (fake clock, fake node: no ROS), and recover() of what a kill leaves: after
     flush_period s every message written is recoverable; a file cut inside a chunk gives the chunks before."""
-    pytest.importorskip("rosbags")
     from rosbags.rosbag2 import Reader
 
     from cartpend_bringup import msgdefs, record

@@ -15,7 +15,8 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from cartpend_bringup.presets import load_preset
-from cartpend_control.controller_core import ControllerCore, CoreConfig, parse_joint_state, StateParseError
+from cartpend_control.controller_core import ControllerCore, parse_joint_state, StateParseError
+from cartpend_control.controller_config import CoreConfig
 from cartpend_sim.model import dynamics as dyn
 
 PLANT = load_preset("lab")[0]

@@ -26,11 +26,14 @@ from cartpend_sim.model.linearize import linearize
 from cartpend_sim.model.params import ParameterError, PlantParams
 
 from cartpend_control import registry
-from cartpend_control.base import Controller, ControllerStatus, PHASES, wrap_angle
-from cartpend_control.design import (acceleration_bounds, arm_terms, c2d_zoh, collocated_force, dlqr,
-                                     lqr, pendulum_energy, upright_energy)
-from cartpend_control.lqr import LQRHanging, LQRUpright
-from cartpend_control.pid import PIDCart
+from cartpend_sim.model.angles import wrap_angle
+
+from cartpend_control.base import Controller, ControllerStatus, PHASES
+from cartpend_control.controllers.lqr import LQRHanging, LQRUpright
+from cartpend_control.design.energy import (acceleration_bounds, arm_terms, collocated_force, pendulum_energy,
+                                            upright_energy)
+from cartpend_control.design.lti import c2d_zoh, dlqr, lqr
+from cartpend_control.controllers.pid import PIDCart
 
 # the lab preset (config/lab.yaml)
 LAB = load_preset("lab")[0]
@@ -79,9 +82,16 @@ def test_registry_builds_the_named_class(name, cls):
 
 
 def test_registry_reports_an_unimportable_controller_clearly(monkeypatch):
-    monkeypatch.setitem(registry._CLASSES, "trajopt_swingup",
-                        ("cartpend_control._no_such_module", "TrajoptSwingup"))
-    with pytest.raises(registry.ControllerUnavailableError, match="trajopt_swingup.*not available"):
+    real = registry.importlib.import_module
+    missing = registry.module_of("trajopt_swingup")
+
+    def import_module(name, *args):
+        if name == missing:
+            raise ModuleNotFoundError(f"No module named {name!r} (a broken install)")
+        return real(name, *args)
+
+    monkeypatch.setattr(registry.importlib, "import_module", import_module)
+    with pytest.raises(registry.ControllerUnavailableError, match="trajopt_swingup.*not available.*broken"):
         registry.make_controller("trajopt_swingup", {}, LAB, **KW)
 
 
@@ -170,7 +180,7 @@ def test_lqr_and_dlqr_solve_their_riccati_equations():
     np.testing.assert_allclose(Kd, np.linalg.solve(R + Bd.T @ Sd @ Bd, Bd.T @ Sd @ Ad), rtol=1e-8)
     assert np.abs(np.linalg.eigvals(Ad - Bd @ Kd)).max() < 1.0
     # and the gains python-control (a library of the field, not imported by ours) computes
-    control = pytest.importorskip("control")
+    import control
     np.testing.assert_allclose(K, np.asarray(control.lqr(A, B, Q, R)[0]), rtol=1e-6)
     np.testing.assert_allclose(Kd, np.asarray(control.dlqr(Ad, Bd, Q, R)[0]), rtol=1e-6)
 

@@ -19,8 +19,8 @@ from cartpend_bringup.presets import load_preset
 from cartpend_sim.model import fast
 from cartpend_sim.model.params import ParameterError
 
-from cartpend_control.estimator import StampError, StateEstimator
-from cartpend_control.predict import Predictor
+from cartpend_control.estimation.estimator import StampError, StateEstimator
+from cartpend_control.estimation.predict import Predictor
 
 LAB = load_preset("lab")[0]
 DT = 0.005
@@ -548,6 +548,6 @@ def test_reported_force_replaces_the_interval_and_keeps_later_commands(regular):
 
 
 def test_warm_up_compiles_the_kernels_and_reports_its_time():
-    from cartpend_control.estimator import warm_up
+    from cartpend_control.estimation.estimator import warm_up
 
     assert 0.0 < warm_up(LAB) < 600.0

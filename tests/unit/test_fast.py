@@ -11,12 +11,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-pytest.importorskip("numba")
-
-from cartpend_bringup.presets import load_preset  # noqa: E402
-from cartpend_sim.integrate.stepper import EndStops, plant_rhs, rk4_step  # noqa: E402
-from cartpend_sim.model import fast  # noqa: E402
-from cartpend_sim.model.params import PlantParams  # noqa: E402
+from cartpend_bringup.presets import load_preset
+from cartpend_sim.integrate.stepper import EndStops, plant_rhs, rk4_step
+from cartpend_sim.model import fast
+from cartpend_sim.model.params import PlantParams
 
 PLANTS = {
     "handout": PlantParams(),

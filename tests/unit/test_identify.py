@@ -14,13 +14,11 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-pytest.importorskip("casadi")
+from cartpend_sim.model.params import PlantParams
 
-from cartpend_sim.model.params import PlantParams  # noqa: E402
-
-from cartpend_control.identify import (PredictionErrorEstimator, THETA_NAMES,  # noqa: E402
-                                       _bounded_solve, mass_matrix_is_definite)
-from _support import reference_model as ref  # noqa: E402
+from cartpend_control.estimation.identify import (PredictionErrorEstimator, THETA_NAMES, bounded_solve,
+                                                  mass_matrix_is_definite)
+from _support import reference_model as ref
 
 LAB = PlantParams(
     cart_mass=1.2, link1_length=0.30, link1_mass=0.10, link1_com=0.15, link1_inertia=7.5e-4,
@@ -202,7 +200,7 @@ def test_bounded_solve_holds_the_unknowns_that_cross_and_solves_the_rest():
         A = Q @ Q.T + 0.1 * np.eye(6)
         b = rng.normal(size=6) * 3.0
         lo, hi = -np.ones(6), np.ones(6)
-        x = _bounded_solve(A, b, lo, hi)
+        x = bounded_solve(A, b, lo, hi)
         assert np.all(x >= lo) and np.all(x <= hi)
         free = (x > lo) & (x < hi)
         assert np.allclose((A @ x - b)[free], 0.0, atol=1e-9)

@@ -370,7 +370,6 @@ def test_compiled_and_numpy_right_hand_sides_give_the_same_trajectory(monkeypatc
     reference and must give the same trajectories (to tolerance-level differences of the step sequence)."""
     import cartpend_sim.integrate.simulate as sim_module
 
-    pytest.importorskip("numba")
     p = PlantParams()
     stops = EndStops.for_plant(p, rail_length=0.1)  # the cart (q1 up to 0.012 m here) reaches the wall
     runs = {}

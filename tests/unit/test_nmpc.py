@@ -14,17 +14,16 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-casadi = pytest.importorskip("casadi")
+from cartpend_sim.integrate.simulate import simulate
+from cartpend_sim.integrate.stepper import EndStops
+from cartpend_sim.model import dynamics as dyn
+from cartpend_sim.model.params import ParameterError, PlantParams
 
-from cartpend_sim.integrate.simulate import simulate  # noqa: E402
-from cartpend_sim.integrate.stepper import EndStops  # noqa: E402
-from cartpend_sim.model import dynamics as dyn  # noqa: E402
-from cartpend_sim.model.params import ParameterError, PlantParams  # noqa: E402
-
-from cartpend_control import registry  # noqa: E402
-from cartpend_control.nmpc import NMPC  # noqa: E402
-from cartpend_control.tvlqr import state_error  # noqa: E402
-from _support.swingup_criterion import swingup_time  # noqa: E402
+from cartpend_control import registry
+from cartpend_control.controllers.nmpc import NMPC
+from cartpend_sim.model.angles import state_error
+from _support.swingup_criterion import swingup_time
+from _support.controllers import build
 
 LAB = PlantParams(
     cart_mass=1.2, link1_length=0.30, link1_mass=0.10, link1_com=0.15, link1_inertia=7.5e-4,
@@ -38,7 +37,7 @@ UPRIGHT = np.array([0.0, math.pi, 0.0, 0.0, 0.0, 0.0])
 
 @pytest.fixture(scope="module")
 def ctrl():
-    return NMPC(LAB, {}, **KW)
+    return build("nmpc", LAB, {}, **KW)
 
 
 def test_registered():
@@ -53,7 +52,7 @@ def test_small_deviation_gives_the_tvlqr_feedback(step):
     # central difference (u(x* + e) - u(x* - e)) / 2, free of the second-order terms, against
     # -K e.  (On the nominal itself the two differ by up to 0.4 N: the collocation solution is
     # not exactly a trajectory of the RK4 / zero-order-hold model the NMPC predicts with.)
-    c = NMPC(LAB, {"nmpc.interval": DT, "nmpc.intervals": 12, "nmpc.tol": 1e-10}, **KW)
+    c = build("nmpc", LAB, {"nmpc.interval": DT, "nmpc.intervals": 12, "nmpc.tol": 1e-10}, **KW)
     plan = c.reference.plan
     rng = np.random.default_rng(step)
     for _ in range(3):
@@ -69,7 +68,7 @@ def test_small_deviation_gives_the_tvlqr_feedback(step):
 
 
 def test_small_deviation_from_upright_gives_the_upright_lqr_force():
-    c = NMPC(LAB, {"nmpc.interval": DT, "nmpc.intervals": 12}, **KW)
+    c = build("nmpc", LAB, {"nmpc.interval": DT, "nmpc.intervals": 12}, **KW)
     K = c.reference.plan.K_final
     for e in ([1e-3, 2e-3, -1e-3, 0.0, 1e-2, 0.0], [0.0, -1e-3, 1e-3, 1e-3, 0.0, -1e-2]):
         e = np.array(e)
@@ -101,7 +100,7 @@ def test_rail_is_a_constraint_where_the_upright_lqr_overruns_it():
     # balancing with the cart at rest 0.38 m from the centre: returning it, the upright LQR (the
     # same Q, R) first runs outwards (the non-minimum-phase cart) to 0.41 m; with 0.1 m of margin
     # the NMPC's usable rail ends at 0.40 m, and it stays there
-    c = NMPC(LAB, {"nmpc.rail_margin": 0.1}, **KW)
+    c = build("nmpc", LAB, {"nmpc.rail_margin": 0.1}, **KW)
     rail_half = RAIL / 2 - 0.1
     K = c.reference.plan.K_final
 
@@ -130,8 +129,8 @@ def test_closed_loop_swings_up_on_lab(ctrl):
 
 
 def test_a_failed_solve_uses_the_previous_solution_then_faults():
-    good = NMPC(LAB, {}, **KW)
-    bad = NMPC(LAB, {"nmpc.max_iter": 1}, **KW)
+    good = build("nmpc", LAB, {}, **KW)
+    bad = build("nmpc", LAB, {"nmpc.max_iter": 1}, **KW)
     x = good.reference.plan.x[100] + [0.0, 0.05, -0.05, 0.0, 0.3, -0.3]
     good.reset(0.0, np.zeros(6))
     good(100 * DT, x)
@@ -153,7 +152,7 @@ def test_a_failed_solve_uses_the_previous_solution_then_faults():
 
 
 def test_no_previous_solution_and_a_failed_solve_is_a_fault():
-    bad = NMPC(LAB, {"nmpc.max_iter": 1}, **KW)
+    bad = build("nmpc", LAB, {"nmpc.max_iter": 1}, **KW)
     bad.reset(0.0, np.zeros(6))
     x = bad.reference.plan.x[100] + [0.0, 0.1, 0.0, 0.0, 0.5, 0.0]
     assert bad(100 * DT, x) == 0.0
@@ -181,12 +180,12 @@ def test_deviation_fault_is_latched_until_reset(ctrl):
 ])
 def test_invalid_parameters_are_rejected(params, words):
     with pytest.raises(ParameterError, match=words):
-        NMPC(LAB, params, **KW)
+        build("nmpc", LAB, params, **KW)
 
 
 def test_default_interval_is_the_multiple_of_the_period_nearest_25_ms():
     for dt, interval in ((0.01, 0.02), (0.04, 0.04)):          # (0.005: 0.025, the fixture)
-        c = NMPC(LAB, {}, dt=dt, force_limit=FORCE, rail_length=RAIL)
+        c = build("nmpc", LAB, {}, dt=dt, force_limit=FORCE, rail_length=RAIL)
         assert c.params["interval"] == pytest.approx(interval)
         assert c.lengths[0] == dt and np.allclose(c.lengths[1:], interval)
 
@@ -195,8 +194,8 @@ def test_latency_starts_from_the_state_predicted_under_the_acting_force():
     # the answer to x at t is the latency-free answer to the state that the model (scipy DOP853
     # here) predicts at t + latency under the force acting until then
     lat = 0.004
-    c_lat = NMPC(LAB, {"nmpc.latency": lat}, **KW)
-    c0 = NMPC(LAB, {}, **KW)
+    c_lat = build("nmpc", LAB, {"nmpc.latency": lat}, **KW)
+    c0 = build("nmpc", LAB, {}, **KW)
     plan = c0.reference.plan
     x = plan.x[100] + [0.0, 0.03, -0.02, 0.0, 0.1, 0.0]
     for c in (c_lat, c0):
@@ -233,7 +232,7 @@ def test_latency_compensation_keeps_the_swing_up_at_50_hz_with_10_ms_of_latency(
     # the realtime node at 50 Hz: the solve (about 9 ms here) and transport delay every force; without
     # the prediction the swing-up is lost (as it is for trajopt_swingup), with it it is not
     kw = dict(dt=0.02, force_limit=FORCE, rail_length=RAIL)
-    t_plain, _ = _run_with_latency(NMPC(LAB, {}, **kw), 0.02, 0.010)
-    t_comp, q1 = _run_with_latency(NMPC(LAB, {"nmpc.latency": 0.010}, **kw), 0.02, 0.010)
+    t_plain, _ = _run_with_latency(build("nmpc", LAB, {}, **kw), 0.02, 0.010)
+    t_comp, q1 = _run_with_latency(build("nmpc", LAB, {"nmpc.latency": 0.010}, **kw), 0.02, 0.010)
     assert t_plain == math.inf
     assert t_comp <= 2.5 and q1 < RAIL / 2

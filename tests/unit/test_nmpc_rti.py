@@ -15,19 +15,19 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-casadi = pytest.importorskip("casadi")
+from cartpend_sim.integrate.simulate import simulate
+from cartpend_sim.integrate.stepper import EndStops
+from cartpend_sim.model import dynamics as dyn
+from cartpend_sim.model.params import ParameterError, PlantParams
 
-from cartpend_sim.integrate.simulate import simulate  # noqa: E402
-from cartpend_sim.integrate.stepper import EndStops  # noqa: E402
-from cartpend_sim.model import dynamics as dyn  # noqa: E402
-from cartpend_sim.model.params import ParameterError, PlantParams  # noqa: E402
+from cartpend_sim.model.angles import state_error
 
-from cartpend_control import nmpc_rti as rti_module  # noqa: E402
-from cartpend_control import registry  # noqa: E402
-from cartpend_control.nmpc import NMPC  # noqa: E402
-from cartpend_control.nmpc_rti import NMPCRTI  # noqa: E402
-from cartpend_control.tvlqr import state_error  # noqa: E402
-from _support.swingup_criterion import swing_up_counting_sqp_steps, swingup_time  # noqa: E402
+from cartpend_control import registry
+from cartpend_control.controllers import nmpc_rti as rti_module
+from cartpend_control.controllers.nmpc_rti import NMPCRTI
+from cartpend_control.numerics import codegen
+from _support.controllers import build
+from _support.swingup_criterion import swing_up_counting_sqp_steps, swingup_time
 
 LAB = PlantParams(
     cart_mass=1.2, link1_length=0.30, link1_mass=0.10, link1_com=0.15, link1_inertia=7.5e-4,
@@ -41,12 +41,12 @@ UPRIGHT = np.array([0.0, math.pi, 0.0, 0.0, 0.0, 0.0])
 
 @pytest.fixture(scope="module")
 def rti():
-    return NMPCRTI(LAB, {}, **KW)
+    return build("nmpc_rti", LAB, {}, **KW)
 
 
 @pytest.fixture(scope="module")
 def ipopt():
-    return NMPC(LAB, {"nmpc.tol": 1e-10}, **KW)
+    return build("nmpc", LAB, {"nmpc.tol": 1e-10}, **KW)
 
 
 def _frozen(c, t, x, calls):
@@ -88,8 +88,8 @@ def test_fixed_point_with_the_rail_active_is_the_ipopt_solution():
     # balancing 0.38 m off centre with 0.1 m of margin: the predicted cart runs into the usable
     # rail (0.40 m), the slacks and the L1 penalty are active
     kw = {"rail_margin": 0.1}
-    c = NMPCRTI(LAB, {f"nmpc_rti.{k}": v for k, v in kw.items()}, **KW)
-    ip = NMPC(LAB, {**{f"nmpc.{k}": v for k, v in kw.items()}, "nmpc.tol": 1e-10}, **KW)
+    c = build("nmpc_rti", LAB, {f"nmpc_rti.{k}": v for k, v in kw.items()}, **KW)
+    ip = build("nmpc", LAB, {**{f"nmpc.{k}": v for k, v in kw.items()}, "nmpc.tol": 1e-10}, **KW)
     x = UPRIGHT + [0.38, 0.03, -0.02, 0.3, 0.0, 0.0]
     u = _frozen(c, 0.0, x, 30)
     assert c.status().phase == "balance"
@@ -102,13 +102,13 @@ def test_fixed_point_with_the_rail_active_is_the_ipopt_solution():
 
 
 def test_daqp_reaches_the_same_solution(rti):
-    c = NMPCRTI(LAB, {"nmpc_rti.qp_solver": "daqp"}, **KW)
+    c = build("nmpc_rti", LAB, {"nmpc_rti.qp_solver": "daqp"}, **KW)
     x = rti.reference.plan.x[150] + [0.02, 0.1, -0.1, 0.0, 0.3, 0.0]
     u = _frozen(c, 150 * DT, x, 25)
     assert u == pytest.approx(_frozen(rti, 150 * DT, x, 25), abs=1e-6)
     # and with the rail slacks active
-    c = NMPCRTI(LAB, {"nmpc_rti.qp_solver": "daqp", "nmpc_rti.rail_margin": 0.1}, **KW)
-    q = NMPCRTI(LAB, {"nmpc_rti.rail_margin": 0.1}, **KW)
+    c = build("nmpc_rti", LAB, {"nmpc_rti.qp_solver": "daqp", "nmpc_rti.rail_margin": 0.1}, **KW)
+    q = build("nmpc_rti", LAB, {"nmpc_rti.rail_margin": 0.1}, **KW)
     x = UPRIGHT + [0.38, 0.03, -0.02, 0.3, 0.0, 0.0]
     assert _frozen(c, 0.0, x, 30) == pytest.approx(_frozen(q, 0.0, x, 30), abs=1e-6)
     assert np.max(np.abs(c.prediction - q.prediction)) < 1e-7
@@ -119,7 +119,7 @@ def test_one_rti_step_near_the_nominal_gives_the_tvlqr_feedback(step):
     # intervals of one period: the condensed QP's feedback law is the TVLQR's.  One real-time step
     # from the solution prepared at the previous period (the shifted, converged solution along the
     # nominal): the central difference (u(x* + e) - u(x* - e)) / 2 against -K_j e
-    c = NMPCRTI(LAB, {"nmpc_rti.interval": DT, "nmpc_rti.intervals": 12,
+    c = build("nmpc_rti", LAB, {"nmpc_rti.interval": DT, "nmpc_rti.intervals": 12,
                       "nmpc_rti.compiled": False}, **KW)
     plan = c.reference.plan
     rng = np.random.default_rng(step)
@@ -137,7 +137,7 @@ def test_one_rti_step_near_the_nominal_gives_the_tvlqr_feedback(step):
 
 
 def test_small_deviation_from_upright_gives_the_upright_lqr_force():
-    c = NMPCRTI(LAB, {"nmpc_rti.interval": DT, "nmpc_rti.intervals": 12,
+    c = build("nmpc_rti", LAB, {"nmpc_rti.interval": DT, "nmpc_rti.intervals": 12,
                       "nmpc_rti.compiled": False}, **KW)
     K = c.reference.plan.K_final
     for e in ([1e-3, 2e-3, -1e-3, 0.0, 1e-2, 0.0], [0.0, -1e-3, 1e-3, 1e-3, 0.0, -1e-2]):
@@ -151,7 +151,7 @@ def test_small_deviation_from_upright_gives_the_upright_lqr_force():
 
 
 def test_compiled_and_virtual_machine_agree(rti):
-    vm = NMPCRTI(LAB, {"nmpc_rti.compiled": False}, **KW)
+    vm = build("nmpc_rti", LAB, {"nmpc_rti.compiled": False}, **KW)
     assert rti.compiled and not vm.compiled
     plan = rti.reference.plan
     for c in (rti, vm):
@@ -208,7 +208,7 @@ def test_latency_of_one_period_compensates_a_transport_delay():
 
     errors = {}
     for latency, delay in ((0.0, 0), (DT, 1), (0.0, 1)):
-        c = NMPCRTI(LAB, {"nmpc_rti.latency": latency}, **KW)
+        c = build("nmpc_rti", LAB, {"nmpc_rti.latency": latency}, **KW)
         n = c.reference.plan.n_steps
         x, f = closed_loop(LAB, c, n * DT + 1.0, dt=DT, substeps=5, force_limit=FORCE, rail=RAIL,
                            delay=delay)
@@ -234,7 +234,7 @@ def test_closed_loop_swings_up_on_lab_with_one_step_per_period(rti):
 
 
 def test_rail_is_a_constraint_where_the_upright_lqr_overruns_it():
-    c = NMPCRTI(LAB, {"nmpc_rti.rail_margin": 0.1}, **KW)
+    c = build("nmpc_rti", LAB, {"nmpc_rti.rail_margin": 0.1}, **KW)
     K = c.reference.plan.K_final
 
     def lqr(t, x):
@@ -305,10 +305,10 @@ def test_diverged_qp_data_never_reach_the_qp_solver(rti, monkeypatch):
     calls = []
     real = rti._feedback.call
     rti._feedback.call = lambda: calls.append(1) or real()
-    monkeypatch.setattr(rti_module, "_DIVERGED", 1.0)
+    monkeypatch.setattr(rti_module, "DIVERGED", 1.0)
     assert rti(101 * DT, plan.x[101]) == pytest.approx(previous[1])
     assert calls == [] and rti.solver_failures == failures + 1
-    monkeypatch.setattr(rti_module, "_DIVERGED", 1e12)
+    monkeypatch.setattr(rti_module, "DIVERGED", 1e12)
     rti._feedback.call = lambda: None                       # a Function that no longer runs
     rti(102 * DT, plan.x[102])
     assert rti.solver_failures == failures + 2
@@ -338,13 +338,13 @@ def test_deviation_fault_is_latched_until_reset(rti):
 ])
 def test_invalid_parameters_are_rejected(params, words):
     with pytest.raises(ParameterError, match=words):
-        NMPCRTI(LAB, params, **KW)
+        build("nmpc_rti", LAB, params, **KW)
 
 
 def test_no_c_compiler_is_a_clear_error(monkeypatch):
-    monkeypatch.setattr(rti_module, "_c_compiler", lambda: None)
+    monkeypatch.setattr(codegen, "c_compiler", lambda: None)
     with pytest.raises(ParameterError, match="nmpc_rti.compiled: true needs a C compiler"):
-        NMPCRTI(LAB, {}, **KW)
+        build("nmpc_rti", LAB, {}, **KW)
 
 
 def test_states_off_the_control_grid_give_no_force_chatter(rti):

@@ -13,7 +13,7 @@ def test_docs_parameters_md_is_the_schema():
 
 
 def test_every_parameter_of_both_nodes_is_documented_once():
-    from cartpend_control.controller_core import NODE_PARAMS
+    from cartpend_control.controller_config import NODE_PARAMS
     from cartpend_sim.model.params import PLANT_PARAMS
     from cartpend_sim.sim_core import SIM_PARAMS
 

@@ -15,21 +15,19 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-casadi = pytest.importorskip("casadi")
+from cartpend_sim.integrate.simulate import simulate
+from cartpend_sim.integrate.stepper import EndStops
+from cartpend_sim.model import dynamics as dyn
+from cartpend_sim.model.params import ParameterError, PlantParams
+
+from cartpend_control import registry
+from cartpend_control.planning.mintime import MinTimePlanner, solve_min_time, upright_ends
+from cartpend_control.planning.plan import TrajectoryOptimizationError
+from _support.controllers import build
+from _support.swingup_criterion import swing_up_counting_sqp_steps, swingup_time
 
 # IPOPT solves (the rest plan, re-plans): about 40 s in all on a quiet machine, minutes at a load of 15
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
-
-from cartpend_sim.integrate.simulate import simulate  # noqa: E402
-from cartpend_sim.integrate.stepper import EndStops  # noqa: E402
-from cartpend_sim.model import dynamics as dyn  # noqa: E402
-from cartpend_sim.model.params import ParameterError, PlantParams  # noqa: E402
-
-from cartpend_control import registry  # noqa: E402
-from cartpend_control.mintime import MinTimePlanner, solve_min_time, upright_ends  # noqa: E402
-from cartpend_control.replan import ReplanSwingup  # noqa: E402
-from cartpend_control.trajopt import TrajectoryOptimizationError  # noqa: E402
-from _support.swingup_criterion import swing_up_counting_sqp_steps, swingup_time  # noqa: E402
 
 LAB = PlantParams(
     cart_mass=1.2, link1_length=0.30, link1_mass=0.10, link1_com=0.15, link1_inertia=7.5e-4,
@@ -138,9 +136,9 @@ def rest_cache(tmp_path_factory):
 def ctrl(rest_cache):
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("CARTPEND_CACHE_DIR", str(rest_cache))
-        c = ReplanSwingup(LAB, {}, dt=DT, force_limit=FORCE, rail_length=RAIL)
+        c = build("replan_swingup", LAB, {}, dt=DT, force_limit=FORCE, rail_length=RAIL)
         assert not c.loaded_from_cache
-        again = ReplanSwingup(LAB, {}, dt=DT, force_limit=FORCE, rail_length=RAIL)
+        again = build("replan_swingup", LAB, {}, dt=DT, force_limit=FORCE, rail_length=RAIL)
         assert again.loaded_from_cache
         assert again.rest_solution.duration == c.rest_solution.duration
     return c
@@ -158,7 +156,7 @@ def test_registered_and_every_controller_has_the_realtime_hook():
         c = registry.make_controller(name, {}, LAB, dt=DT, force_limit=FORCE, rail_length=RAIL)
         assert c.set_realtime(True) is None          # the base class's no-op
     with pytest.raises(ParameterError, match="replan_swingup.nope"):
-        ReplanSwingup(LAB, {"replan_swingup.nope": 1}, dt=DT, force_limit=FORCE, rail_length=RAIL)
+        build("replan_swingup", LAB, {"replan_swingup.nope": 1}, dt=DT, force_limit=FORCE, rail_length=RAIL)
 
 
 def test_swing_up_from_rest_along_the_cached_minimum_time_plan(ctrl):
@@ -177,7 +175,7 @@ def test_swing_up_from_rest_along_the_cached_minimum_time_plan(ctrl):
 def test_the_time_varying_lqr_still_tracks_the_rest_plan(rest_cache, monkeypatch):
     """``tracker: tvlqr`` (the TVLQR along the rest plan, the tracker before nmpc_rti)."""
     monkeypatch.setenv("CARTPEND_CACHE_DIR", str(rest_cache))
-    c = ReplanSwingup(LAB, {"replan_swingup.tracker": "tvlqr"}, dt=DT, force_limit=FORCE,
+    c = build("replan_swingup", LAB, {"replan_swingup.tracker": "tvlqr"}, dt=DT, force_limit=FORCE,
                       rail_length=RAIL)
     assert c.loaded_from_cache and c.tracker is None
     T = c.rest_solution.duration
@@ -191,10 +189,9 @@ def test_nmpc_rti_tracks_the_minimum_time_rest_plan_within_the_force_limit(ctrl,
     """nmpc_rti with ``reference: mintime``: its nominal is replan_swingup's rest plan (the same
     TVLQR samples and cost-to-go), and on the nominal plant (RK4 1 kHz, end stops) it swings up
     along it (criterion: swingup_criterion.py) within the hard force bound, one SQP step a period."""
-    from cartpend_control.nmpc_rti import NMPCRTI
 
     monkeypatch.setenv("CARTPEND_CACHE_DIR", str(rest_cache))     # the rest plan ctrl solved
-    c = NMPCRTI(LAB, {"nmpc_rti.reference": "mintime", "nmpc_rti.compiled": False}, dt=DT,
+    c = build("nmpc_rti", LAB, {"nmpc_rti.reference": "mintime", "nmpc_rti.compiled": False}, dt=DT,
                 force_limit=FORCE, rail_length=RAIL)
     assert c.reference.loaded_from_cache
     assert np.array_equal(c.reference.plan.x, ctrl.rest_plan.x)
@@ -206,7 +203,7 @@ def test_nmpc_rti_tracks_the_minimum_time_rest_plan_within_the_force_limit(ctrl,
     assert c.status().phase == "balance" and c.solver_failures == 0
     assert set(steps[1:]) == {1}
     with pytest.raises(ParameterError, match="nmpc_rti.reference must be one of trajopt.*mintime"):
-        NMPCRTI(LAB, {"nmpc_rti.reference": "plan"}, dt=DT, force_limit=FORCE, rail_length=RAIL)
+        build("nmpc_rti", LAB, {"nmpc_rti.reference": "plan"}, dt=DT, force_limit=FORCE, rail_length=RAIL)
 
 
 #: a Monte Carlo plant that the design model loses near the force limit: arms 8 and 7 % long,
@@ -228,7 +225,7 @@ def test_identification_rescues_the_fast_swing_up_of_a_plant_with_long_arms(ctrl
     from cartpend_bringup.evaluate_run import closed_loop as delayed_loop
 
     monkeypatch.setenv("CARTPEND_CACHE_DIR", str(rest_cache))     # the rest plan ctrl solved
-    c = ReplanSwingup(LAB, {"nmpc_rti.latency": DT, "replan_swingup.identify": identify},
+    c = build("replan_swingup", LAB, {"nmpc_rti.latency": DT, "replan_swingup.identify": identify},
                       dt=DT, force_limit=FORCE, rail_length=RAIL)
     assert c.loaded_from_cache and c.tracker is not None
     x, f = delayed_loop(LONG_ARMS, c, 3.5, dt=DT, substeps=5, force_limit=FORCE, rail=RAIL, delay=1)
@@ -250,7 +247,7 @@ def test_the_loops_delay_need_not_be_declared(ctrl, rest_cache, monkeypatch):
     from cartpend_bringup.evaluate_run import closed_loop as delayed_loop
 
     monkeypatch.setenv("CARTPEND_CACHE_DIR", str(rest_cache))
-    c = ReplanSwingup(LAB, {}, dt=DT, force_limit=FORCE, rail_length=RAIL)
+    c = build("replan_swingup", LAB, {}, dt=DT, force_limit=FORCE, rail_length=RAIL)
     assert c.tracker.params["latency"] == 0.0 and c.tracker.latency == 0.0
     x, f = delayed_loop(LONG_ARMS, c, 3.5, dt=DT, substeps=5, force_limit=FORCE, rail=RAIL, delay=1)
     ts = swingup_time(np.arange(len(x)) * DT, x, hold=1.0)
@@ -275,7 +272,8 @@ def _realtime_loop(ctrl, plant, t_final, *, age=2e-4, compute=7e-4, transport=2e
     period it arrived in, plus ``extra_tick``).  Returns the states (one per tick) and the delay
     from each command's t_act (the time the core computed it for) to the tick it acted from."""
     from cartpend_sim.integrate.stepper import rk4_step
-    from cartpend_control.controller_core import ControllerCore, CoreConfig
+    from cartpend_control.controller_core import ControllerCore
+    from cartpend_control.controller_config import CoreConfig
 
     stops = EndStops.for_plant(plant, RAIL)
     now = [0.0]
@@ -312,7 +310,7 @@ def test_the_realtime_path_identifies_the_plant_and_what_is_left_of_the_delay(ct
     compensation leaves (the plant applies a command at its next physics tick, plus one; or, as
     the simulator node, at the end of the 2 ms period it arrived in, from that period's start)."""
     monkeypatch.setenv("CARTPEND_CACHE_DIR", str(rest_cache))
-    c = ReplanSwingup(LAB, {}, dt=DT, force_limit=FORCE, rail_length=RAIL)
+    c = build("replan_swingup", LAB, {}, dt=DT, force_limit=FORCE, rail_length=RAIL)
     xs, delays = _realtime_loop(c, LONG_ARMS, 2.5, burst=burst)
     ts = swingup_time(np.arange(len(xs)) * 1e-3, xs, hold=1.0)
     assert ts <= c.rest_solution.duration + 0.05 and c.plans == []      # measured 0.807 s
@@ -403,27 +401,28 @@ def test_realtime_mode_never_waits_for_the_planner(ctrl, mid_swing, monkeypatch)
     budget is the time after which its plan could only be dropped.  (In real time the worker is a
     process; here a thread stands in for it, gated by the test.)"""
     import concurrent.futures
-    from cartpend_control import replan
 
     gate = threading.Event()
     budgets = []
-
-    def gated_worker(spec, x_start, budget=None):
-        if x_start is None:
-            return ("ready", None, None, 0.0)
-        gate.wait(120.0)
-        sol, plan, _ = ctrl._work(np.asarray(x_start, dtype=float))
-        return ("ok", sol, plan, 0.4)                 # the solve time it reports: 0.4 s
-
     pool = concurrent.futures.ThreadPoolExecutor(max_workers=1)
-    monkeypatch.setattr(replan, "_worker_solve", gated_worker)
 
-    class Pool:                                       # records each request's budget as it is made
-        def submit(self, fn, spec, x_start, budget=None):
+    class GatedWorker:
+        """Stands in for the planner process: records each request's budget and solves once the
+        gate opens, reporting a solve time of 0.4 s."""
+
+        def set_realtime(self, flag, priority=0):
+            return ""
+
+        def submit(self, x_start, budget=None):
             budgets.append(budget)
-            return pool.submit(fn, spec, x_start, budget)
 
-    monkeypatch.setattr(ctrl, "_process_pool", Pool)
+            def work():
+                gate.wait(120.0)
+                sol, plan, _ = ctrl.replanner.plan_from(np.asarray(x_start, dtype=float))
+                return sol, plan, 0.4
+            return pool.submit(work)
+
+    monkeypatch.setattr(ctrl, "worker", GatedWorker())
     late_drop = ctrl.params["late_drop"]
     try:
         ctrl.set_realtime(True)
@@ -443,8 +442,7 @@ def test_realtime_mode_never_waits_for_the_planner(ctrl, mid_swing, monkeypatch)
             # in real time the hold damps the arms while a plan is awaited (hold_law auto)
             assert ctrl._damping
             gate.set()
-            fut = ctrl._future
-            getattr(fut, "_future", fut).result(timeout=300.0)   # synchronisation, not a timing assertion
+            ctrl._future.result(timeout=300.0)        # synchronisation, not a timing assertion
             ctrl(k_ready * DT, x)
             rec = ctrl.plans[-1]
             assert rec.adopt_at == pytest.approx(n_rt * DT)
@@ -468,7 +466,7 @@ def test_a_realtime_replan_stops_trying_once_its_budget_is_spent(ctrl, mid_swing
     """In real time the worker gets the wall time after which its plan could only be dropped: with
     that budget spent no try starts, the failure says so, and it reports the time it took."""
     with pytest.raises(TrajectoryOptimizationError, match="budget 0.000 s spent") as info:
-        ctrl._work(mid_swing, 0.0)
+        ctrl.replanner.plan_from(mid_swing, 0.0)
     assert info.value.status == "no_convergence" and info.value.wall >= 0.0
 
 
@@ -476,9 +474,9 @@ def test_the_damping_hold_brings_swinging_arms_to_where_the_rest_plan_starts():
     """The hold (the LQR about hanging, within hold_force) is a damper: from arms swinging 1.2 rad
     at both joints on the nominal plant, the arms' energy falls and the state enters rest_entry
     (where the cached rest plan starts, no solve needed) within 6 s, the force within its bound."""
-    from cartpend_control.design import pendulum_energy
+    from cartpend_control.design.energy import pendulum_energy
     from cartpend_sim.integrate.stepper import rk4_step
-    ctrl = ReplanSwingup(LAB, {"replan_swingup.hold_law": "damp"}, dt=DT, force_limit=FORCE, rail_length=RAIL)
+    ctrl = build("replan_swingup", LAB, {"replan_swingup.hold_law": "damp"}, dt=DT, force_limit=FORCE, rail_length=RAIL)
     x0 = np.array([0.1, 1.2, -1.2, 0.0, 0.0, 0.0])
     assert not ctrl.predicted_catch(x0) and not ctrl._at_rest(x0)
     e_rest = float(pendulum_energy(LAB, np.zeros(6)))
@@ -531,7 +529,7 @@ def test_rest_plan_at_16_newtons_is_found_is_slower_than_the_20_newton_limit_and
     bound: at 16 N and +-0.4 m the swing-up cannot be faster than T_min at 20 N on the whole rail
     (1.106 s, the issue's independent figure; test_minimum_time_* assert the planner's 1.107 s)."""
     monkeypatch.setenv("CARTPEND_CACHE_DIR", str(tmp_path))
-    c = ReplanSwingup(LAB, {"replan_swingup.force_fraction": 0.4, "replan_swingup.rest_rollouts": 0},
+    c = build("replan_swingup", LAB, {"replan_swingup.force_fraction": 0.4, "replan_swingup.rest_rollouts": 0},
                       dt=DT, force_limit=FORCE, rail_length=RAIL)
     sol, rep = c.rest_solution, c.rest_solution.settings["report"]
     assert rep["force_bound"] == pytest.approx(16.0) and rep["rail_bound"] == pytest.approx(0.4)

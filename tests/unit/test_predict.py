@@ -16,7 +16,7 @@ from cartpend_sim.model import dynamics as dyn
 from cartpend_sim.model import fast
 from cartpend_sim.model.params import PlantParams
 
-from cartpend_control.predict import Predictor, predict_state
+from cartpend_control.estimation.predict import Predictor, predict_state
 
 LAB = load_preset("lab")[0]
 X_SWING = np.array([0.05, 2.5, -0.8, 0.3, 1.0, -2.0])      # a fast swinging state

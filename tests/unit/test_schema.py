@@ -88,7 +88,7 @@ def test_parse_number_list():
 
 def test_one_entry_type_for_every_table_and_descriptions_carry_unit_rule_and_start_up_only():
     from cartpend_control import base, registry
-    from cartpend_control.controller_core import NODE_PARAMS
+    from cartpend_control.controller_config import NODE_PARAMS
     from cartpend_sim.model.params import PLANT_PARAMS
     from cartpend_sim.sim_core import SIM_PARAMS
 
@@ -108,7 +108,7 @@ def test_one_entry_type_for_every_table_and_descriptions_carry_unit_rule_and_sta
 def test_the_same_check_offline_in_the_simulator_config_and_in_the_controllers(tmp_path):
     """One validator: a value refused by the schema is refused with the same words by SimConfig, by the
     offline loader's plant and by a controller's parameters."""
-    from cartpend_control.lqr import LQRUpright
+    from cartpend_control.controllers.lqr import LQRUpright
     from cartpend_sim.model.params import PLANT_PARAMS, PlantParams
     from cartpend_sim.sim_core import SIM_PARAMS, ConfigError, SimConfig
 
@@ -127,7 +127,7 @@ def test_the_same_check_offline_in_the_simulator_config_and_in_the_controllers(t
 
 def test_overlay_preset_loads_after_its_base_and_every_section_names_known_parameters():
     from cartpend_bringup import presets
-    from cartpend_control.controller_core import NODE_PARAMS
+    from cartpend_control.controller_config import NODE_PARAMS
     from cartpend_sim.model.params import PLANT_PARAMS, load_ros_params
     from cartpend_sim.sim_core import SIM_PARAMS
 

@@ -244,7 +244,6 @@ def test_controller_library_missing_is_reported(monkeypatch, capsys):
 
 
 def test_plot_writes_a_png(tmp_path, capsys):
-    pytest.importorskip("matplotlib")
     png = tmp_path / "states.png"
     code, _, err = run(["--t-final", "1", "--force", "step:value=50,time=0.2", "--plot", str(png)], capsys)
     assert code == 0, err

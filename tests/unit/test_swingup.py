@@ -14,15 +14,17 @@ import pytest
 
 from cartpend_bringup.presets import load_preset
 from cartpend_sim.integrate.simulate import simulate
-from cartpend_sim.integrate.stepper import EndStops
+from cartpend_sim.integrate.stepper import EndStops, rk4_step
 from cartpend_sim.model import dynamics as dyn
+from cartpend_sim.model.angles import wrap_angle
 from cartpend_sim.model.params import ParameterError
 
-from cartpend_control.base import wrap_angle
-from cartpend_control.design import estimate_roa_level, pendulum_energy, sample_ellipsoid, upright_energy
+from cartpend_control.design.energy import pendulum_energy, upright_energy
+from cartpend_control.design.roa import estimate_roa_level, sample_ellipsoid
 from cartpend_control.registry import make_controller
-from cartpend_control.swingup import EnergySwingup
-from _support.swingup_criterion import swingup_time  # noqa: E402
+from cartpend_control.controllers.energy_swingup import EnergySwingup
+from _support.controllers import build
+from _support.swingup_criterion import swingup_time
 
 LAB = load_preset("lab")[0]
 RAIL, FLIM, DT = 1.0, 40.0, 0.005
@@ -34,7 +36,7 @@ DELTA_E = 2.0 * LAB.gravity * (LAB.mass.P1 + LAB.mass.P2)   # E_up - E_down, J
 
 @pytest.fixture(scope="module")
 def ctrl():
-    return EnergySwingup(LAB, FAST, dt=DT, force_limit=FLIM, rail_length=RAIL)
+    return build("energy_swingup", LAB, FAST, dt=DT, force_limit=FLIM, rail_length=RAIL)
 
 
 def closed_loop(c, x0, t_final):
@@ -75,7 +77,7 @@ NO_CATCH = {**FAST, "energy_swingup.catch_scale": 1e-12, "energy_swingup.catch_h
 
 def test_energy_law_pumps_to_the_upright_energy_within_the_limits():
     """The Astrom-Furuta energy term alone (no elbow damping) regulates E_p to the upright energy."""
-    c = EnergySwingup(LAB, {**NO_CATCH, "energy_swingup.elbow_damping": 0.0}, dt=DT, force_limit=FLIM,
+    c = build("energy_swingup", LAB, {**NO_CATCH, "energy_swingup.elbow_damping": 0.0}, dt=DT, force_limit=FLIM,
                       rail_length=RAIL)
     tr = closed_loop(c, np.zeros(6), 6.0)
     err = pendulum_energy(LAB, tr.x) - upright_energy(LAB)
@@ -104,6 +106,21 @@ def test_swings_up_and_balances_from_hanging_at_rest(ctrl):
     assert abs(tr.x[-1, 0]) < 0.05
 
 
+def _numpy_catch_rollout(x0, K, steps, half):
+    """The predicted catch test on the numpy model (stepper.rk4_step): the saturated discrete LQR at
+    DT, two RK4 steps a period, the cart within +-half, ending within 0.02 rad and 0.5 rad/s of upright."""
+    x = np.array(x0, dtype=float)
+    for _ in range(steps):
+        e = np.array([x[0], wrap_angle(x[1] - np.pi), wrap_angle(x[2]), x[3], x[4], x[5]])
+        u = float(np.clip(-K @ e, -FLIM, FLIM))
+        for _ in range(2):
+            x = rk4_step(LAB, x, u, DT / 2)
+        if not (abs(x[0]) <= half and np.all(np.isfinite(x))):
+            return False
+    return bool(abs(wrap_angle(x[1] - np.pi)) < 0.02 and abs(wrap_angle(x[2])) < 0.02
+                and abs(x[4]) < 0.5 and abs(x[5]) < 0.5)
+
+
 def test_predicted_catch_test_against_independent_simulations(ctrl):
     """States outside the ellipsoid (V = 3 c): the predicted test accepts some and rejects
     others; every accepted state is balanced by the LQR law in the project's simulator (1 kHz RK4,
@@ -125,16 +142,12 @@ def test_predicted_catch_test_against_independent_simulations(ctrl):
                       force_limit=FLIM, method="rk4", dt=0.001, end_stops=STOPS)
         assert np.abs(tr.x[:, 0]).max() < RAIL / 2
         assert np.abs(wrap_angle(tr.x[-1, 1] - np.pi)) < 0.05 and np.abs(tr.x[-1, 2]) < 0.05
-    # the compiled test agrees with the numpy reference implementation (the fallback without numba)
-    from cartpend_control import swingup as sw
-    from cartpend_sim.integrate.stepper import rk4_step
+    # the compiled test agrees with the same rollout written here on the numpy model
     pairs = list(zip(de, verdicts))
     for d, ok in [q for q in pairs if q[1]][:4] + [q for q in pairs if not q[1]][:4]:
-        ref = sw._lqr_rollout_py(lambda xx, u, h: rk4_step(LAB, xx, u, h), ctrl.lqr.x_eq + d, K, DT, 2,
-                                 ctrl._predict_steps, FLIM, ctrl.predict_half_rail, 0.0, 0)
-        assert ref == ok
+        assert _numpy_catch_rollout(ctrl.lqr.x_eq + d, K, ctrl.catch_steps, ctrl.predict_half_rail) == ok
     # disabled: never predicts
-    off = EnergySwingup(LAB, {**FAST, "energy_swingup.catch_horizon": 0.0}, dt=DT, force_limit=FLIM,
+    off = build("energy_swingup", LAB, {**FAST, "energy_swingup.catch_horizon": 0.0}, dt=DT, force_limit=FLIM,
                         rail_length=RAIL)
     assert not any(off.predicted_catch(off.lqr.x_eq + d) for d in de)
 
@@ -143,7 +156,7 @@ def test_commanded_acceleration_is_realised_by_the_force():
     """In the swing-up phase the force is the collocated PFL of the law's acceleration, clipped only
     where the force limit binds: the plant's forward dynamics return that acceleration."""
     flim = 10.3  # about the median requested force over these states: binds for some
-    c = EnergySwingup(LAB, FAST, dt=DT, force_limit=flim, rail_length=RAIL)
+    c = build("energy_swingup", LAB, FAST, dt=DT, force_limit=flim, rail_length=RAIL)
     rng = np.random.default_rng(7)
     clipped = free = 0
     for x in rng.uniform([-0.3, -3, -3, -1, -8, -8], [0.3, 3, 3, 1, 8, 8], size=(100, 6)):
@@ -164,7 +177,7 @@ def test_commanded_acceleration_is_realised_by_the_force():
 def test_hybrid_switch_catches_and_falls_back_with_hysteresis():
     """The ellipsoid part of the switch (predicted test off): catch inside c_in, keep balancing
     between c_in and c_out, fall back after fallback_steps periods beyond c_out."""
-    ctrl = EnergySwingup(LAB, {**FAST, "energy_swingup.catch_horizon": 0.0,
+    ctrl = build("energy_swingup", LAB, {**FAST, "energy_swingup.catch_horizon": 0.0,
                                "energy_swingup.fallback_steps": 3},
                          dt=DT, force_limit=FLIM, rail_length=RAIL)
     S = ctrl.lqr.S[:6, :6]
@@ -212,13 +225,13 @@ def test_registry_and_parameters():
     c = make_controller("energy_swingup", FAST, LAB, dt=DT, force_limit=FLIM, rail_length=RAIL)
     assert isinstance(c, EnergySwingup)
     with pytest.raises(ParameterError, match="energy_swingup.gain.*valid names.*energy_swingup.accel_max"):
-        EnergySwingup(LAB, {**FAST, "energy_swingup.gain": 1.0}, dt=DT, force_limit=FLIM)
+        build("energy_swingup", LAB, {**FAST, "energy_swingup.gain": 1.0}, dt=DT, force_limit=FLIM)
     with pytest.raises(ParameterError, match="energy_swingup.fallback_scale must be .*>= 1"):
-        EnergySwingup(LAB, {**FAST, "energy_swingup.fallback_scale": 0.5}, dt=DT, force_limit=FLIM)
+        build("energy_swingup", LAB, {**FAST, "energy_swingup.fallback_scale": 0.5}, dt=DT, force_limit=FLIM)
     with pytest.raises(ParameterError, match="energy_swingup.catch_delay"):
-        EnergySwingup(LAB, {**FAST, "energy_swingup.catch_delay": 2}, dt=DT, force_limit=FLIM)
+        build("energy_swingup", LAB, {**FAST, "energy_swingup.catch_delay": 2}, dt=DT, force_limit=FLIM)
     with pytest.raises(ParameterError, match="energy_swingup.catch_horizon"):
-        EnergySwingup(LAB, {**FAST, "energy_swingup.catch_horizon": -1.0}, dt=DT, force_limit=FLIM)
+        build("energy_swingup", LAB, {**FAST, "energy_swingup.catch_horizon": -1.0}, dt=DT, force_limit=FLIM)
     # the catching LQR reads lqr_upright.* from the same mapping
     with pytest.raises(ParameterError, match="lqr_upright.r"):
-        EnergySwingup(LAB, {**FAST, "lqr_upright.r": -1.0}, dt=DT, force_limit=FLIM)
+        build("energy_swingup", LAB, {**FAST, "lqr_upright.r": -1.0}, dt=DT, force_limit=FLIM)

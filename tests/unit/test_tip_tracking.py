@@ -18,7 +18,7 @@ from cartpend_sim.integrate.stepper import EndStops
 from cartpend_sim.model.kinematics import tip_jacobian, tip_position
 from cartpend_sim.model.params import ParameterError
 
-from cartpend_control.tip_tracking import TipTracking, path_point
+from cartpend_control.controllers.tip_tracking import TipTracking, path_point
 
 LAB = load_preset("lab")[0]
 RAIL, FORCE, DT = 1.0, 40.0, 0.005

@@ -14,19 +14,22 @@ import pytest
 import scipy.linalg
 from scipy.integrate import solve_ivp
 
-casadi = pytest.importorskip("casadi")
+from cartpend_sim.integrate.simulate import simulate
+from cartpend_sim.integrate.stepper import EndStops
+from cartpend_sim.model import dynamics as dyn
+from cartpend_sim.model.angles import state_error
+from cartpend_sim.model.linearize import linearize
+from cartpend_sim.model.params import PlantParams
 
-from cartpend_sim.integrate.simulate import simulate  # noqa: E402
-from cartpend_sim.integrate.stepper import EndStops  # noqa: E402
-from cartpend_sim.model import dynamics as dyn  # noqa: E402
-from cartpend_sim.model.linearize import linearize  # noqa: E402
-from cartpend_sim.model.params import PlantParams  # noqa: E402
-
-from cartpend_control import trajopt  # noqa: E402
-from cartpend_control.trajopt import (  # noqa: E402
-    TrajectoryOptimizationError, TrajoptSwingup, casadi_model, solve_count, solve_swingup)
-from cartpend_control.tvlqr import dlqr, state_error, tvlqr, zoh_discretize  # noqa: E402
-from _support.swingup_criterion import swingup_time  # noqa: E402
+from cartpend_control.design.lti import c2d_zoh, dlqr
+from cartpend_control.design.tvlqr import tvlqr
+from cartpend_control.numerics.cache import cache_key
+from cartpend_control.numerics.casadi_model import casadi_model
+from cartpend_control.planning.collocation import solve_count, solve_swingup
+from cartpend_control.planning.plan import TrajectoryOptimizationError
+from cartpend_control.planning.references import TRAJOPT_CODE, TRAJOPT_SOLVE_SETTINGS
+from _support.controllers import build
+from _support.swingup_criterion import swingup_time
 
 LAB = PlantParams(
     cart_mass=1.2, link1_length=0.30, link1_mass=0.10, link1_com=0.15, link1_inertia=7.5e-4,
@@ -51,7 +54,7 @@ def cache_env(tmp_path_factory):
 def ctrl(cache_env):
     """The default trajopt_swingup on lab, solved once (fresh cache) for the whole module."""
     before = solve_count()
-    c = TrajoptSwingup(LAB, {}, dt=DT, force_limit=FORCE, rail_length=RAIL)
+    c = build("trajopt_swingup", LAB, {}, dt=DT, force_limit=FORCE, rail_length=RAIL)
     assert not c.loaded_from_cache
     assert solve_count() > before
     return c
@@ -144,7 +147,7 @@ def test_nominal_is_a_solution_of_the_model(ctrl):
 def test_zoh_discretize_matches_integration():
     A, B = linearize(LAB, [0.1, 2.0, -0.3, 0.5, 1.0, -2.0], 3.0)
     dt = 0.005
-    Ad, Bd = zoh_discretize(A, B, dt)
+    Ad, Bd = c2d_zoh(A, B, dt)
     np.testing.assert_allclose(Ad, scipy.linalg.expm(A * dt), rtol=1e-12, atol=1e-14)
     # Bd = int_0^dt e^{A s} ds B: integrate Phi' = A Phi and Gamma' = Phi B
     sol = solve_ivp(lambda t, z: np.r_[(A @ z[:36].reshape(6, 6)).ravel(),
@@ -155,7 +158,7 @@ def test_zoh_discretize_matches_integration():
 
 def test_dlqr_solves_the_riccati_equation_and_stabilises():
     A, B = linearize(LAB, [0, math.pi, 0, 0, 0, 0], 0.0)
-    Ad, Bd = zoh_discretize(A, B, DT)
+    Ad, Bd = c2d_zoh(A, B, DT)
     Q, R = np.diag([500, 3000, 3000, 10, 1, 1.0]), np.array([[0.03]])
     K, P, E = dlqr(Ad, Bd, Q, R)
     residual = Ad.T @ P @ Ad - P - Ad.T @ P @ Bd @ np.linalg.solve(R + Bd.T @ P @ Bd, Bd.T @ P @ Ad) + Q
@@ -207,8 +210,8 @@ def test_phases_and_fault(ctrl):
     assert ctrl.status().phase == "swingup"
     # with recovery: latch, an arm 1.2 rad away from the nominal (max_deviation 1 rad): fault, zero
     # force, latched until reset
-    latch = TrajoptSwingup(LAB, {"trajopt_swingup.recovery": "latch"}, dt=DT, force_limit=FORCE,
-                           rail_length=RAIL)
+    latch = build("trajopt_swingup", LAB, {"trajopt_swingup.recovery": "latch"}, dt=DT, force_limit=FORCE,
+                       rail_length=RAIL)
     assert latch.loaded_from_cache               # the recovery setting is not part of the plan
     latch.reset(0.0, np.zeros(6))
     assert latch(0.1, np.array([0.0, 1.2, 0.0, 0.0, 0.0, 0.0]) + latch.plan.x[20]) == 0.0
@@ -229,7 +232,7 @@ def test_a_swing_up_that_cannot_continue_recovers_and_balances(ctrl, case):
     hand over to replan_swingup, which plans from the state, swings up and balances: upright for the
     last 2 s, within the rail and the force limit, never phase fault (lab, RK4 1 kHz with the end
     stops, 200 Hz)."""
-    c = TrajoptSwingup(LAB, {}, dt=DT, force_limit=FORCE, rail_length=RAIL)
+    c = build("trajopt_swingup", LAB, {}, dt=DT, force_limit=FORCE, rail_length=RAIL)
     phases, messages = [], []
     t0 = [0.0]
 
@@ -269,26 +272,26 @@ def test_cache_round_trip(ctrl, cache_env):
     assert ctrl.cache_path.exists()
     assert not any(p.name.endswith(".tmp") for p in cache_env.iterdir())   # written atomically
     before = solve_count()
-    again = TrajoptSwingup(LAB, {}, dt=DT, force_limit=FORCE, rail_length=RAIL)
+    again = build("trajopt_swingup", LAB, {}, dt=DT, force_limit=FORCE, rail_length=RAIL)
     assert again.loaded_from_cache
     assert solve_count() == before
     np.testing.assert_array_equal(again.solution.x, ctrl.solution.x)
     np.testing.assert_array_equal(again.plan.K, ctrl.plan.K)
     # anything the trajectory depends on changes the key
-    solve = {n: ctrl.params[n] for n in trajopt._SOLVE_PARAMS}
-    key = trajopt.cache_key(LAB, FORCE, RAIL, DT, solve)
+    solve = {n: ctrl.params[n] for n in TRAJOPT_SOLVE_SETTINGS}
+    key = cache_key(TRAJOPT_CODE, LAB, FORCE, RAIL, DT, solve)
     assert again.cache_path.name == f"trajopt_swingup-{key[:32]}.npz"
-    assert trajopt.cache_key(LAB.replace(cart_mass=1.3), FORCE, RAIL, DT, solve) != key
-    assert trajopt.cache_key(LAB, 41.0, RAIL, DT, solve) != key
-    assert trajopt.cache_key(LAB, FORCE, 1.1, DT, solve) != key
-    assert trajopt.cache_key(LAB, FORCE, RAIL, 0.01, solve) != key
+    assert cache_key(TRAJOPT_CODE, LAB.replace(cart_mass=1.3), FORCE, RAIL, DT, solve) != key
+    assert cache_key(TRAJOPT_CODE, LAB, 41.0, RAIL, DT, solve) != key
+    assert cache_key(TRAJOPT_CODE, LAB, FORCE, 1.1, DT, solve) != key
+    assert cache_key(TRAJOPT_CODE, LAB, FORCE, RAIL, 0.01, solve) != key
     for name, value in (("horizon", 2.1), ("intervals", 81), ("objective", "time"),
                         ("force_fraction", 0.7), ("rail_margin", 0.05)):
-        assert trajopt.cache_key(LAB, FORCE, RAIL, DT, {**solve, name: value}) != key
+        assert cache_key(TRAJOPT_CODE, LAB, FORCE, RAIL, DT, {**solve, name: value}) != key
     # new TVLQR weights reuse the stored trajectory (the gains are recomputed)
     before = solve_count()
-    reweighted = TrajoptSwingup(LAB, {"trajopt_swingup.r": 0.1}, dt=DT, force_limit=FORCE,
-                                rail_length=RAIL)
+    reweighted = build("trajopt_swingup", LAB, {"trajopt_swingup.r": 0.1}, dt=DT, force_limit=FORCE,
+                       rail_length=RAIL)
     assert reweighted.loaded_from_cache and solve_count() == before
     assert not np.allclose(reweighted.plan.K, ctrl.plan.K)
 
@@ -297,9 +300,9 @@ def test_cache_disabled_and_corrupt_file(cache_env, ctrl):
     # a corrupt cache file is not trusted: it is solved again and rewritten
     ctrl.cache_path.write_bytes(b"not an npz")
     before = solve_count()
-    c = TrajoptSwingup(LAB, {}, dt=DT, force_limit=FORCE, rail_length=RAIL)
+    c = build("trajopt_swingup", LAB, {}, dt=DT, force_limit=FORCE, rail_length=RAIL)
     assert not c.loaded_from_cache and solve_count() > before
-    assert TrajoptSwingup(LAB, {}, dt=DT, force_limit=FORCE, rail_length=RAIL).loaded_from_cache
+    assert build("trajopt_swingup", LAB, {}, dt=DT, force_limit=FORCE, rail_length=RAIL).loaded_from_cache
 
 
 # ---- failure is an error --------------------------------------------------------------------------
@@ -313,7 +316,7 @@ def test_infeasible_problem_raises(cache_env):
     """
     files = set(cache_env.iterdir())
     with pytest.raises(TrajectoryOptimizationError) as info:
-        TrajoptSwingup(LAB, {"trajopt_swingup.horizon": 1.0}, dt=DT, force_limit=0.5,
+        build("trajopt_swingup", LAB, {"trajopt_swingup.horizon": 1.0}, dt=DT, force_limit=0.5,
                        rail_length=RAIL)
     err = info.value
     assert err.status and err.status in str(err)
@@ -323,9 +326,9 @@ def test_infeasible_problem_raises(cache_env):
 
 def test_invalid_parameters_are_rejected():
     with pytest.raises(ValueError, match="trajopt_swingup.objective"):
-        TrajoptSwingup(LAB, {"trajopt_swingup.objective": "fast"}, dt=DT, force_limit=FORCE)
+        build("trajopt_swingup", LAB, {"trajopt_swingup.objective": "fast"}, dt=DT, force_limit=FORCE)
     with pytest.raises(ValueError, match="valid names"):
-        TrajoptSwingup(LAB, {"trajopt_swingup.horizn": 2.0}, dt=DT, force_limit=FORCE)
+        build("trajopt_swingup", LAB, {"trajopt_swingup.horizn": 2.0}, dt=DT, force_limit=FORCE)
     with pytest.raises(ValueError, match="rail_margin"):
         solve_swingup(LAB, force_limit=FORCE, rail_length=0.2, rail_margin=0.1)
 

@@ -328,23 +328,20 @@ def run_batch(c: dict, ctl: dict, specs: list, t_min: float | None = None) -> li
 # ---- minimum time (helper C's planner, when it is there) ------------------------------------------
 
 def minimum_time(c: dict, log=None) -> float | None:
-    """The rig's minimum swing-up time T_min (s) from hanging at rest: cartpend_control.mintime's
-    planner (``solve_min_time``) on the nominal plant, force limit and rail; cached in the trajopt
-    cache directory (``CARTPEND_CACHE_DIR``). None (the t_min_ratio column stays empty) when the
-    campaign does not start from hanging at rest (a ratio would mean nothing), when the planner is
-    not importable or when it finds no plan."""
+    """The rig's minimum swing-up time T_min (s) from hanging at rest: cartpend_control.planning.mintime's
+    planner (``solve_min_time``) on the nominal plant, force limit and rail; cached in the cache
+    directory (``CARTPEND_CACHE_DIR``). None (the t_min_ratio column stays empty) when the campaign
+    does not start from hanging at rest (a ratio would mean nothing) or when the planner finds no
+    plan."""
     import hashlib
-    import importlib
 
     init = c["initial"]
     if "cycle" in init or any(init["centre"]) or any(init.get("half_width", [0.0] * 6)):
         return None
-    try:
-        mintime = importlib.import_module("cartpend_control.mintime")
-        solve = mintime.solve_min_time
-        from cartpend_control.trajopt import cache_dir
-    except (ImportError, AttributeError):
-        return None
+    from cartpend_control.numerics.cache import cache_dir
+    from cartpend_control.planning import mintime
+
+    solve = mintime.solve_min_time
     nominal = _nominal(c)
     try:        # a planner that changed gives another T_min: its source is part of the key
         source = hashlib.sha256(pathlib.Path(mintime.__file__).read_bytes()).hexdigest()

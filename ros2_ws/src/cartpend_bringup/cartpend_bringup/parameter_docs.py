@@ -45,8 +45,8 @@ q1 within `+-rail_length / 2`; `max_realtime_factor` 0 or at least 0.01.  The pl
 def render() -> str:
     """The text of docs/parameters.md."""
     from cartpend_control import registry
-    from cartpend_control.estimator import StateEstimator
-    from cartpend_control.controller_core import NODE_PARAMS
+    from cartpend_control.estimation.estimator import StateEstimator
+    from cartpend_control.controller_config import NODE_PARAMS
     from cartpend_sim.model.params import PLANT_PARAMS
     from cartpend_sim.schema import markdown_table
     from cartpend_sim.sim_core import SIM_PARAMS

@@ -5,7 +5,7 @@
                   [--no-elbow-turns] [--intervals N] [--effort-weight W] [--rollouts R]
                   [--csv OUT] [--plot OUT.png]
 
-The planner is :mod:`cartpend_control.mintime` (docs/planner.md): free final time, the force
+The planner is :mod:`cartpend_control.planning.mintime` (docs/planner.md): free final time, the force
 bound force_fraction x force_limit, the rail bound rail_length / 2 - rail_margin, any end
 equivalent to upright at rest (the elbow may end a turn round unless --no-elbow-turns).  It
 prints T, the end, the bounds and margins used, the peaks and every IPOPT try.  ``--csv``
@@ -99,8 +99,8 @@ def main(argv=None) -> int:
         if not np.all(np.isfinite(x0)):
             raise UsageError("--x0 must be six finite numbers")
         plant, force_limit, rail = _setup(args)
-        from cartpend_control.mintime import MinTimePlanner, upright_ends
-        from cartpend_control.trajopt import TrajectoryOptimizationError
+        from cartpend_control.planning.mintime import MinTimePlanner, upright_ends
+        from cartpend_control.planning.plan import TrajectoryOptimizationError
         planner = MinTimePlanner(plant, force_limit=force_limit, intervals=args.intervals,
                                  effort_weight=args.effort_weight)
         ends = upright_ends(x0, elbow_turns=not args.no_elbow_turns)

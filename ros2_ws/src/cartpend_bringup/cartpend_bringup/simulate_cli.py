@@ -211,7 +211,7 @@ def _fastest_mode(plant) -> float:
 
 def _check_work(args, plant, control_period: Optional[float]) -> None:
     """Refuse, before integrating, a run beyond --max-rows or (by a lower bound on its steps) --max-steps."""
-    from cartpend_sim.integrate.simulate import DEFAULT_METHOD, DEFAULT_RK4_STEP, _method, damping_step_cap
+    from cartpend_sim.integrate.simulate import DEFAULT_METHOD, DEFAULT_RK4_STEP, damping_step_cap, method_name
 
     T, DT = args.t_final, args.dt_out
     if DT > T:
@@ -220,7 +220,7 @@ def _check_work(args, plant, control_period: Optional[float]) -> None:
     if rows > args.max_rows:
         raise UsageError(f"--t-final {T:g} s / --dt-out {DT:g} s gives {rows:.4g} output rows, more than "
                          f"--max-rows {args.max_rows}; use a larger --dt-out or raise --max-rows")
-    name = _method(args.method)
+    name = method_name(args.method)
     if name is None and args.dt is not None and args.rtol is None and args.atol is None:
         name = "rk4"
     fastest = _fastest_mode(plant)
@@ -318,7 +318,7 @@ def _make_controller(name: str, flat: dict, plant, *, dt: float, force_limit: fl
 
 def run(args) -> int:
     from cartpend_sim.integrate.signals import parse_force_spec
-    from cartpend_sim.integrate.simulate import _method, simulate
+    from cartpend_sim.integrate.simulate import method_name, simulate
     from cartpend_sim.integrate.stepper import EndStops
     from cartpend_sim.model import dynamics as dyn
     from cartpend_sim.model.params import PlantParams
@@ -341,7 +341,7 @@ def run(args) -> int:
     force_limit = _checked(sim, "force_limit", SIM_PARAMS)
     if args.controller is not None:
         try:
-            from cartpend_control.controller_core import NODE_PARAMS
+            from cartpend_control.controller_config import NODE_PARAMS
         except Exception as exc:
             raise UsageError(f"controller {args.controller} is not available: {type(exc).__name__}: {exc}") from None
         rate = _checked(ctl, "control_rate", NODE_PARAMS)
@@ -357,7 +357,7 @@ def run(args) -> int:
     _check_work(args, plant, control_period)
     budget = None
     if controller is None:
-        name = _method(args.method)
+        name = method_name(args.method)
         if name != "rk4" and not (name is None and args.dt is not None):
             # adaptive open loop: count the right-hand-side evaluations (0 N is the same right-hand side)
             # (simulate() also evaluates it once at every output row, for the force column)

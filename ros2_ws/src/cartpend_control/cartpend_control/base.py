@@ -37,7 +37,7 @@ from typing import Any, ClassVar, Mapping
 import numpy as np
 
 from cartpend_sim.model.params import ParameterError, PlantParams
-from cartpend_sim.schema import Param, validate
+from cartpend_sim.schema import Param, positive, validate
 
 __all__ = [
     "Controller",
@@ -46,7 +46,7 @@ __all__ = [
     "ParameterError",
     "PHASES",
     "parse_params",
-    "wrap_angle",
+    "rail_danger",
 ]
 
 #: phases a controller may report (controller-specific subsets)
@@ -113,15 +113,6 @@ def rail_danger(x, rail_half: float, rail_guard: float, accel_max: float, tracki
     return ""
 
 
-def wrap_angle(a):
-    """Wrap angle(s) a (rad) into [-pi, pi)."""
-    return (np.asarray(a, dtype=float) + np.pi) % (2.0 * np.pi) - np.pi
-
-
-def _check_positive(name: str, value, unit: str) -> float:
-    return Param(1.0, unit, "", low=0.0, low_open=True).check(name, value)
-
-
 class Controller(abc.ABC):
     """Base class of every cartpend controller.
 
@@ -156,10 +147,10 @@ class Controller(abc.ABC):
         if not isinstance(plant, PlantParams):
             raise TypeError(f"plant must be a PlantParams, got {type(plant).__name__}")
         self.plant = plant
-        self.dt = _check_positive("dt (control period)", dt, "s")
-        self.force_limit = _check_positive("force_limit", force_limit, "N")
+        self.dt = positive("dt (control period)", dt, "s")
+        self.force_limit = positive("force_limit", force_limit, "N")
         self.rail_length = None if rail_length is None else \
-            _check_positive("rail_length", rail_length, "m")
+            positive("rail_length", rail_length, "m")
         self.params = parse_params(self.name, self.PARAMS, params, plant, self.dt)
         self._phase = "idle"
         self._saturated = False

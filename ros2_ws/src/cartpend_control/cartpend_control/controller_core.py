@@ -57,7 +57,9 @@ from typing import Any, Callable
 
 import numpy as np
 
-from cartpend_sim.schema import Param
+from cartpend_sim.model.angles import wrap_angle
+
+from .controller_config import CoreConfig
 
 JOINT_NAMES = ("cart_slider", "shoulder", "elbow")
 #: s: below this gap the trapezoidal jump check is used, above it the model prediction
@@ -66,8 +68,6 @@ JUMP_TRAPEZOID_MAX_GAP = 0.02
 STATS_WINDOW = 2048
 #: s: a receive-minus-stamp offset larger than this means the driver stamps with a clock of its own
 FOREIGN_CLOCK_OFFSET = 0.5
-MODES = ("realtime", "lockstep")
-ESTIMATOR_CHOICES = ("auto", "on", "off")
 
 
 class StateParseError(ValueError):
@@ -134,28 +134,7 @@ def jump_error(x_prev: np.ndarray, x: np.ndarray, dt: float) -> float:
 def _max_wrapped(err) -> float:
     """max |err_i| of the three position errors, the angles' wrapped into [-pi, pi)."""
     e0, e1, e2 = (float(v) for v in err[:3])
-    two_pi = 2.0 * math.pi
-    return max(abs(e0), abs((e1 + math.pi) % two_pi - math.pi), abs((e2 + math.pi) % two_pi - math.pi))
-
-
-@dataclass(frozen=True)
-class CoreConfig:
-    """Settings of :class:`ControllerCore` (validated by the node's parameter table)."""
-
-    control_rate: float = 200.0          # Hz
-    force_limit: float = 40.0            # N
-    state_timeout: float = 0.1           # s
-    lockstep: bool = False
-    use_sim_time: bool = False
-    reset_on_jump: bool = True
-    jump_threshold: float = 0.05         # m or rad
-    latency_compensation: bool = True
-    latency_extra: float = 0.0           # s
-    estimator: str = "auto"              # auto | on | off
-
-    @property
-    def dt(self) -> float:
-        return 1.0 / self.control_rate
+    return max(abs(e0), abs(wrap_angle(e1)), abs(wrap_angle(e2)))
 
 
 @dataclass
@@ -208,7 +187,7 @@ class ControllerCore:
 
     def __init__(self, config: CoreConfig, controller, plant, estimator_params=None,
                  clock: Callable[[], float] | None = None):
-        from cartpend_control.predict import Predictor
+        from .estimation.predict import Predictor
 
         self.cfg = config
         self.dt = config.dt
@@ -219,7 +198,7 @@ class ControllerCore:
         # load the compiled kernel now (numba's cache, 0.1-1 s), not in the first state callback
         self._predictor.predict(np.zeros(6), 0.0, 1e-3, 0.0)
         if config.estimator != "off":
-            from cartpend_control.estimator import warm_up
+            from .estimation.estimator import warm_up
             warm_up(plant)          # the estimator's kernels likewise (compiled once, seconds when cold)
         self._estimator_params = dict(estimator_params or {})
         self._estimator = None
@@ -346,7 +325,7 @@ class ControllerCore:
         if not use:
             self._estimator = None
             return np.concatenate([q, qd])
-        from cartpend_control.estimator import StampError, StateEstimator
+        from .estimation.estimator import StampError, StateEstimator
 
         if self._estimator is None:
             self._estimator = StateEstimator(self.plant, self._estimator_params)
@@ -575,52 +554,3 @@ class ControllerCore:
         if now is not None:
             self._stats_cache = (now, out)
         return out
-
-
-STATE_QOS = ("auto", "best_effort", "reliable")
-
-#: The controller node's own parameters (besides plant.*, estimator.* and the controllers' <name>.*): the
-#: one place each is defined (cartpend_sim.schema); docs/parameters.md is generated from it.  Only
-#: ``controller`` changes at run time; the rest are read at start-up (declared read-only).
-NODE_PARAMS: dict[str, Param] = {
-    "controller": Param("lqr_hanging", "", "name of the active controller (see controller/select)", kind="str"),
-    "control_rate": Param(200.0, "Hz", "rate at which the controller is evaluated", low=1.0, high=2000.0,
-                          read_only=True),
-    "force_limit": Param(40.0, "N", "actuator limit: the force command is within +-force_limit", low=1e-6,
-                         high=1e7, read_only=True),
-    "state_timeout": Param(0.1, "s", "a state older than this gives zero force and phase 'fault'", low=1e-3,
-                           high=10.0, read_only=True),
-    "rail_length": Param(0.0, "m", "total rail travel centred on q1 = 0, for the controllers; 0 = no limit",
-                         low=0.0, high=1e4, read_only=True),
-    "mode": Param("realtime", "", "realtime | lockstep (use_sim_time true also selects lockstep)", kind="str",
-                  choices=MODES, read_only=True),
-    "status_rate": Param(20.0, "Hz", "rate of controller/status messages", low=0.1, high=1000.0, read_only=True),
-    "reset_on_jump": Param(True, "", "reset the controller when the state jumps (a plant reset), see "
-                           "jump_threshold", kind="bool", read_only=True),
-    "jump_threshold": Param(0.05, "m or rad", "a position further than this from its prediction is a jump",
-                            low=1e-6, high=100.0, read_only=True),
-    "diagnostics_period": Param(1.0, "s", "period of /diagnostics messages, wall time", low=0.01, high=3600.0,
-                                read_only=True),
-    "latency_compensation": Param(True, "", "compute each command for the time it acts: predict the state "
-                                  "over its age plus latency_extra with the nominal model", kind="bool",
-                                  read_only=True),
-    "latency_extra": Param(0.0, "s", "known delay of the plant beyond the measured state age (actuator, "
-                           "driver; the simulator's command_delay)", low=0.0, high=0.1, read_only=True),
-    "estimator": Param("auto", "", "auto: Kalman filter when joint_states has no velocities; on: always; "
-                       "off: never", kind="str", choices=ESTIMATOR_CHOICES, read_only=True),
-    "state_qos": Param("auto", "", "joint_states subscription: auto (best_effort in realtime, reliable in "
-                       "lockstep), best_effort or reliable; always keep-last-1", kind="str", choices=STATE_QOS,
-                       read_only=True),
-    "effort_topic": Param("", "", "if set, also publish the force as std_msgs/Float64MultiArray [force] on "
-                          "this topic (ros2_control effort controllers)", kind="str", read_only=True),
-    "realtime_priority": Param(0, "", "0: normal scheduling; 1..99: SCHED_FIFO priority of the thread that runs "
-                               "the state path (where the OS grants it; threads it starts do not inherit it)",
-                               kind="int", low=0, high=99, read_only=True),
-    "preload": Param([""], "", "controllers built at start-up besides the active one, so that selecting them "
-                     "switches at the next state (building a swing-up takes seconds)", kind="str_list",
-                     read_only=True),
-}
-
-
-class ControllerConfigError(ValueError):
-    """An invalid parameter of the controller node; the message says what is allowed."""

@@ -35,6 +35,8 @@ import math
 
 import numpy as np
 
+from cartpend_sim.model.angles import wrap_angle
+
 #: metric names returned by :func:`run_metrics`, in order, with their units
 METRICS = {
     "success": "-",
@@ -53,11 +55,6 @@ METRICS = {
 }
 
 
-def _wrap(a):
-    """Angles (rad) into [-pi, pi)."""
-    return (np.asarray(a, dtype=float) + math.pi) % (2.0 * math.pi) - math.pi
-
-
 def _check(x, f, dt):
     x = np.asarray(x, dtype=float)
     f = np.asarray(f, dtype=float)
@@ -74,7 +71,7 @@ def _check(x, f, dt):
 def upright_mask(x, tol: float = 0.05) -> np.ndarray:
     """(K+1,) bool: both arms within ``tol`` rad of upright (q2 = pi, q3 = 0), angles wrapped."""
     x = np.asarray(x, dtype=float)
-    return (np.abs(_wrap(x[:, 1] - math.pi)) < tol) & (np.abs(_wrap(x[:, 2])) < tol)
+    return (np.abs(wrap_angle(x[:, 1] - math.pi)) < tol) & (np.abs(wrap_angle(x[:, 2])) < tol)
 
 
 def time_to_upright(t, x, hold: float = 2.0, tol: float = 0.05) -> float:
@@ -110,6 +107,16 @@ def upright_at_end(x, dt: float, hold: float = 2.0, tol: float = 0.05) -> bool:
     """Both arms within ``tol`` of upright at each of the last ``hold / dt`` samples."""
     n = int(round(hold / dt))
     return bool(upright_mask(np.asarray(x)[-n:], tol).all())
+
+
+def upright_through_end(t, x, hold: float = 2.0, tol: float = 0.05) -> bool:
+    """:func:`upright_at_end` for samples at any times ``t`` (n,): both arms within ``tol`` of upright
+    at every sample of the last ``hold`` seconds, and the data cover them."""
+    t = np.asarray(t, dtype=float)
+    if t.size == 0 or t[-1] - t[0] < hold - 1e-9 * max(hold, 1.0):
+        return False
+    tail = t >= t[-1] - hold - 1e-9 * max(hold, 1.0)
+    return bool(upright_mask(np.asarray(x, dtype=float)[tail], tol).all())
 
 
 def energy(x, f, dt: float) -> float:

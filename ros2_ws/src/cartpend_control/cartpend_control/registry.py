@@ -1,33 +1,40 @@
-"""Controllers by name: the list the controller node offers, and one factory.
+"""Controllers by name: the list the controller node offers, and the one place that composes them.
 
-Every controller class has the constructor
-``(plant, params, *, dt, force_limit, rail_length=None)`` (see
-:class:`cartpend_control.base.Controller`).  Classes are imported on first use,
-so that a controller with heavy dependencies (CasADi for ``trajopt_swingup`` and
-``nmpc``) costs nothing until it is chosen.
+Every controller class takes ``(plant, params, *, dt, force_limit, rail_length=None)`` (see
+:class:`cartpend_control.base.Controller`) and, where it is built from parts, those parts as
+keyword arguments: ``energy_swingup`` its catching ``lqr_upright`` (``catch``); ``trajopt_swingup``
+its plan (``reference``) and its recovery (``recovery``, a factory of ``replan_swingup``); ``nmpc``
+and ``nmpc_rti`` their plan (``reference``: ``trajopt_swingup``'s or ``replan_swingup``'s rest plan,
+per their ``reference`` parameter); ``replan_swingup`` its planning (``replanner``) and its MPC
+tracker (``tracker``, an ``nmpc_rti`` along its rest plan).  :func:`make_controller` builds those
+parts here, from the same flat parameters, so that no controller builds another.
+
+Classes are imported on first use, so that a controller with heavy dependencies (CasADi for the
+planners and MPCs) costs nothing until it is chosen.
 """
 from __future__ import annotations
 
 import importlib
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 from cartpend_sim.model.params import PlantParams
+from cartpend_sim.schema import positive
 
-from .base import Controller
+from .base import Controller, parse_params
 
 __all__ = ["CONTROLLERS", "ControllerUnavailableError", "controller_class", "make_controller"]
 
 #: name -> (module, class); the order is the order of increasing complexity
 _CLASSES: dict[str, tuple[str, str]] = {
-    "pid_cart": ("cartpend_control.pid", "PIDCart"),
-    "lqr_hanging": ("cartpend_control.lqr", "LQRHanging"),
-    "lqr_upright": ("cartpend_control.lqr", "LQRUpright"),
-    "energy_swingup": ("cartpend_control.swingup", "EnergySwingup"),
-    "trajopt_swingup": ("cartpend_control.trajopt", "TrajoptSwingup"),
-    "tip_tracking": ("cartpend_control.tip_tracking", "TipTracking"),
-    "nmpc": ("cartpend_control.nmpc", "NMPC"),
-    "nmpc_rti": ("cartpend_control.nmpc_rti", "NMPCRTI"),
-    "replan_swingup": ("cartpend_control.replan", "ReplanSwingup"),
+    "pid_cart": ("cartpend_control.controllers.pid", "PIDCart"),
+    "lqr_hanging": ("cartpend_control.controllers.lqr", "LQRHanging"),
+    "lqr_upright": ("cartpend_control.controllers.lqr", "LQRUpright"),
+    "energy_swingup": ("cartpend_control.controllers.energy_swingup", "EnergySwingup"),
+    "trajopt_swingup": ("cartpend_control.controllers.trajopt", "TrajoptSwingup"),
+    "tip_tracking": ("cartpend_control.controllers.tip_tracking", "TipTracking"),
+    "nmpc": ("cartpend_control.controllers.nmpc", "NMPC"),
+    "nmpc_rti": ("cartpend_control.controllers.nmpc_rti", "NMPCRTI"),
+    "replan_swingup": ("cartpend_control.controllers.replan", "ReplanSwingup"),
 }
 
 #: names of every controller, in order of increasing complexity
@@ -61,15 +68,92 @@ def controller_class(name: str) -> type[Controller]:
     return cls
 
 
+def module_of(name: str) -> str:
+    """The module that holds controller ``name`` (for start-up work that imports only it)."""
+    if name not in _CLASSES:
+        raise ValueError(f"unknown controller {name!r}; valid names: {', '.join(CONTROLLERS)}")
+    return _CLASSES[name][0]
+
+
+def _settings(name: str, params: Mapping[str, Any], plant: PlantParams, dt: float) -> dict[str, Any]:
+    """Controller ``name``'s resolved parameters (its ``PARAMS``, defaults filled, checked)."""
+    cls = controller_class(name)
+    return parse_params(cls.name, cls.PARAMS, params, plant, dt)
+
+
+def _replanner(params, plant, kw):
+    from .planning.references import Replanner
+
+    return Replanner(plant, _settings("replan_swingup", params, plant, kw["dt"]), **kw)
+
+
+def _reference(source: str, params, plant, kw):
+    """The plan ``trajopt`` (trajopt_swingup's) or ``mintime`` (replan_swingup's rest plan)."""
+    if source == "mintime":
+        return _replanner(params, plant, kw).rest_reference()
+    from .planning.references import trajopt_reference
+
+    return trajopt_reference(plant, _settings("trajopt_swingup", params, plant, kw["dt"]), **kw)
+
+
+def _energy_swingup_parts(params, plant, kw) -> dict[str, Any]:
+    return {"catch": make_controller("lqr_upright", params, plant, **kw)}
+
+
+def _trajopt_parts(params, plant, kw) -> dict[str, Any]:
+    own = _settings("trajopt_swingup", params, plant, kw["dt"])
+    from .planning.references import trajopt_reference
+
+    parts: dict[str, Any] = {"reference": trajopt_reference(plant, own, **kw)}
+    if own["recovery"] == "replan":
+        # the recovery's settings are checked now, not at its first need on the control path; its
+        # rail_guard is also when trajopt_swingup hands over
+        parts["rail_guard"] = _settings("replan_swingup", params, plant, kw["dt"])["rail_guard"]
+        parts["recovery"] = lambda: make_controller("replan_swingup", params, plant, **kw)
+    return parts
+
+
+def _mpc_parts(name: str):
+    def parts(params, plant, kw) -> dict[str, Any]:
+        source = _settings(name, params, plant, kw["dt"])["reference"]
+        return {"reference": _reference(source, params, plant, kw)}
+    return parts
+
+
+def _replan_parts(params, plant, kw) -> dict[str, Any]:
+    own = _settings("replan_swingup", params, plant, kw["dt"])
+    replanner = _replanner(params, plant, kw)
+    tracker = None
+    if own["tracker"] == "nmpc_rti":
+        # the MPC along the rest plan, configured by nmpc_rti.*, identifying the plant if asked
+        mpc = {k: v for k, v in params.items() if k.startswith("nmpc_rti.")}
+        mpc.update({"nmpc_rti.reference": "mintime", "nmpc_rti.identify": own["identify"]})
+        cls = controller_class("nmpc_rti")
+        tracker = cls(plant, mpc, **kw, reference=replanner.rest_reference())
+    return {"replanner": replanner, "tracker": tracker}
+
+
+#: name -> the parts its class is built from (module doc)
+_PARTS: dict[str, Callable[..., dict[str, Any]]] = {
+    "energy_swingup": _energy_swingup_parts,
+    "trajopt_swingup": _trajopt_parts,
+    "nmpc": _mpc_parts("nmpc"),
+    "nmpc_rti": _mpc_parts("nmpc_rti"),
+    "replan_swingup": _replan_parts,
+}
+
+
 def make_controller(name: str, params: Mapping[str, Any], plant: PlantParams, *, dt: float,
                     force_limit: float, rail_length: float | None = None) -> Controller:
-    """Build controller ``name`` for ``plant``.
+    """Build controller ``name`` for ``plant``, with the parts it is composed of (module doc).
 
     Parameters
     ----------
     name : str               one of :data:`CONTROLLERS`
     params : Mapping         flat ROS-style parameters (``pid_cart.kp``, ``lqr_upright.q``, ...);
-                             keys of other controllers and of the plant are ignored
+                             keys of other controllers and of the plant are ignored, except those of
+                             the parts (``lqr_upright.*`` for energy_swingup, ``replan_swingup.*`` for
+                             trajopt_swingup's recovery, ...)
     plant : PlantParams      the model to design from
     dt : float               control period, s
     force_limit : float      actuator limit, N
@@ -82,6 +166,17 @@ def make_controller(name: str, params: Mapping[str, Any], plant: PlantParams, *,
         ValueError) for an invalid parameter.
     ControllerUnavailableError
         The controller's module cannot be imported.
+    TrajectoryOptimizationError
+        A plan a controller starts from cannot be solved (no fallback).
     """
     cls = controller_class(name)
-    return cls(plant, params, dt=dt, force_limit=force_limit, rail_length=rail_length)
+    build = _PARTS.get(name)
+    if build is None:
+        return cls(plant, params, dt=dt, force_limit=force_limit, rail_length=rail_length)
+    if not isinstance(plant, PlantParams):
+        raise TypeError(f"plant must be a PlantParams, got {type(plant).__name__}")
+    kw = dict(dt=positive("dt (control period)", dt, "s"), force_limit=positive("force_limit", force_limit, "N"),
+              rail_length=None if rail_length is None else positive("rail_length", rail_length, "m"))
+    # the controller's own parameters are checked first: a typo is reported before any plan is solved
+    _settings(name, params, plant, kw["dt"])
+    return cls(plant, params, **kw, **build(params, plant, kw))

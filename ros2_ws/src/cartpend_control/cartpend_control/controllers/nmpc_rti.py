@@ -115,7 +115,7 @@ class NMPCRTI(TrackingMPC):
                                     "after a fault), at the measured state", kind="int", low=1,
                                     high=1000),
         "identify": Param(False, "", "identify the plant's lumped constants during the swing-up "
-                          "(prediction error over windows, cartpend_control.identify) and predict "
+                          "(prediction error over windows, cartpend_control.estimation.identify) and predict "
                           "with them", kind="bool"),
         "identify_window": Param(10, "", "control periods per identification window", kind="int",
                                  low=1, high=100),

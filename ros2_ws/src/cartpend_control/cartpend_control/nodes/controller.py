@@ -58,10 +58,11 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from cartpend_control import registry
-from cartpend_control.controller_core import (  # noqa: F401 (NODE_PARAMS & co. re-exported)
-    ESTIMATOR_CHOICES, JOINT_NAMES, MODES, NODE_PARAMS, STATE_QOS, ControllerConfigError, ControllerCore,
-    CoreConfig, StateParseError, jump_error, parse_joint_state)
-from cartpend_control.estimator import StateEstimator
+from cartpend_control.controller_config import (  # noqa: F401 (NODE_PARAMS & co. re-exported)
+    ESTIMATOR_CHOICES, MODES, NODE_PARAMS, STATE_QOS, ControllerConfigError, CoreConfig)
+from cartpend_control.controller_core import (  # noqa: F401 (re-exported for the node's users)
+    JOINT_NAMES, ControllerCore, StateParseError, jump_error, parse_joint_state)
+from cartpend_control.estimation.estimator import StateEstimator
 from cartpend_sim.cdr import decode_joint_state, encode_force_command, peek_stamp_ns
 from cartpend_sim.model.params import PLANT_PARAMS, PLANT_PREFIX, ParameterError, PlantParams
 from cartpend_sim.nodes.common import (decode_sample, prioritise_node_threads, run_node, stream_qos,

@@ -2,17 +2,20 @@ r"""``replan_swingup``: a swing-up that plans from the state the plant is in, an
 
 What it does (docs/planner.md has the figures)
 -----------------------------------------------
-* From hanging at rest it follows the minimum-time swing-up of :mod:`cartpend_control.mintime`
-  under the headroom ``force_fraction`` x force_limit and ``rail_margin`` (solved at
-  construction over every upright end and several guesses, cached on disk), tracked by
-  ``nmpc_rti`` along it (``tracker: nmpc_rti``, the default: the MPC predicts with the plant's
-  lumped constants and the loop's delay identified during the swing-up, ``identify``), which
-  then balances; or (``tracker: tvlqr``) by the time-varying
-  LQR of :mod:`cartpend_control.tvlqr`, then the upright discrete LQR (its terminal cost).
+* From hanging at rest it follows the minimum-time swing-up of
+  :mod:`cartpend_control.planning.mintime` under the headroom ``force_fraction`` x force_limit and
+  ``rail_margin`` (solved over every upright end and several guesses, cached on disk:
+  :meth:`cartpend_control.planning.references.Replanner.rest_reference`), tracked by ``nmpc_rti``
+  along it (``tracker: nmpc_rti``, the default: the MPC predicts with the plant's lumped constants
+  and the loop's delay identified during the swing-up, ``identify``), which then balances; or
+  (``tracker: tvlqr``) by the time-varying LQR of :mod:`cartpend_control.design.tvlqr`, then the
+  upright discrete LQR (its terminal cost).  The registry builds the planner and the tracker and
+  passes them in.
 * From any other state (a reset mid-swing, a restarted controller, a push, a state gap) it
   plans a minimum-time swing-up from where the plant will be: the plan is requested at t_r
   from the state x(t_r) predicted ``planning_latency`` ahead with the nominal model under
-  the hold law, solved off the control path by a worker thread, and adopted at
+  the hold law, solved off the control path (:class:`cartpend_control.planning.worker.PlanWorker`:
+  a thread offline, a process in real time), and adopted at
   t_a = t_r + planning_latency (rounded up to the control grid), time-indexed from t_a.
   Meanwhile the *hold* acts (``hold_law``): offline, a cart-centring PD within ``hold_force`` x
   force_limit (the arms swing freely) while the first plan is awaited, and after a failed plan a
@@ -22,9 +25,7 @@ What it does (docs/planner.md has the figures)
   the plant within ``rest_entry`` of hanging at rest before a plan is ready, the cached rest plan
   starts at once.  In real time the first plan is planned ``planning_latency_rt`` ahead, the
   worker stops trying once its plan could only be late, and a plan ready more than ``late_drop``
-  after its adoption time is dropped and re-planned for 1.5 x the time the planner took; the
-  planner process runs at the SCHED_FIFO priority the node gives (below its control path), so
-  CPU-bound neighbours do not slow it.
+  after its adoption time is dropped and re-planned for 1.5 x the time the planner took.
 * If the state is in the upright LQR's catch region (predicted: the saturated discrete
   closed loop on the nominal model, ``catch_horizon`` s, ends upright within the rail) it
   catches and balances at once, without a plan.
@@ -47,10 +48,7 @@ Phases: ``swingup`` (holding for a plan, or tracking one), ``catch`` (balancing,
 """
 from __future__ import annotations
 
-import concurrent.futures
-import concurrent.futures.process
 import math
-import time
 from dataclasses import dataclass
 from typing import Any, Mapping
 
@@ -58,29 +56,23 @@ import numpy as np
 
 from cartpend_sim.model import dynamics as dyn
 from cartpend_sim.model import linearize as lin
+from cartpend_sim.model.angles import UPRIGHT, state_error, wrap_angle
+from cartpend_sim.model.fast import FastPlant
 from cartpend_sim.model.params import PlantParams
 
-from .base import Controller, Param, ParameterError, rail_danger
-from .design import c2d_zoh, dlqr
-from .mintime import MinTimePlanner, upright_ends
-from .trajopt import (SwingupSolution, TrajectoryOptimizationError, _load, _save_atomic,
-                      cache_dir, cache_key)
-from .tvlqr import TVLQRPlan, design_tvlqr, state_error, upright_dlqr
+from ..base import Controller, Param, ParameterError, rail_danger
+from ..design.lti import c2d_zoh, dlqr, upright_dlqr
+from ..design.tvlqr import TVLQRPlan
+from ..planning.plan import SwingupSolution, TrajectoryOptimizationError
+from ..planning.references import Replanner
+from ..planning.worker import PlanWorker
 
-__all__ = ["ReplanSwingup", "PlanRecord", "CODE_VERSION"]
-
-#: part of the cache key of the rest plan
-CODE_VERSION = "replan_swingup/1"
+__all__ = ["ReplanSwingup", "PlanRecord"]
 
 #: rad, rad/s: a predicted catch must end with both arm errors / rates below these
 _CATCH_ANGLE, _CATCH_RATE = 0.05, 0.3
 #: rad: "balance" rather than "catch" once both arms are this close to upright
 _BALANCED = 0.1
-
-
-def _wrap(a: float) -> float:
-    """a (rad) wrapped into [-pi, pi) (a scalar: math, not numpy, on the hold's fast path)."""
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
 @dataclass(frozen=True)
@@ -127,8 +119,14 @@ def _hold_r(plant, dt):
 class ReplanSwingup(Controller):
     """Minimum-time swing-up from any state, re-planned on a tracking error (module doc).
 
+    Parameters (besides :class:`~cartpend_control.base.Controller`'s)
+    ----------
+    replanner : Replanner             the planning for these settings (rest plan, re-plans)
+    tracker : NMPCRTI or None         the MPC along the rest plan (``tracker: nmpc_rti``)
+
     Attributes
     ----------
+    replanner : Replanner             its planning; ``worker``: the PlanWorker that runs re-plans
     rest_solution : SwingupSolution   the cached plan from hanging at rest
     rest_plan : TVLQRPlan             its TVLQR at dt
     plan : TVLQRPlan or None          the plan being tracked
@@ -211,270 +209,58 @@ class ReplanSwingup(Controller):
     }
 
     def __init__(self, plant: PlantParams, params: Mapping[str, Any], *, dt: float,
-                 force_limit: float, rail_length: float | None = None):
+                 force_limit: float, rail_length: float | None = None, replanner: Replanner,
+                 tracker: Controller | None = None):
         super().__init__(plant, params, dt=dt, force_limit=force_limit, rail_length=rail_length)
         p = self.params
         self.rail_half = math.inf if self.rail_length is None else 0.5 * self.rail_length
         if self.rail_length is not None and not p["rail_margin"] < self.rail_half:
             raise ParameterError(f"{self.name}.rail_margin ({p['rail_margin']:g} m) must be < "
                                  f"rail_length / 2 = {self.rail_half:g} m")
+        if not isinstance(replanner, Replanner):
+            raise TypeError(f"{self.name}: replanner must be a planning Replanner, got "
+                            f"{type(replanner).__name__}")
+        if (p["tracker"] == "nmpc_rti") != (tracker is not None):
+            raise TypeError(f"{self.name}: tracker {p['tracker']!r} needs "
+                            f"{'the nmpc_rti tracker (the registry builds it)' if tracker is None else 'no tracker'}")
+        self.replanner = replanner
+        self.worker = PlanWorker(replanner)
         self._Q = np.diag(p["q"])
         self._R = np.array([[p["r"]]])
-        self._cart_end = 0.0 if p["cart_end"] == "centre" else None
-        #: the rest plan's planner (offline, cached) and the re-planner (the worker's): built when
-        #: first used (properties below), since in real time the node's process uses neither
-        self._planners: dict[str, MinTimePlanner] = {}
         self.K_up, _, _ = upright_dlqr(plant, self.dt, self._Q, self._R)
         Ad, Bd = c2d_zoh(*lin.linearize(plant, np.zeros(6)), self.dt)
         self.K_hold = np.asarray(dlqr(Ad, Bd, np.diag(p["hold_q"]), np.array([[p["hold_r"]]]))[0],
                                  dtype=float).reshape(6)
         self._n_latency = int(math.ceil(p["planning_latency"] / self.dt - 1e-9))
-        self._target_energy = float(dyn.total_energy(plant, np.array([0, np.pi, 0, 0, 0, 0.0])))
-        try:
-            from cartpend_sim.model.fast import FastPlant
-            self._fast = FastPlant(plant)
-        except ImportError:  # pragma: no cover - numba is a project dependency
-            self._fast = None
-        self.loaded_from_cache = False
-        self.rest_solution = self._rest_solution()
-        self.rest_plan = self._design(self.rest_solution)
+        self._target_energy = float(dyn.total_energy(plant, np.array(UPRIGHT)))
+        self._fast = FastPlant(plant)
+        rest = replanner.rest_reference()
+        self.rest_solution = rest.solution
+        self.rest_plan = rest.plan
+        self.loaded_from_cache = rest.loaded_from_cache
         #: the MPC along the rest plan (tracker nmpc_rti), None with the TVLQR
-        self.tracker = None
-        if p["tracker"] == "nmpc_rti":
-            from .nmpc import MintimeReference
-            from .nmpc_rti import NMPCRTI
-            mpc = {k: v for k, v in params.items() if k.startswith(NMPCRTI.name + ".")}
-            mpc.update({f"{NMPCRTI.name}.reference": "mintime", f"{NMPCRTI.name}.identify": p["identify"]})
-            self.tracker = NMPCRTI(plant, mpc, dt=self.dt, force_limit=self.force_limit,
-                                   rail_length=self.rail_length, reference=MintimeReference.of(self))
-        self._executor: concurrent.futures.ThreadPoolExecutor | None = None
+        self.tracker = tracker
         self._realtime = False
         self._solve_wall = None
         self.plans: list[PlanRecord] = []
         self._t0 = None
         self._reset_state()
 
-    def _built_planner(self, key: str, intervals: int, max_iter: int) -> MinTimePlanner:
-        if key not in self._planners:
-            self._planners[key] = MinTimePlanner(
-                self.plant, force_limit=self.force_limit, intervals=intervals,
-                effort_weight=self.params["effort_weight"], max_iter=max_iter)
-        return self._planners[key]
-
-    @property
-    def planner(self) -> MinTimePlanner:
-        """The planner of the rest plan (used on a cache miss)."""
-        return self._built_planner("rest", self.params["intervals"], 300)
-
-    @property
-    def replanner(self) -> MinTimePlanner:
-        """The planner of re-plans (the worker's: a thread offline, a process in real time)."""
-        return self._built_planner("replan", self.params["replan_intervals"], self.params["replan_max_iter"])
-
     # -- the hook for the node -------------------------------------------------------------
     def set_realtime(self, flag: bool, priority: int = 0) -> None:
         """True: never wait for the planner (adopt a plan when it is ready); False (default):
         a call at the adoption time waits for the plan (deterministic closed loop).
 
-        In real time the planner runs in a worker *process* (started and warmed up here): CasADi
-        keeps Python's GIL for a whole IPOPT solve, so a planner thread would stall the node's
-        state path for as long as it plans (measured: a 672 ms p99 state-to-command latency
-        during a re-plan).  Offline the worker is a thread (same results, see the tests).
+        In real time the planner runs in a worker *process* (:class:`~cartpend_control.planning.
+        worker.PlanWorker`, started and warmed up here, at the SCHED_FIFO ``priority`` the node
+        gives, below its control path); offline the worker is a thread (same results, tested).
         """
         self._realtime = bool(flag)
-        self._worker_priority = int(priority) if flag else 0
-        if self._realtime:
-            # start the worker and let it build its controller now (seconds: a new interpreter, the
-            # imports, the cached rest plan), not when the first re-plan is needed, and wait for it: a
-            # controller restarted mid-swing needs its first re-plan at once. Measured (SIGKILL restarts
-            # mid-swing beside two CPU-bound processes, 10 each): not waiting, the node answered 4-13 s
-            # after the kill but its first re-plan queued behind the warm-up, upright within 5 s in 7 of
-            # 10; waiting, it answered 7-10 s after the kill, upright within 5 s in 9 of 10.
-            warm = self._process_pool().submit(_worker_solve, self._spec(), None)
-            try:
-                warm.result(timeout=300.0)
-            except Exception as exc:  # noqa: BLE001 - a failed warm-up is retried by the first request
-                self._message = f"planner process not ready ({type(exc).__name__}: {exc})"
-
-    def _spec(self) -> tuple:
-        """A hashable, picklable description from which a worker process rebuilds this controller."""
-        def frozen(v):
-            if isinstance(v, (list, tuple, np.ndarray)):
-                return tuple(float(a) for a in v)
-            return v
-        return (tuple(sorted(self.plant.to_ros_params().items())),
-                tuple(sorted((k, frozen(v)) for k, v in self.params.items())),
-                self.dt, self.force_limit, self.rail_length)
-
-    def _process_pool(self) -> concurrent.futures.ProcessPoolExecutor:
-        pool = getattr(self, "_pool", None)
-        if pool is None or getattr(pool, "_broken", False):
-            import multiprocessing
-            pool = self._pool = concurrent.futures.ProcessPoolExecutor(
-                max_workers=1, mp_context=multiprocessing.get_context("spawn"),
-                initializer=_worker_init, initargs=(getattr(self, "_worker_priority", 0),))
-        return pool
+        why = self.worker.set_realtime(flag, priority)
+        if why:
+            self._message = why
 
     # -- planning ----------------------------------------------------------------------------
-    def _plan_kwargs(self):
-        p = self.params
-        bound = None
-        if self._cart_end is None and self.rail_length is not None:
-            bound = max(self.rail_half - p["end_margin"], 0.0)
-        return dict(rail_length=self.rail_length, force_fraction=p["force_fraction"],
-                    rail_margin=p["rail_margin"], cart_final=self._cart_end,
-                    cart_final_bound=bound, max_time=p["max_time"])
-
-    def _rest_solution(self) -> SwingupSolution:
-        p = self.params
-        keyed = {n: p[n] for n in ("force_fraction", "rail_margin", "cart_end", "end_margin",
-                                   "elbow_turns",
-                                   "intervals", "effort_weight", "max_time", "rest_rollouts")}
-        keyed["code"] = CODE_VERSION
-        key = cache_key(self.plant, self.force_limit, self.rail_length, self.dt, keyed)
-        path = cache_dir() / f"replan_swingup-{key[:32]}.npz" if p["cache"] else None
-        if path is not None and path.exists():
-            sol = _load(path, key)
-            if sol is not None:
-                self.loaded_from_cache = True
-                return sol
-        sol = self.solve_from_rest()
-        if path is not None:
-            _save_atomic(path, {**sol.to_arrays(), "key": np.array(key)})
-        return sol
-
-    def solve_from_rest(self) -> SwingupSolution:
-        """The minimum-time plan from hanging at rest (the cached nominal).
-
-        Hanging at rest is mirror-symmetric, so only q2 -> +pi is searched.  (1) q3 -> 0
-        from the straight line and both counter-swings, under the margins, guessed 1 s long
-        (then 1.5, 2, 3 s until one converges: a small force bound swings up slower); (2) the elbow
-        turning against the shoulder (q3 -> -2 pi) by continuation: the plan without margins
-        (force_limit, the whole rail, the cart free) from ``rest_rollouts`` bang-bang
-        rollouts, then the margins grown in four equal steps (and the cart's end fixed),
-        each from the previous plan (a continuation stays on the same local optimum).
-        The least T is kept.
-        """
-        p = self.params
-        kw = self._plan_kwargs()
-        x0 = np.zeros(6)
-        best, errors = None, []
-
-        def keep(sol):
-            nonlocal best
-            if best is None or sol.duration < best.duration:
-                best = sol
-
-        # the guesses' duration: 1 s first; a small force bound needs more pumps and a longer
-        # swing-up, which the 1 s guesses do not reach (IPOPT: not converged); the first longer
-        # guess that converges is kept (16 N: 1.5 s gives 2.18 s; 2 s guesses would give 1.76 s)
-        for time_guess in (1.0, 1.5, 2.0, 3.0):
-            try:
-                keep(self.planner.solve(x0, ends=[(math.pi, 0.0)], time_guess=time_guess,
-                                        guesses=("straight", "swing-", "swing+"), **kw))
-                break
-            except TrajectoryOptimizationError as exc:
-                errors.append(str(exc))
-        if p["elbow_turns"] and p["rest_rollouts"] > 0:
-            end = [(math.pi, -2.0 * math.pi)]
-            # margins from none to the parameters in 4 equal steps, then the cart's end
-            steps = [dict(kw, force_fraction=1.0 - a * (1.0 - p["force_fraction"]),
-                          rail_margin=a * p["rail_margin"], cart_final=None,
-                          cart_final_bound=None if a < 1.0 else kw["cart_final_bound"])
-                     for a in (0.0, 0.25, 0.5, 0.75, 1.0)]
-            if self._cart_end is not None:
-                steps.append(kw)
-            guess = None
-            for i, kwi in enumerate(steps):
-                try:
-                    if i == 0:
-                        guess = self.planner.solve(x0, ends=end, guesses=(),
-                                                   rollouts=p["rest_rollouts"],
-                                                   rollout_samples=512, **kwi)
-                    else:
-                        guess = self.planner.solve(x0, ends=end, guesses=(),
-                                                   initial_guess=guess, **kwi)
-                except TrajectoryOptimizationError as exc:
-                    errors.append(str(exc))
-                    break
-            else:
-                keep(guess)
-        if best is None:
-            raise TrajectoryOptimizationError("replan_swingup: no swing-up from hanging at rest: "
-                                              + " | ".join(errors), "no_convergence")
-        return best
-
-    def solve_from(self, x0, budget: float | None = None) -> SwingupSolution:
-        """A minimum-time plan from an arbitrary state x0 (what the worker runs).
-
-        Tries, in order, until ``plan_tries`` have converged: the straight-line guess to each
-        upright end (:func:`upright_ends`, the nearest first), then a bang-bang rollout guess
-        to each end (``replan_max_iter`` IPOPT iterations each); the least T of the converged plans
-        is kept.  A start outside the usable rail (a cart already in the margin) widens the
-        plan's rail to the start's |q1| + 1 cm.  Deterministic (seeded rollouts).  ``budget`` (s of
-        wall time, real time only): no further try starts once it is spent, since a plan that late
-        would be dropped anyway (a try already running finishes).
-
-        Raises
-        ------
-        TrajectoryOptimizationError   nothing converged (the controller holds and re-plans)
-        """
-        p = self.params
-        kw = self._plan_kwargs()
-        x0 = np.asarray(x0, dtype=float)
-        if self.rail_length is not None:
-            usable = self.rail_half - p["rail_margin"]
-            if abs(x0[0]) > usable - 0.01:
-                kw["rail_margin"] = max(self.rail_half - abs(x0[0]) - 0.01, 0.0)
-                if not abs(x0[0]) < self.rail_half - kw["rail_margin"]:
-                    raise TrajectoryOptimizationError(
-                        f"replan_swingup: the start q1 = {x0[0]:+.3f} m is at the rail end",
-                        "start_at_rail")
-        ends = upright_ends(x0, elbow_turns=p["elbow_turns"])
-        rail_half = self.rail_half - kw["rail_margin"]
-        found, tried = [], []
-        tries = [(end, "straight") for end in ends] + [(end, "rollout") for end in ends]
-        rolled = None
-        started = time.perf_counter()
-        for end, kind in tries:
-            if len(found) >= p["plan_tries"]:
-                break
-            if budget is not None and time.perf_counter() - started > budget:
-                tried.append(f"wall-time budget {budget:.3f} s spent")
-                break
-            if kind == "rollout" and rolled is None:
-                rolled = self.replanner.rollout_guesses(x0, ends, vmax=p["force_fraction"],
-                                                      rail_half=rail_half, samples=256,
-                                                      per_end=1, time_range=(0.4, 2.0), seed=0)
-            extra = [(end, *g) for g in rolled.get(end, [])] if kind == "rollout" else []
-            try:
-                found.append(self.replanner.solve(
-                    x0, ends=[end], guesses=("straight",) if kind == "straight" else (),
-                    extra_starts=extra, **kw))
-            except TrajectoryOptimizationError as exc:
-                tried.append(f"({end[0]:+.2f}, {end[1]:+.2f}) {kind}: {exc.status}")
-        if not found:
-            raise TrajectoryOptimizationError(
-                "replan_swingup: no plan converged from x0 = "
-                f"{np.round(x0, 3).tolist()} ({'; '.join(tried)})", "no_convergence")
-        return min(found, key=lambda sol: sol.duration)
-
-    def _design(self, sol: SwingupSolution) -> TVLQRPlan:
-        return design_tvlqr(self.plant, sol.state, sol.force, sol.duration, self.dt, self._Q,
-                            self._R, x_final=sol.x[-1])
-
-    def _work(self, x_start, budget: float | None = None):
-        started = time.perf_counter()
-        try:
-            sol = self.solve_from(x_start, budget)
-        except ValueError as exc:     # a start the planner refuses (e.g. non-finite prediction)
-            raise TrajectoryOptimizationError(f"replan_swingup: {exc}", "bad_start") from None
-        except TrajectoryOptimizationError as exc:
-            exc.wall = time.perf_counter() - started
-            raise
-        plan = self._design(sol)
-        return sol, plan, time.perf_counter() - started
-
     def _request(self, k: int, x: np.ndarray, why: str) -> None:
         """Request a plan at step k from state x; hold until step k + n_latency."""
         n_lat = self._n_latency
@@ -492,20 +278,9 @@ class ReplanSwingup(Controller):
             # states: 17/24 upright within 5 s with the centring hold first, 21/24 with damping)
             self._damping = True
         x_start = self._predict_hold(x, n_lat)
-        if self._realtime:
-            # the worker stops trying once the plan could only be late (it would be dropped)
-            budget = n_lat * self.dt + self.params["late_drop"]
-            try:
-                fut = self._process_pool().submit(_worker_solve, self._spec(), x_start.copy(), budget)
-            except concurrent.futures.process.BrokenProcessPool:
-                self._pool = None
-                fut = self._process_pool().submit(_worker_solve, self._spec(), x_start.copy(), budget)
-            self._future = _ProcessPlan(fut)
-        else:
-            if self._executor is None:
-                self._executor = concurrent.futures.ThreadPoolExecutor(
-                    max_workers=1, thread_name_prefix="replan_swingup")
-            self._future = self._executor.submit(self._work, x_start.copy())
+        # in real time the worker stops trying once the plan could only be late (it would be dropped)
+        budget = n_lat * self.dt + self.params["late_drop"] if self._realtime else None
+        self._future = self.worker.submit(x_start, budget)
         self._k_request, self._k_adopt, self._x_start = k, k + n_lat, x_start
         self._mode = "hold"
         self._why = why
@@ -521,10 +296,7 @@ class ReplanSwingup(Controller):
         return x
 
     def _step(self, x, u, h):
-        if self._fast is not None:
-            return self._fast.step(x, u, h)
-        from cartpend_sim.integrate.stepper import rk4_step
-        return rk4_step(self.plant, x, u, h)
+        return self._fast.step(x, u, h)
 
     def _hold_force(self, x: np.ndarray) -> float:
         """The hold law (``hold_law``: the damping LQR about hanging, or the cart-centring PD)
@@ -540,7 +312,7 @@ class ReplanSwingup(Controller):
             damp = not self._arms_calm(x, 2.0)
         if damp:
             K = self.K_hold
-            u = -(K[0] * x[0] + K[1] * _wrap(x[1]) + K[2] * _wrap(x[2])
+            u = -(K[0] * x[0] + K[1] * wrap_angle(x[1]) + K[2] * wrap_angle(x[2])
                   + K[3] * x[3] + K[4] * x[4] + K[5] * x[5])
         else:
             u = -p["hold_kp"] * x[0] - p["hold_kd"] * x[3]
@@ -557,7 +329,7 @@ class ReplanSwingup(Controller):
         """Does the upright discrete LQR (cart set point 0), saturated, sampled at dt, caught on
         the nominal model from x for ``catch_horizon`` s, end upright and still within the rail?"""
         steps = int(round(self.params["catch_horizon"] / self.dt))
-        e = state_error(x, np.array([0.0, np.pi, 0.0, 0.0, 0.0, 0.0]))
+        e = state_error(x, np.array(UPRIGHT))
         if steps == 0:
             return bool(np.all(np.abs(e[1:3]) < 0.2) and np.all(np.abs(e[4:]) < 0.5))
         if np.max(np.abs(e[1:3])) > 1.0:
@@ -567,13 +339,13 @@ class ReplanSwingup(Controller):
         h = 0.5 * self.dt
         edge = self.rail_half - 0.02
         for _ in range(steps):
-            e = state_error(xs, np.array([0.0, np.pi, 0.0, 0.0, 0.0, 0.0]))
+            e = state_error(xs, np.array(UPRIGHT))
             u = min(max(-float(K @ e), -self.force_limit), self.force_limit)
             for _ in range(2):
                 xs = self._step(xs, u, h)
             if not np.all(np.isfinite(xs)) or abs(xs[0]) > edge or np.max(np.abs(e[1:3])) > 1.5:
                 return False
-        e = state_error(xs, np.array([0.0, np.pi, 0.0, 0.0, 0.0, 0.0]))
+        e = state_error(xs, np.array(UPRIGHT))
         return bool(np.all(np.abs(e[1:3]) < _CATCH_ANGLE) and np.all(np.abs(e[4:]) < _CATCH_RATE))
 
     # -- the interface ---------------------------------------------------------------------
@@ -586,7 +358,7 @@ class ReplanSwingup(Controller):
         self.plan = None
         self.solution = None
         self._k_plan = 0
-        self._x_final = np.array([0.0, np.pi, 0.0, 0.0, 0.0, 0.0])
+        self._x_final = np.array(UPRIGHT)
         self._K_final = self.K_up
         self._phase = "swingup"
         self._message = ""
@@ -604,7 +376,7 @@ class ReplanSwingup(Controller):
         """Choose what to do from state x at step k: catch, the rest plan, or a new plan."""
         if self.predicted_catch(x):
             self._mode = "balance"
-            self._x_final = np.array([0.0, np.pi, 0.0, 0.0, 0.0, 0.0])
+            self._x_final = np.array(UPRIGHT)
             self._K_final = self.K_up
             self._message = f"{why}: in the upright catch region: balancing"
             return
@@ -627,7 +399,7 @@ class ReplanSwingup(Controller):
         """Are both arm angles and rates within ``scale`` x their ``rest_entry`` bounds?"""
         _, da, _, dw = self.params["rest_entry"]
         da, dw = scale * da, scale * dw
-        return abs(_wrap(x[1])) < da and abs(_wrap(x[2])) < da and abs(x[4]) < dw and abs(x[5]) < dw
+        return abs(wrap_angle(x[1])) < da and abs(wrap_angle(x[2])) < da and abs(x[4]) < dw and abs(x[5]) < dw
 
     def _adopt(self, k_from: int, sol: SwingupSolution, plan: TVLQRPlan) -> None:
         self._mode = "track"
@@ -770,78 +542,3 @@ class ReplanSwingup(Controller):
                              f"{wall * 1e3:.0f} ms{f', {late} periods late' if late else ''})")
             return None
         return self._hold_force(x)
-
-
-# ----------------------------------------------------------------------------------------------
-# the planner process (real time): a ReplanSwingup rebuilt from its _spec() solves there
-
-_WORKER: dict = {}
-
-
-def _worker_init(priority: int = 0) -> None:
-    import os
-    import signal
-    import threading
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)        # Ctrl-C is the node's; the pool ends with it
-    if priority > 0:
-        # a plan is needed within a fraction of a second: on a busy machine a normal-priority planner
-        # waits behind every CPU-bound neighbour (measured: median solves of 5.4 s beside two hogs);
-        # below the node's own threads, so the control path still preempts it
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(priority))
-        except (OSError, AttributeError):
-            pass                                         # not permitted: plans at normal priority
-    parent = os.getppid()
-
-    def orphaned():
-        # a node killed with SIGKILL cannot shut its pool down: end with it (seen: planner processes
-        # left running after their controller was killed)
-        while os.getppid() == parent:
-            time.sleep(0.5)
-        os._exit(0)
-    threading.Thread(target=orphaned, name="parent-watch", daemon=True).start()
-
-
-def _worker_solve(spec: tuple, x_start, budget: float | None = None):
-    """In the worker process: ``("ok", solution, plan, wall)`` or ``("failed", message, status, 0)``;
-    ``x_start`` None only builds (and keeps) the controller."""
-    ctrl = _WORKER.get(spec)
-    if ctrl is None:
-        plant_items, param_items, dt, force_limit, rail_length = spec
-        params = {f"{ReplanSwingup.name}.{k}": (list(v) if isinstance(v, tuple) else v) for k, v in param_items}
-        params[f"{ReplanSwingup.name}.tracker"] = "tvlqr"      # the worker only plans
-        ctrl = ReplanSwingup(PlantParams.from_ros_params(dict(plant_items)), params, dt=dt,
-                             force_limit=force_limit, rail_length=rail_length)
-        _WORKER.clear()
-        _WORKER[spec] = ctrl
-    if x_start is None:
-        ctrl.replanner                  # the warm-up builds the re-planner's NLP (seconds) now
-        return ("ready", None, None, 0.0)
-    try:
-        return ("ok", *ctrl._work(np.asarray(x_start, dtype=float), budget))
-    except TrajectoryOptimizationError as exc:
-        return ("failed", str(exc), exc.status, getattr(exc, "wall", 0.0))
-
-
-class _ProcessPlan:
-    """A worker process's future with the thread future's interface: ``result()`` gives
-    (solution, plan, wall) or raises TrajectoryOptimizationError."""
-
-    def __init__(self, future):
-        self._future = future
-
-    def done(self) -> bool:
-        return self._future.done()
-
-    def result(self):
-        try:
-            kind, a, b, c = self._future.result()
-        except concurrent.futures.process.BrokenProcessPool as exc:
-            raise TrajectoryOptimizationError(f"replan_swingup: the planner process died ({exc})",
-                                              "worker_died") from None
-        if kind == "failed":
-            exc = TrajectoryOptimizationError(a, b)
-            exc.wall = c
-            raise exc
-        return a, b, c

@@ -19,7 +19,7 @@ started from several initial guesses (a straight line, a counter-swing of either
 the converged solution of least T is kept.
 
 Transcription: Hermite-Simpson collocation in compressed form on N equal intervals of
-h = T / N, as :func:`cartpend_control.trajopt.solve_swingup` (knot and midpoint forces, the
+h = T / N, as :func:`cartpend_control.planning.collocation.solve_swingup` (knot and midpoint forces, the
 cubic Hermite state and quadratic force interpolants of :class:`SwingupSolution`), T a
 decision variable.  The NLP is built once per plant and N (:class:`MinTimePlanner`) with
 everything that changes between solves (start, end, bounds) in the variable and constraint
@@ -39,15 +39,16 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from cartpend_sim.integrate.stepper import rk4
 from cartpend_sim.model import dynamics as dyn
+from cartpend_sim.model.angles import TWO_PI
+from cartpend_sim.model.fast import FastPlant
 from cartpend_sim.model.params import PlantParams
 
-from .trajopt import SwingupSolution, TrajectoryOptimizationError, casadi_model, \
-    hermite_simpson_defects
+from ..numerics.casadi_model import casadi_model
+from .plan import SwingupSolution, TrajectoryOptimizationError, hermite_simpson_defects
 
-__all__ = ["MinTimePlanner", "PlanReport", "upright_ends", "solve_min_time", "TWO_PI"]
-
-TWO_PI = 2.0 * math.pi
+__all__ = ["MinTimePlanner", "PlanReport", "upright_ends", "solve_min_time"]
 
 
 def upright_ends(x0, *, elbow_turns: bool = True, both_shoulder_ways: bool = True
@@ -368,36 +369,13 @@ class MinTimePlanner:
 
 
 def _batch_stepper(plant):
-    """step(X (M, 6), u (M,), h (M,)) -> X after one RK4 step of each row (own step h).
-
-    The derivative is the compiled one of ``cartpend_sim.model.fast`` when numba is there,
-    else the numpy model's.
-    """
-    try:
-        from cartpend_sim.model.fast import FastPlant
-        fast = FastPlant(plant)
-        rhs = fast.rhs_batch
-    except ImportError:  # pragma: no cover - numba is a project dependency
-        def rhs(X, u):
-            return dyn.state_derivative(plant, X, u)
+    """step(X (M, 6), u (M,), h (M,)) -> X after one RK4 step of each row (its own step h), on the
+    compiled right-hand side."""
+    rhs = FastPlant(plant).rhs_batch
 
     def step(X, u, h):
-        hh = h[:, None]
-        k1 = rhs(X, u)
-        k2 = rhs(X + 0.5 * hh * k1, u)
-        k3 = rhs(X + 0.5 * hh * k2, u)
-        k4 = rhs(X + hh * k3, u)
-        return X + hh / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        return rk4(rhs, X, u, h[:, None])
     return step
-
-
-def _rk4_batch(plant, X, u, h):
-    """One RK4 step of every row of X (M, 6) under forces u (M,), numpy model."""
-    k1 = dyn.state_derivative(plant, X, u)
-    k2 = dyn.state_derivative(plant, X + 0.5 * h[:, None] * k1, u)
-    k3 = dyn.state_derivative(plant, X + 0.5 * h[:, None] * k2, u)
-    k4 = dyn.state_derivative(plant, X + h[:, None] * k3, u)
-    return X + h[:, None] / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
 def solve_min_time(plant: PlantParams, *, force_limit: float, rail_length: float | None,

@@ -30,10 +30,9 @@ import numpy as np
 from cartpend_sim.model.linearize import linearize
 from cartpend_sim.model.params import PlantParams
 
-from .design import c2d_zoh as zoh_discretize, check_lqr_weights, dlqr
+from .lti import c2d_zoh, check_lqr_weights, upright_dlqr
 
-__all__ = ["zoh_discretize", "dlqr", "tvlqr", "upright_dlqr", "TVLQRPlan", "design_tvlqr",
-           "state_error"]
+__all__ = ["tvlqr", "TVLQRPlan", "design_tvlqr"]
 
 
 def tvlqr(Ad, Bd, Q, R, P_final):
@@ -63,25 +62,6 @@ def tvlqr(Ad, Bd, Q, R, P_final):
         Pk = Q + A.T @ Pn @ (A - B @ K[k])
         P[k] = 0.5 * (Pk + Pk.T)
     return K, P
-
-
-def upright_dlqr(plant: PlantParams, dt: float, Q, R, cart_x: float = 0.0):
-    """Discrete LQR about upright at rest (q = [cart_x, pi, 0]) at period dt (s).
-
-    Returns ``(K, P, E)`` as :func:`dlqr`, for the ZOH discretisation of the
-    analytic linearisation at upright.
-    """
-    x_up = np.array([cart_x, np.pi, 0.0, 0.0, 0.0, 0.0])
-    A, B = linearize(plant, x_up, 0.0)
-    Ad, Bd = zoh_discretize(A, B, dt)
-    return dlqr(Ad, Bd, Q, R)
-
-
-def state_error(x, x_ref):
-    """x - x_ref with the two angle entries wrapped to [-pi, pi) (rad)."""
-    e = np.asarray(x, dtype=float) - np.asarray(x_ref, dtype=float)
-    e[..., 1:3] = (e[..., 1:3] + np.pi) % (2.0 * np.pi) - np.pi
-    return e
 
 
 @dataclass(frozen=True)
@@ -157,7 +137,7 @@ def design_tvlqr(plant: PlantParams, state: Callable, force: Callable, duration:
     u = 0.5 * np.sum(wts[None, :] * clamp_force(tq), axis=1)
     tm = t[:-1] + 0.5 * dt
     A, B = linearize(plant, clamp_state(tm), u)
-    Ad, Bd = zoh_discretize(A, B, dt)
+    Ad, Bd = c2d_zoh(A, B, dt)
     K_final, P_final, _ = upright_dlqr(plant, dt, Q, R, cart_x=float(x_final[0]))
     K, P = tvlqr(Ad, Bd, Q, R, P_final)
     return TVLQRPlan(dt=float(dt), t=t, x=x, u=u, K=K, P=P, K_final=K_final)
