@@ -42,25 +42,19 @@ from __future__ import annotations
 
 import math
 import pathlib
-import sys
 import tempfile
 import time
-from pathlib import Path
 
 import numpy as np
 
-_ROOT = Path(__file__).resolve().parent.parent
-for _pkg in ("cartpend_sim", "cartpend_control", "cartpend_bringup"):
-    _src = str(_ROOT / "ros2_ws" / "src" / _pkg)
-    if _src not in sys.path:
-        sys.path.append(_src)
 
+import benchlib  # noqa: E402,F401 (the workspace on sys.path)
 from cartpend_bringup import evaluate  # noqa: E402
 from cartpend_bringup.presets import load_preset  # noqa: E402
 from cartpend_bringup.evaluate_run import FastPlant, closed_loop  # noqa: E402
 from cartpend_sim.model.params import PlantParams  # noqa: E402
 
-from cartpend_control.base import wrap_angle  # noqa: E402
+from cartpend_sim.model.angles import wrap_angle  # noqa: E402
 from cartpend_control.registry import make_controller  # noqa: E402
 
 

@@ -32,25 +32,19 @@ from __future__ import annotations
 
 import math
 import os
-import sys
 import time
-from pathlib import Path
 from statistics import median
 
 import numpy as np
 
-_HERE = Path(__file__).resolve().parent
-_TESTS = _HERE.parent / "tests"       # the tests' _support package
-for _p in (_HERE, _TESTS):
-    if str(_p) not in sys.path:
-        sys.path.insert(0, str(_p))
+import benchlib  # noqa: E402,F401 (the workspace on sys.path)
 
 from cartpend_bringup.presets import load_preset  # noqa: E402
 from cartpend_sim.integrate.simulate import simulate  # noqa: E402
 from cartpend_sim.integrate.stepper import EndStops  # noqa: E402
 
-from cartpend_control.estimator import StateEstimator, _ekf_step  # noqa: E402
-from cartpend_control.predict import Predictor, _flow_into  # noqa: E402
+from cartpend_control.estimation.estimator import StateEstimator, ekf_step  # noqa: E402
+from cartpend_control.estimation.predict import Predictor, flow_into  # noqa: E402
 
 PLANT, FLAT = load_preset("lab")
 DT = 0.005                       # s, control period and sample period (200 Hz)
@@ -81,7 +75,7 @@ def _cost() -> list[dict]:
         pr.predict(x, 0.0, 0.01, sched)
 
     def predict_kernel():
-        _flow_into(pr.packed, x, 0.0, 0.01, pr._ts, pr._fs, 2, 1e-3, out)
+        flow_into(pr.packed, x, 0.0, 0.01, pr._ts, pr._fs, 2, 1e-3, out)
 
     # the estimator along a swinging motion: samples of a prediction of the model itself
     traj = [x]
@@ -114,7 +108,7 @@ def _cost() -> list[dict]:
     xs, Ps = est.x, est.covariance
 
     def ekf_kernel():
-        _ekf_step(est._packed, est._cfg, xs.copy(), Ps.copy(), est._ts, est._fs, st)
+        ekf_step(est._packed, est._cfg, xs.copy(), Ps.copy(), est._ts, est._fs, st)
 
     cases = [("Predictor.predict, 10 ms, one switch", predict, 2000),
              ("  its compiled kernel alone", predict_kernel, 5000),
@@ -247,7 +241,7 @@ def _closed_loop(pt, mode, seed):
 
 
 def _swingup() -> list[dict]:
-    from _support.swingup_criterion import swingup_time
+    from cartpend_control.metrics import time_to_upright as swingup_time
 
     rows = []
     for pname, pt in _plants().items():
@@ -277,7 +271,7 @@ SEEDS = 10
 
 def _seeds() -> list[dict]:
     """Success over SEEDS noise seeds per plant: estimator against finite differences."""
-    from _support.swingup_criterion import swingup_time
+    from cartpend_control.metrics import time_to_upright as swingup_time
 
     rows = []
     for pname, pt in _plants().items():

@@ -65,11 +65,7 @@ from pathlib import Path
 
 import numpy as np
 
-_ROOT = Path(__file__).resolve().parent.parent
-for _pkg in ("cartpend_sim", "cartpend_control", "cartpend_bringup"):
-    _src = str(_ROOT / "ros2_ws" / "src" / _pkg)
-    if _src not in sys.path:
-        sys.path.append(_src)
+from benchlib import ROOT  # noqa: E402 (importing benchlib puts the workspace on sys.path)
 
 from cartpend_bringup import evaluate  # noqa: E402
 from cartpend_bringup.evaluate_run import draw_runs, simulate_spec  # noqa: E402
@@ -429,7 +425,7 @@ if __name__ == "__main__":
     ap.add_argument("--engines", default=",".join(DEFAULT_ENGINES),
                     help=f"rows of the engines table, comma separated, of {', '.join(ENGINES)} "
                          f"(default {','.join(DEFAULT_ENGINES)})")
-    ap.add_argument("--json", type=Path, default=_ROOT / "bench" / "results" / "bench_evaluate.json",
+    ap.add_argument("--json", type=Path, default=ROOT / "bench" / "results" / "bench_evaluate.json",
                     help="also write the tables here (default bench/results/bench_evaluate.json)")
     a = ap.parse_args()
     result = run(a.runs, a.big, a.big_workers, tuple(a.tables.split(",")), tuple(a.engines.split(",")))

@@ -32,16 +32,12 @@ from __future__ import annotations
 
 import os
 import platform
-import sys
 import time
-from pathlib import Path
 from statistics import median
 
 import numpy as np
 
-_HERE = Path(__file__).resolve().parent
-if str(_HERE) not in sys.path:
-    sys.path.insert(0, str(_HERE))
+import benchlib  # noqa: E402,F401 (the workspace on sys.path)
 
 import mujoco_model as mm  # noqa: E402  (bench/mujoco_model.py; imports mujoco only when used)
 from cartpend_bringup.presets import load_preset  # noqa: E402
@@ -291,10 +287,7 @@ def bench_env_steps(fast, mujoco) -> dict:
 
 
 def _threads() -> int:
-    try:
-        import numba
-    except ImportError:
-        return 1
+    import numba
     return numba.get_num_threads()
 
 
@@ -309,22 +302,19 @@ def _pick(cases: dict, prefix: str) -> float:
 def run() -> dict:
     """Run every table, print them, and return the figures as a JSON-able dict."""
     t_start = time.perf_counter()
-    try:
-        from cartpend_sim.model import fast
-        t0 = time.perf_counter()
-        pk = fast.pack(HANDOUT)
-        X = np.zeros((4, 6))
-        fast.rhs(pk, X[0], 0.0, np.empty(6))
-        fast.rhs_batch(pk, X, np.zeros(4), np.empty_like(X))
-        fast.rk4_step(pk, X[0], 0.0, DT)
-        fast.rk4_step_batch(pk, X, np.zeros(4), DT, np.empty_like(X))
-        fast.rk4_trajectory(pk, X[0], 0.0, DT, 2)
-        compile_s = time.perf_counter() - t0
-        import numba
-        numba_info = {"version": numba.__version__, "threads": numba.get_num_threads(),
-                      "first_call_s": compile_s}
-    except ImportError as exc:
-        fast, numba_info = None, {"missing": str(exc)}
+    from cartpend_sim.model import fast
+    t0 = time.perf_counter()
+    pk = fast.pack(HANDOUT)
+    X = np.zeros((4, 6))
+    fast.rhs(pk, X[0], 0.0, np.empty(6))
+    fast.rhs_batch(pk, X, np.zeros(4), np.empty_like(X))
+    fast.rk4_step(pk, X[0], 0.0, DT)
+    fast.rk4_step_batch(pk, X, np.zeros(4), DT, np.empty_like(X))
+    fast.rk4_trajectory(pk, X[0], 0.0, DT, 2)
+    compile_s = time.perf_counter() - t0
+    import numba
+    numba_info = {"version": numba.__version__, "threads": numba.get_num_threads(),
+                  "first_call_s": compile_s}
     mujoco = _mujoco()
     load = os.getloadavg()
     print(f"bench_model: {os.cpu_count()} CPUs, load average {load[0]:.2f} at start; "

@@ -42,22 +42,19 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+import benchlib  # noqa: E402,F401 (the workspace on sys.path)
 import bench_trajopt as bt  # noqa: E402
 
 from cartpend_bringup import evaluate  # noqa: E402
 from cartpend_bringup.evaluate_run import closed_loop  # noqa: E402
-from cartpend_control.nmpc import NMPC  # noqa: E402
-from cartpend_control.nmpc_rti import NMPCRTI  # noqa: E402
-from cartpend_control.trajopt import TrajoptSwingup  # noqa: E402
-from cartpend_control.tvlqr import state_error  # noqa: E402
+from cartpend_control.registry import make_controller  # noqa: E402
+from cartpend_sim.model.angles import state_error  # noqa: E402
 
 SEED = 20251213
 T_FINAL = 4.6       # s: a swing-up by 2.5 s held for 2 s (and a sample)
@@ -67,15 +64,14 @@ CONTROLLERS = ("nmpc", "nmpc_rti", "trajopt_swingup")
 
 def _controllers(lab, names=CONTROLLERS):
     kw = dict(dt=bt.DT, force_limit=bt.LAB_FORCE, rail_length=bt.LAB_RAIL)
-    classes = {"nmpc": NMPC, "nmpc_rti": NMPCRTI, "trajopt_swingup": TrajoptSwingup}
-    return {name: classes[name](lab, {}, **kw) for name in names}
+    return {name: make_controller(name, {}, lab, **kw) for name in names}
 
 
 def monte_carlo_campaign(lab, runs: int = 200, seed: int = SEED, controllers=CONTROLLERS) -> dict:
     """The Monte Carlo as a ``cartpend evaluate`` campaign: stream ``sequential`` with bench_trajopt's
     stride (each run consumes the noise of a trajopt_swingup run, duration + 3 s), so run i meets the
     plant and the noise of run i of bench_trajopt.monte_carlo; every controller on the same draws."""
-    steps = int(round((TrajoptSwingup(lab, {}, dt=bt.DT, force_limit=bt.LAB_FORCE,
+    steps = int(round((make_controller("trajopt_swingup", {}, lab, dt=bt.DT, force_limit=bt.LAB_FORCE,
                                       rail_length=bt.LAB_RAIL).solution.duration + 3.0) / bt.DT))
     return evaluate.load_campaign(None, preset="lab", controllers=list(controllers),
                                   runs=runs, seed=seed, stream="sequential", stream_steps=steps,
@@ -202,8 +198,8 @@ def rail(lab) -> list[dict]:
     from cartpend_sim.integrate.simulate import simulate
 
     kw = dict(dt=bt.DT, force_limit=bt.LAB_FORCE, rail_length=bt.LAB_RAIL)
-    c = NMPC(lab, {"nmpc.rail_margin": 0.1}, **kw)
-    c_rti = NMPCRTI(lab, {"nmpc_rti.rail_margin": 0.1}, **kw)
+    c = make_controller("nmpc", {"nmpc.rail_margin": 0.1}, lab, **kw)
+    c_rti = make_controller("nmpc_rti", {"nmpc_rti.rail_margin": 0.1}, lab, **kw)
     K = c.reference.plan.K_final
 
     def lqr(t, x):

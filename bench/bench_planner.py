@@ -45,26 +45,15 @@ from pathlib import Path
 
 import numpy as np
 
-_ROOT = Path(__file__).resolve().parent.parent
-for _pkg in ("cartpend_sim", "cartpend_control", "cartpend_bringup"):
-    _src = str(_ROOT / "ros2_ws" / "src" / _pkg)
-    if _src not in sys.path:
-        sys.path.append(_src)
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+from benchlib import ROOT  # noqa: E402 (importing benchlib puts the workspace on sys.path)
 
 from bench_trajopt import (DT, LAB_FORCE, LAB_RAIL, NOISE_SIGMA, SUBSTEPS, closed_loop,  # noqa: E402
                            lab_plant, swingup_time)
 
 from cartpend_control import metrics  # noqa: E402
-from cartpend_control.mintime import MinTimePlanner  # noqa: E402
+from cartpend_control.planning.mintime import MinTimePlanner  # noqa: E402
 from cartpend_control.registry import make_controller  # noqa: E402
-from cartpend_control.replan import ReplanSwingup  # noqa: E402
-from cartpend_control.trajopt import TrajectoryOptimizationError  # noqa: E402
-
-try:
-    from cartpend_sim.model.fast import FastPlant  # noqa: E402
-except ImportError:  # pragma: no cover
-    FastPlant = None
+from cartpend_control.planning.plan import TrajectoryOptimizationError  # noqa: E402
 
 #: s, T_min measured by t_min() (N = 60); the leaderboard's reference
 T_MIN_CASES = [
@@ -123,7 +112,7 @@ def _loop(plant, ctrl, x0, t_final, *, noise=None, delay=0, rng=None):
 
 
 def nominal(lab, t_min_s: float) -> list[dict]:
-    c = ReplanSwingup(lab, {}, dt=DT, force_limit=LAB_FORCE, rail_length=LAB_RAIL)
+    c = make_controller("replan_swingup", {}, lab, dt=DT, force_limit=LAB_FORCE, rail_length=LAB_RAIL)
     x, f = closed_loop(lab, c, c.rest_solution.duration + 3.0, force_limit=LAB_FORCE, rail=LAB_RAIL)
     m = metrics.run_metrics(x, f, DT, force_limit=LAB_FORCE, rail_length=LAB_RAIL, within=2.5)
     rep = c.rest_solution.settings["report"]
@@ -135,7 +124,7 @@ def nominal(lab, t_min_s: float) -> list[dict]:
 
 
 def random_states(lab, runs: int = 30, seed: int = 11, t_final: float = 6.0) -> tuple[list, list]:
-    c = ReplanSwingup(lab, {}, dt=DT, force_limit=LAB_FORCE, rail_length=LAB_RAIL)
+    c = make_controller("replan_swingup", {}, lab, dt=DT, force_limit=LAB_FORCE, rail_length=LAB_RAIL)
     rng = np.random.default_rng(seed)
     rows, walls, fails = [], [], 0
     for i in range(runs):
@@ -241,7 +230,7 @@ def tradeoff_rows(lab, points, runs: int, t_min_s: float, workers: int = 2) -> l
             plans[label] = (c.plan.duration, "[3.142 0.]", 0.8 * LAB_FORCE)
             continue
         try:
-            c = ReplanSwingup(lab, dict(params, **{"replan_swingup.tracker": "tvlqr"}), dt=DT,
+            c = make_controller("replan_swingup", dict(params, **{"replan_swingup.tracker": "tvlqr"}), lab, dt=DT,
                               force_limit=LAB_FORCE, rail_length=LAB_RAIL)
         except TrajectoryOptimizationError as exc:
             plans[label] = None
@@ -422,7 +411,7 @@ def run(tables=None) -> dict:
             if "monte_carlo" in tables:
                 out["monte_carlo"] = [monte_carlo(lab)]
             if "tradeoff" in tables:
-                out["tradeoff"] = tradeoff(lab, png=_ROOT / "docs" / "planner_tradeoff.png", t_min_s=t_min_s)
+                out["tradeoff"] = tradeoff(lab, png=ROOT / "docs" / "planner_tradeoff.png", t_min_s=t_min_s)
             if "handout" in tables:
                 out["handout_min_force"] = handout_min_force()
             if "leaderboard" in tables:
@@ -433,7 +422,7 @@ def run(tables=None) -> dict:
             else:
                 os.environ["CARTPEND_CACHE_DIR"] = old
     out["conventions"] = {"noise_sigma": NOISE_SIGMA.tolist(), "delay_periods": 1, "dt_s": DT,
-                          "physics": "RK4 1 kHz, end stops", "fast_plant": FastPlant is not None}
+                          "physics": "RK4 1 kHz, end stops, compiled (model.fast)"}
     return out
 
 

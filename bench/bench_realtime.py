@@ -42,6 +42,9 @@ import time
 
 import numpy as np
 
+import benchlib  # noqa: F401 (the workspace on sys.path)
+from cartpend_control import metrics
+
 HERE = pathlib.Path(__file__).resolve().parent
 ROOT = HERE.parent
 QUICK = os.environ.get("CARTPEND_BENCH_QUICK", "") not in ("", "0")
@@ -146,35 +149,31 @@ class Observer:
         self.cmd.append((msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec, now))
 
 
+def _stamped(states):
+    """(t (n,), x (n, 6)) of the observed (stamp s, positions) samples, rates zero (unused)."""
+    t = np.array([s for s, _ in states], dtype=float)
+    x = np.zeros((t.size, 6))
+    if t.size:
+        x[:, :3] = np.array([p for _, p in states], dtype=float)
+    return t, x
+
+
 def upright_over(states, seconds: float, rail_half: float) -> bool:
-    if not states:
+    """Upright (the criterion's tolerance) for the last ``seconds`` of the run, the cart within the rail."""
+    t, x = _stamped(states)
+    if t.size < 10:
         return False
-    t_end = states[-1][0]
-    tail = [q for t, q in states if t >= t_end - seconds]
-    if len(tail) < 10:
-        return False
-    q = np.array(tail)
-    e2 = np.abs((q[:, 1] - np.pi + np.pi) % (2 * np.pi) - np.pi)
-    e3 = np.abs((q[:, 2] + np.pi) % (2 * np.pi) - np.pi)
-    return bool(np.all(e2 < 0.05) and np.all(e3 < 0.05) and np.all(np.abs(q[:, 0]) < rail_half))
+    tail = t >= t[-1] - seconds
+    return bool(metrics.upright_through_end(t, x, seconds) and np.all(np.abs(x[tail, 0]) < rail_half))
 
 
 def upright_from(states, t0: float, hold: float = 2.0, tol: float = 0.05) -> float | None:
-    """First stamp >= t0 from which both arms stay within ``tol`` of upright for ``hold`` s."""
-    t = np.array([s for s, _ in states])
-    q = np.array([p for _, p in states])
-    ok = (np.abs((q[:, 1] - np.pi + np.pi) % (2 * np.pi) - np.pi) < tol) & \
-         (np.abs((q[:, 2] + np.pi) % (2 * np.pi) - np.pi) < tol)
-    bad_after = np.full(len(t), np.inf)
-    last_bad = np.inf
-    for i in range(len(t) - 1, -1, -1):       # time of the next bad sample from i on
-        if not ok[i]:
-            last_bad = t[i]
-        bad_after[i] = last_bad
-    for i in np.nonzero((t >= t0) & ok)[0]:
-        if bad_after[i] - t[i] >= hold and t[-1] - t[i] >= hold:
-            return float(t[i])
-    return None
+    """The swing-up criterion (:func:`cartpend_control.metrics.time_to_upright`) on the stamps >= t0;
+    None if never."""
+    t, x = _stamped(states)
+    after = t >= t0
+    tu = metrics.time_to_upright(t[after], x[after], hold, tol) if after.any() else float("inf")
+    return tu if np.isfinite(tu) else None
 
 
 def _disturb(kind, procs, node, ex, obs, controller_cmd, ctrl_args, env, logs) -> float | None:

@@ -6,7 +6,7 @@ Run through ``bench/run_all.py`` (``make bench``) or alone: ``python bench/bench
 Conventions (the same as bench/bench_controllers.py): the plant steps with RK4 at 1 kHz (5 steps per
 5 ms control period), rail end stops of ``EndStops.for_plant`` where there is a rail; the controller
 is called every 5 ms and its force, clipped to +-force_limit, is held.  The numba fast path
-``cartpend_sim.model.fast.FastPlant`` is used when it imports.
+``cartpend_sim.model.fast.FastPlant`` steps the plant.
 
 Tables
 ------
@@ -44,23 +44,16 @@ from pathlib import Path
 
 import numpy as np
 
-_ROOT = Path(__file__).resolve().parent.parent
-for _pkg in ("cartpend_sim", "cartpend_control", "cartpend_bringup"):
-    _src = str(_ROOT / "ros2_ws" / "src" / _pkg)
-    if _src not in sys.path:
-        sys.path.append(_src)
+from benchlib import ROOT  # noqa: E402 (importing benchlib puts the workspace on sys.path)
 
 from cartpend_sim.model.kinematics import tip_position  # noqa: E402
 from cartpend_sim.model.params import PlantParams  # noqa: E402
 
-from cartpend_control import trajopt  # noqa: E402
-from cartpend_control.tip_tracking import TipTracking, path_point  # noqa: E402
-from cartpend_control.trajopt import TrajectoryOptimizationError, TrajoptSwingup  # noqa: E402
-
-try:
-    from cartpend_sim.model.fast import FastPlant  # noqa: E402
-except ImportError:  # pragma: no cover
-    FastPlant = None
+from cartpend_control.controllers.tip_tracking import TipTracking, path_point  # noqa: E402
+from cartpend_control.planning.plan import TrajectoryOptimizationError  # noqa: E402
+from cartpend_control.metrics import swingup_time as _swingup_time  # noqa: E402
+from cartpend_control.planning.collocation import solve_swingup  # noqa: E402
+from cartpend_control.registry import make_controller  # noqa: E402
 
 LAB_NUMBERS = dict(
     cart_mass=1.2, link1_length=0.30, link1_mass=0.10, link1_com=0.15, link1_inertia=7.5e-4,
@@ -75,7 +68,7 @@ UPRIGHT = np.array([0.0, math.pi, 0.0, 0.0, 0.0, 0.0])
 
 
 def lab_plant() -> PlantParams:
-    path = _ROOT / "ros2_ws" / "src" / "cartpend_bringup" / "config" / "lab.yaml"
+    path = ROOT / "ros2_ws" / "src" / "cartpend_bringup" / "config" / "lab.yaml"
     if path.exists():
         try:
             return PlantParams.from_file(path)
@@ -103,16 +96,8 @@ def closed_loop(plant, ctrl, t_final, *, force_limit, rail, noise=None, delay=0,
 
 
 def swingup_time(x, hold=2.0, tol=0.05) -> float:
-    """First t_s such that |q2 - pi|, |q3| < tol on [t_s, t_s + hold] (inf if never)."""
-    e = np.abs((x[:, 1:3] - UPRIGHT[1:3] + np.pi) % (2 * np.pi) - np.pi)
-    ok = np.all(e < tol, axis=1)
-    n = int(round(hold / DT))
-    run = 0
-    for k, v in enumerate(ok):
-        run = run + 1 if v else 0
-        if run > n:
-            return (k - n) * DT
-    return math.inf
+    """The swing-up criterion (:func:`cartpend_control.metrics.time_to_upright`) of states at k DT."""
+    return _swingup_time(x, DT, hold, tol)
 
 
 def figures(x, f) -> dict:
@@ -128,7 +113,7 @@ def nominal(lab: PlantParams) -> list[dict]:
              ("handout", PlantParams(), HANDOUT_FORCE, None,
               {"trajopt_swingup.horizon": HANDOUT_HORIZON})]
     for name, p, F, rail, params in cases:
-        c = TrajoptSwingup(p, {**params, "trajopt_swingup.cache": False}, dt=DT, force_limit=F,
+        c = make_controller("trajopt_swingup", {**params, "trajopt_swingup.cache": False}, p, dt=DT, force_limit=F,
                            rail_length=rail)
         x, f = closed_loop(p, c, c.solution.duration + 3.0, force_limit=F, rail=rail)
         rows.append({"preset": name, "force_limit_N": F, "rail_m": rail if rail else "none",
@@ -143,7 +128,7 @@ def handout_force_ladder(limits=(10000.0, 15000.0, 20000.0)) -> list[dict]:
     for F in limits:
         started = time.perf_counter()
         try:
-            sol = trajopt.solve_swingup(PlantParams(), force_limit=F, rail_length=None,
+            sol = solve_swingup(PlantParams(), force_limit=F, rail_length=None,
                                         horizon=HANDOUT_HORIZON)
             rows.append({"force_limit_N": F, "status": sol.status,
                          "nominal_peak_N": float(np.max(np.abs(sol.u))),
@@ -162,7 +147,8 @@ def monte_carlo_campaign(lab: PlantParams, runs: int = 200, seed: int = 20251213
     runs as long as the nominal plus 3 s, success = swung up within 2.5 s on the rail."""
     from cartpend_bringup import evaluate
 
-    c = TrajoptSwingup(lab, dict(params or {}), dt=DT, force_limit=LAB_FORCE, rail_length=LAB_RAIL)
+    c = make_controller("trajopt_swingup", dict(params or {}), lab, dt=DT, force_limit=LAB_FORCE,
+                        rail_length=LAB_RAIL)
     steps = int(round((c.solution.duration + 3.0) / DT))
     return evaluate.load_campaign(None, preset="lab", runs=runs, seed=seed, stream="sequential",
                                   controllers=[{"name": "trajopt_swingup", "params": dict(params or {})}],
@@ -261,7 +247,7 @@ def run() -> dict:
                 os.environ["CARTPEND_CACHE_DIR"] = old
     out.update(tip_tracking(lab))
     out["conventions"] = {"noise_sigma": NOISE_SIGMA.tolist(), "delay_periods": 1, "dt_s": DT,
-                          "physics": "RK4 1 kHz", "fast_plant": FastPlant is not None}
+                          "physics": "RK4 1 kHz, compiled (model.fast)"}
     return out
 
 
