@@ -22,14 +22,14 @@ components
     adds to it: metrics and the row, the draws, a controller design (what building it every run
     would cost; the cache lookup instead), pickling the task's arguments and its rows both ways,
     appending the row to runs.csv; and on a warm LocalCluster of 1 worker with Dask's default
-    settings and with ``evaluate.DASK_CONFIG``: the CPU (every process) of an empty task and per
+    settings and with ``evaluate_dask.DASK_CONFIG``: the CPU (every process) of an empty task and per
     second of an idle cluster. ``pct_of_run``: per run, as a fraction of the own cost.
 engines
     The same ``runs`` runs on each engine: in this process (no Dask), LocalClusters of 1 and 2 worker
-    processes (127.0.0.1, ``evaluate.DASK_CONFIG``, runs per task by ``evaluate.auto_batch``), 2
+    processes (127.0.0.1, ``evaluate_dask.DASK_CONFIG``, runs per task by ``evaluate_dask.auto_batch``), 2
     workers with 1 run per task, 2 workers with Dask's default settings (the engine before this
     table), and an external ``dask scheduler`` + two ``dask worker`` processes started from the
-    command line on 127.0.0.1 with ``evaluate.dask_env()`` (stopped after). Clusters are warmed up by
+    command line on 127.0.0.1 with ``evaluate_dask.dask_env()`` (stopped after). Clusters are warmed up by
     a 4-run campaign first (imports, numba cache, controller design); their start-up is
     ``startup_s``. Columns: wall time, runs per second, own cost per run, CPU per run of the whole
     campaign and the overhead: ``overhead`` = total / own - 1, split into ``in_task`` (metrics and
@@ -71,7 +71,8 @@ for _pkg in ("cartpend_sim", "cartpend_control", "cartpend_bringup"):
     if _src not in sys.path:
         sys.path.append(_src)
 
-from cartpend_bringup import evaluate  # noqa: E402
+from cartpend_bringup import evaluate, evaluate_dask, evaluate_table, evaluate_task  # noqa: E402
+from cartpend_bringup.evaluate_campaign import nominal_plant  # noqa: E402
 from cartpend_bringup.evaluate_run import draw_runs, simulate_spec  # noqa: E402
 
 NEAR_UPRIGHT = {"centre": [0.0, math.pi, 0.0, 0.0, 0.0, 0.0], "half_width": [0.05, 0.1, 0.1, 0, 0, 0]}
@@ -106,7 +107,7 @@ def _free_port() -> int:
 
 @contextlib.contextmanager
 def _local_cluster(workers: int, lean: bool = True):
-    """A LocalCluster like evaluate's (127.0.0.1, one thread per worker, evaluate.DASK_CONFIG and its
+    """A LocalCluster like evaluate's (127.0.0.1, one thread per worker, evaluate_dask.DASK_CONFIG and its
     heartbeats: ``lean``) or with Dask's default settings; yields (cluster, client, worker pids,
     start-up s, start-up CPU s of every process)."""
     import dask
@@ -114,8 +115,8 @@ def _local_cluster(workers: int, lean: bool = True):
     from distributed import Client, LocalCluster
 
     started, cpu0 = time.perf_counter(), _cpu()
-    with dask.config.set(evaluate.DASK_CONFIG if lean else {}), \
-            (evaluate._slow_heartbeats() if lean else contextlib.nullcontext()), \
+    with dask.config.set(evaluate_dask.DASK_CONFIG if lean else {}), \
+            (evaluate_dask.slow_heartbeats() if lean else contextlib.nullcontext()), \
             warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="Port .* is already in use")
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
@@ -126,11 +127,11 @@ def _local_cluster(workers: int, lean: bool = True):
         try:
             yield cluster, client, pids, time.perf_counter() - started, _cpu(pids) - cpu0
         finally:
-            evaluate._close(client, cluster, pids)
+            evaluate_dask.close_cluster(client, cluster, pids)
 
 
 class ExternalCluster:
-    """``dask scheduler`` + N ``dask worker`` processes on 127.0.0.1 with evaluate.dask_env(),
+    """``dask scheduler`` + N ``dask worker`` processes on 127.0.0.1 with evaluate_dask.dask_env(),
     stopped (by pid) on exit."""
 
     def __init__(self, workers: int = 2):
@@ -140,7 +141,7 @@ class ExternalCluster:
         port = _free_port()
         self.address = f"tcp://127.0.0.1:{port}"
         self.log = open(os.devnull, "w")
-        env = dict(os.environ, **evaluate.dask_env())
+        env = dict(os.environ, **evaluate_dask.dask_env())
         started, cpu0 = time.perf_counter(), _cpu()
         self.procs.append(subprocess.Popen(["dask", "scheduler", "--host", "127.0.0.1", "--port",
                                             str(port), "--no-dashboard"], stdout=self.log,
@@ -202,20 +203,20 @@ def components(n: int = 30) -> tuple[list[dict], dict]:
 
     c = campaign(200)
     ctl = c["controllers"][0]
-    nominal = evaluate._nominal(c)
+    nominal = nominal_plant(c)
     tt = time.thread_time
     t0 = tt()
     specs = draw_runs(c, nominal, range(200))
     draw = (tt() - t0) / 200
-    ctrl = evaluate.make_controller(c, ctl)
-    evaluate.run_one(c, ctl, specs[0])                 # numba, design
+    ctrl = evaluate_task.make_controller(c, ctl)
+    evaluate_task.run_one(c, ctl, specs[0])                 # numba, design
     sim, extra = [], []
     for s in specs[1:n + 1]:
         t0 = tt()
         simulate_spec(c, s, ctrl, timing=[])
         sim.append(tt() - t0)
-        row = evaluate.run_one(c, ctl, s)
-        extra.append(row[evaluate.RUN_CPU] - row[evaluate.SIM_CPU])
+        row = evaluate_task.run_one(c, ctl, s)
+        extra.append(row[evaluate_task.RUN_CPU] - row[evaluate_task.SIM_CPU])
     own = float(np.median(sim))
     t0 = tt()
     for _ in range(5):
@@ -224,17 +225,17 @@ def components(n: int = 30) -> tuple[list[dict], dict]:
     design = (tt() - t0) / 5
     t0 = tt()
     for _ in range(1000):
-        evaluate.make_controller(c, ctl)
+        evaluate_task.make_controller(c, ctl)
     lookup = (tt() - t0) / 1000
     batch = 12
-    rows = [evaluate.run_one(c, ctl, s) for s in specs[:batch]]
+    rows = [evaluate_task.run_one(c, ctl, s) for s in specs[:batch]]
     t0 = tt()
     for _ in range(50):
         pickle.loads(pickle.dumps((c, ctl, specs[:batch], None), protocol=5))
         pickle.loads(pickle.dumps(rows, protocol=5))
     pick = (tt() - t0) / 50 / batch
     with tempfile.TemporaryDirectory(prefix="cartpend_bench_eval_") as out:
-        f = evaluate.RunsFile(pathlib.Path(out) / "runs.csv", evaluate.columns(c), False)
+        f = evaluate_table.RunsFile(pathlib.Path(out) / "runs.csv", evaluate_table.columns(c), False)
         t0 = tt()
         for i in range(200):
             f.append(dict(rows[i % batch], run=i))

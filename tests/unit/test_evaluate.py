@@ -1,4 +1,4 @@
-"""cartpend evaluate (cartpend_bringup.evaluate, evaluate_run): draws, reproducibility, resume, bad input.
+"""cartpend evaluate (cartpend_bringup.evaluate and its evaluate_* modules): draws, reproducibility, resume, bad input.
 
 Small campaigns of lqr_upright from near upright (cheap), in this process (workers = 0); the Dask
 engine with an external scheduler and a killed worker is tests/multiproc/test_evaluate_dask.py.
@@ -15,7 +15,11 @@ import numpy as np
 import pytest
 
 from cartpend_bringup import evaluate as ev
+from cartpend_bringup import evaluate_dask
+from cartpend_bringup.evaluate_campaign import BENCH_NOISE, nominal_plant
 from cartpend_bringup.evaluate_run import bob_impulse, draw_runs, simulate_spec
+from cartpend_bringup.evaluate_table import columns, csv_cell
+from cartpend_bringup.evaluate_task import RUN_CPU, SIM_CPU, run_one
 from cartpend_sim.integrate.stepper import EndStops, rk4_step
 from cartpend_sim.model.dynamics import horizontal_momentum
 from cartpend_sim.model.params import PlantParams
@@ -80,7 +84,7 @@ def test_same_campaign_file_gives_the_same_runs(campaign_file, tmp_path):
 def test_per_run_stream_does_not_depend_on_the_number_of_runs(campaign_file):
     c6 = ev.load_campaign(campaign_file)
     c20 = ev.load_campaign(campaign_file, runs=20)
-    nominal = ev._nominal(c6)
+    nominal = nominal_plant(c6)
     a = draw_runs(c6, nominal)
     b = draw_runs(c20, nominal, [0, 3, 5])
     for s in b:
@@ -139,7 +143,7 @@ def test_replay_resimulates_a_run_from_its_seed(campaign_file, tmp_path):
     t, x, f, row, recorded = ev.replay(tmp_path / "r", 2)
     assert recorded is not None
     for k in ("success", "swingup_time_s", "energy_J", "peak_force_N", "max_abs_q1_m", "rel_gravity"):
-        assert ev._cell(row[k]) == recorded[k], k
+        assert csv_cell(row[k]) == recorded[k], k
     assert x.shape == (301, 6) and f.shape == (300,) and t[-1] == pytest.approx(1.5)
     out = subprocess.run([sys.executable, "-m", "cartpend_bringup.evaluate", "--replay",
                           str(tmp_path / "r"), "--run", "2", "--csv", str(tmp_path / "r2.csv")],
@@ -167,7 +171,7 @@ def test_replay_resimulates_a_run_from_its_seed(campaign_file, tmp_path):
 
 def _reference_loop(p, ctrl, x0, K, dt, sub, F, rail, z):
     """An independent closed loop: numpy RK4 with end stops, noise z (K, 6) * sigma, one period of delay."""
-    sigma = np.array(ev.BENCH_NOISE)
+    sigma = np.array(BENCH_NOISE)
     stops = EndStops.for_plant(p, rail)
     x = np.array(x0, dtype=float)
     ctrl.reset(0.0, x.copy())
@@ -198,7 +202,7 @@ def test_bench_stream_layouts(stream):
     c = ev.load_campaign(None, controllers="lqr_upright", runs=R, seed=11, stream=stream, t_final=T,
                          initial=x0, within=None, hold=0.2)
     ctrl = ev.make_controller(c, c["controllers"][0])
-    nominal = ev._nominal(c)
+    nominal = nominal_plant(c)
     K = int(round(T / c["dt"]))
     rng = np.random.default_rng(11)
     if stream == "sequential":
@@ -220,7 +224,7 @@ def test_bench_stream_layouts(stream):
 
 
 def test_push_adds_its_impulse_to_the_horizontal_momentum():
-    p = ev._nominal(ev.load_campaign(None, controllers="lqr_upright"))
+    p = nominal_plant(ev.load_campaign(None, controllers="lqr_upright"))
     x = np.array([0.1, 0.4, -0.3, 0.2, -1.0, 0.5])
     y = bob_impulse(p, x, 0.03)
     assert np.all(y[:3] == x[:3])
@@ -274,23 +278,23 @@ def test_cost_accounting_counts_every_run_once(campaign_file, tmp_path):
     assert 0.0 < cost["sim_cpu_s"] <= cost["run_cpu_s"]
     with open(tmp_path / "a" / "runs.csv", newline="") as fh:
         header = next(csv.reader(fh))
-    assert ev.SIM_CPU not in header and ev.RUN_CPU not in header     # accounting, not a column
+    assert SIM_CPU not in header and RUN_CPU not in header     # accounting, not a column
     s2 = ev.run_campaign(c, tmp_path / "a", workers=0, progress=False, figures=False, resume=True)
     assert s2["cost"]["runs"] == 0 and s2["runs_this_call"] == 0      # nothing left to run
 
 
 def test_auto_batch_aims_at_the_task_target():
     # about TASK_TARGET_S of work per task, at most runs / (TASKS_PER_WORKER workers), at least 1
-    assert ev.TASK_TARGET_S == 5.0 and ev.TASKS_PER_WORKER == 4
-    assert ev.auto_batch(10_000, 2, ev.TASK_TARGET_S / 24.5) == 25
-    assert ev.auto_batch(10_000, 2, 0.042) == 120             # 5 s / 42 ms
-    assert ev.auto_batch(200, 2, 0.042) == 25                 # capped: 4 tasks per worker
-    assert ev.auto_batch(200, 1, 0.042) == 50
-    assert ev.auto_batch(200, 2, 8.0) == 1                    # an nmpc run is a task of its own
-    assert ev.auto_batch(5, 4, 0.001) == 1
-    assert ev.auto_batch(10_000, 2, math.nan) == 20           # unknown cost: the former default
+    assert evaluate_dask.TASK_TARGET_S == 5.0 and evaluate_dask.TASKS_PER_WORKER == 4
+    assert evaluate_dask.auto_batch(10_000, 2, evaluate_dask.TASK_TARGET_S / 24.5) == 25
+    assert evaluate_dask.auto_batch(10_000, 2, 0.042) == 120             # 5 s / 42 ms
+    assert evaluate_dask.auto_batch(200, 2, 0.042) == 25                 # capped: 4 tasks per worker
+    assert evaluate_dask.auto_batch(200, 1, 0.042) == 50
+    assert evaluate_dask.auto_batch(200, 2, 8.0) == 1                    # an nmpc run is a task of its own
+    assert evaluate_dask.auto_batch(5, 4, 0.001) == 1
+    assert evaluate_dask.auto_batch(10_000, 2, math.nan) == 20           # unknown cost: the former default
     c = ev.load_campaign(None, controllers="lqr_upright", initial="upright", t_final=3.0)
-    cost = ev.run_cost(c, c["controllers"][0])
+    cost = evaluate_dask.run_cost(c, c["controllers"][0])
     assert math.isfinite(cost) and cost > 0
 
 
@@ -299,8 +303,8 @@ def test_dask_env_gives_dask_the_campaign_settings():
     DASK_CONFIG."""
     import dask.config
 
-    read = dask.config.collect_env(ev.dask_env())
-    for key, value in ev.DASK_CONFIG.items():
+    read = dask.config.collect_env(evaluate_dask.dask_env())
+    for key, value in evaluate_dask.DASK_CONFIG.items():
         node = read
         for part in key.split("."):
             node = node[part.replace("-", "_")] if part.replace("-", "_") in node else node[part]
@@ -323,10 +327,10 @@ def test_a_lost_scheduler_connection_runs_the_rest_again(campaign_file, tmp_path
         for n, (ctl, i) in enumerate(todo):
             if len(asked) == 1 and n == 2:
                 raise CommClosedError("in <TCP (closed) ConnectionPool.gather local=... remote=...>")
-            collect([ev.run_one(c, ctl, specs[i])])
+            collect([run_one(c, ctl, specs[i])])
         return "fake dask"
 
-    monkeypatch.setattr(ev, "_run_dask", engine)
+    monkeypatch.setattr(evaluate_dask, "run_dask", engine)
     said = []
     s = ev.run_campaign(c, tmp_path / "lost", workers=1, progress=False, figures=False, log=said.append)
     assert asked == [[0, 1, 2, 3], [2, 3]]
@@ -337,7 +341,7 @@ def test_a_lost_scheduler_connection_runs_the_rest_again(campaign_file, tmp_path
     def never(c, todo, specs, collect, cost, *args):
         raise CommClosedError("gone")
 
-    monkeypatch.setattr(ev, "_run_dask", never)
+    monkeypatch.setattr(evaluate_dask, "run_dask", never)
     with pytest.raises(ev.CampaignError, match="lost the connection to the Dask scheduler .* --resume"):
         ev.run_campaign(c, tmp_path / "never", workers=1, progress=False, figures=False,
                         log=lambda m: None)
@@ -345,7 +349,7 @@ def test_a_lost_scheduler_connection_runs_the_rest_again(campaign_file, tmp_path
     def broken(c, todo, specs, collect, cost, *args):
         raise ValueError("not a connection")
 
-    monkeypatch.setattr(ev, "_run_dask", broken)      # any other error is not retried
+    monkeypatch.setattr(evaluate_dask, "run_dask", broken)      # any other error is not retried
     with pytest.raises(ValueError, match="not a connection"):
         ev.run_campaign(c, tmp_path / "broken", workers=1, progress=False, figures=False,
                         log=lambda m: None)
@@ -353,6 +357,6 @@ def test_a_lost_scheduler_connection_runs_the_rest_again(campaign_file, tmp_path
 
 def test_replans_column_only_for_controllers_that_plan(campaign_file):
     c = ev.load_campaign(campaign_file)
-    assert "replans" not in ev.columns(c)
-    row = ev.run_one(c, c["controllers"][0], draw_runs(c, ev._nominal(c), [0])[0])
+    assert "replans" not in columns(c)
+    row = run_one(c, c["controllers"][0], draw_runs(c, nominal_plant(c), [0])[0])
     assert math.isnan(row["replans"])

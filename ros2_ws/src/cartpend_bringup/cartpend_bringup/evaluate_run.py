@@ -153,7 +153,7 @@ def n_steps(c: dict) -> int:
 
 
 def draw_runs(c: dict, nominal: PlantParams, indices=None) -> list[RunSpec]:
-    """The RunSpec of every run of campaign ``c`` (a normalised campaign dict, see evaluate.py),
+    """The RunSpec of every run of campaign ``c`` (a normalised campaign dict, see evaluate_campaign.py),
     or of the runs in ``indices`` (the sequential and batched streams still replay their prefix)."""
     runs, seed, stream = c["runs"], c["seed"], c["stream"]
     levels = c.get("levels") or [1.0]
