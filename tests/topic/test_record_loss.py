@@ -20,7 +20,7 @@ import pytest
 
 
 def test_sequence_gaps_one_publisher_exact():
-    from cartpend_bringup.record import SequenceGaps
+    from cartpend_bringup.sequence_gaps import SequenceGaps
 
     g = SequenceGaps()
     assert [g.add(s) for s in (1, 2, 3, 7, 8, 10)] == [0, 0, 0, 3, 0, 1]
@@ -47,7 +47,7 @@ def test_sequence_gaps_against_known_drops(seed):
     several whose numbers are thousands apart (the flood and the controller on force_command); when their
     numbers overlap it is never more than the true loss.  Without write times (stamp None) the late
     joiner's numbers would be taken for a gap."""
-    from cartpend_bringup.record import SequenceGaps
+    from cartpend_bringup.sequence_gaps import SequenceGaps
 
     rng = random.Random(seed)
     k = 1 + seed % 3
@@ -90,9 +90,9 @@ def test_recorder_counts_what_its_full_queue_dropped(ros_context, tmp_path, monk
     from cartpend_msgs.msg import ForceCommand
     from rclpy.qos import QoSProfile, ReliabilityPolicy
 
-    from cartpend_bringup import record
+    from cartpend_bringup import bag_recover, bags, recorder
 
-    monkeypatch.setattr(record, "SUBSCRIPTION_DEPTH", 5)
+    monkeypatch.setattr(recorder, "SUBSCRIPTION_DEPTH", 5)
     node = ros_context.make_node("rec_host")
     source = ros_context.make_node("source")
     pub = source.create_publisher(ForceCommand, "/loss/force_command",
@@ -101,7 +101,7 @@ def test_recorder_counts_what_its_full_queue_dropped(ros_context, tmp_path, monk
     source.create_subscription(ForceCommand, "/loss/force_command", probe_got.append,
                                QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE))
     executor = ros_context.make_executor(node, source)
-    rec = record.BagRecorder(node, tmp_path / "bag", ["/loss/force_command"], log=lambda s: None)
+    rec = recorder.BagRecorder(node, tmp_path / "bag", ["/loss/force_command"], log=lambda s: None)
     try:
         assert ros_context.spin_until(executor, lambda: pub.get_subscription_count() >= 2
                                       and rec.matched("/loss/force_command") >= 1, timeout_sec=30.0)
@@ -115,15 +115,15 @@ def test_recorder_counts_what_its_full_queue_dropped(ros_context, tmp_path, monk
         if not rec._closed:
             rec.close()
     loss = rec.loss()["/loss/force_command"]
-    forces = [m.force for _t, _s, m in record.read_bag(path)]
+    forces = [m.force for _t, _s, m in bags.read_bag(path)]
     assert len(forces) == rec.counts["/loss/force_command"] == loss["received"]
     assert forces == sorted(forces) and forces[-1] == 99.0          # the newest are kept, in order
     assert loss["received"] + loss["lost"] + loss["before_first"] == 100
     assert loss["lost"] >= 100 - 5 - 1 - loss["before_first"]     # 5 queued, 1 taken before the hold
     assert loss["publishers"] == 1
-    assert record.bag_loss(path) == {"/loss/force_command": loss}
+    assert bags.bag_loss(path) == {"/loss/force_command": loss}
     # the bag's MCAP message records carry the publisher's sequence numbers: force k was its (k+1)-th message
-    found = record.scan_mcap(next(path.glob("*.mcap")))
+    found = bag_recover.scan_mcap(next(path.glob("*.mcap")))
     seqs = [m[3] for m in found["messages"]]
     assert seqs == [int(f) + 1 for f in forces]
     assert sum(b - a - 1 for a, b in zip(seqs, seqs[1:])) == loss["lost"]
@@ -142,7 +142,7 @@ def test_cartpend_record_reports_its_loss_under_a_burst(tmp_path, multiproc_env)
     from cartpend_msgs.msg import ForceCommand
     from rclpy.qos import QoSProfile, ReliabilityPolicy
 
-    from cartpend_bringup import record
+    from cartpend_bringup import bags
     from cartpend_bringup.cli import _node_executable
 
     topic = f"/burst_{id(tmp_path) % 100000}/force_command"
@@ -177,8 +177,8 @@ def test_cartpend_record_reports_its_loss_under_a_burst(tmp_path, multiproc_env)
         ctx.try_shutdown()
     assert rec.returncode == 0, err
     assert "Traceback" not in err
-    loss = record.bag_loss(bag)[topic]
-    forces = [m.force for _t, _s, m in record.read_bag(bag)]
+    loss = bags.bag_loss(bag)[topic]
+    forces = [m.force for _t, _s, m in bags.read_bag(bag)]
     assert len(forces) == loss["received"] and forces == sorted(forces) and forces[-1] == 2999.0
     assert loss["received"] + loss["lost"] + loss["before_first"] == 3000
     assert f"{topic}: {len(forces)}, lost {loss['lost']} " in err

@@ -272,13 +272,13 @@ class _FakeNode:
 def _snapshot_and_recover(partial_dir, tmp_path, name, cut=None):
     """What a kill at this moment leaves (the .mcap's bytes, optionally cut to ``cut`` bytes), recovered."""
     import pathlib
-    from cartpend_bringup import record
+    from cartpend_bringup import bag_recover
 
     src = next(pathlib.Path(partial_dir).glob("*.mcap")).read_bytes()
     snap = tmp_path / f"{name}.partial"
     snap.mkdir()
     (snap / f"{name}.partial.mcap").write_bytes(src if cut is None else src[:cut])
-    result = record.recover(snap)
+    result = bag_recover.recover(snap)
     assert result["path"] == tmp_path / name and (tmp_path / name / "metadata.yaml").is_file()
     return result, len(src)
 
@@ -289,10 +289,10 @@ def test_recorder_flushes_chunks_on_time_and_a_cut_file_recovers_to_its_last_chu
     pytest.importorskip("rosbags")
     from rosbags.rosbag2 import Reader
 
-    from cartpend_bringup import msgdefs, record
+    from cartpend_bringup import bag_recover, msgdefs, recorder
 
     clock = [100.0]
-    monkeypatch.setattr(record.time, "monotonic", lambda: clock[0])
+    monkeypatch.setattr(recorder.time, "monotonic", lambda: clock[0])
     store = msgdefs.typestore()
     FC = store.types["cartpend_msgs/msg/ForceCommand"]
 
@@ -302,7 +302,7 @@ def test_recorder_flushes_chunks_on_time_and_a_cut_file_recovers_to_its_last_chu
             "cartpend_msgs/msg/ForceCommand"))
 
     node = _FakeNode()
-    rec = record.BagRecorder(node, tmp_path / "bag", ["/force_command"], flush_period=0.5)
+    rec = recorder.BagRecorder(node, tmp_path / "bag", ["/force_command"], flush_period=0.5)
     assert [p for p, _ in node.timers] == [0.5, 0.25]          # discovery, flush check at half the period
     write = node.callbacks["/force_command"]
     for k in range(100):                                        # 0.4 s: no flush due yet
@@ -334,8 +334,8 @@ def test_recorder_flushes_chunks_on_time_and_a_cut_file_recovers_to_its_last_chu
     assert rec.close() == tmp_path / "bag"
     with Reader(tmp_path / "bag") as reader:
         assert reader.message_count == 151
-    with pytest.raises(record.RecoveryError, match="not an MCAP file"):
+    with pytest.raises(bag_recover.RecoveryError, match="not an MCAP file"):
         bad = tmp_path / "junk.partial"
         bad.mkdir()
         (bad / "junk.partial.mcap").write_bytes(b"hello")
-        record.recover(bad)
+        bag_recover.recover(bad)

@@ -311,7 +311,8 @@ def main(argv: list[str]) -> int:
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     bag = out / "bag"
-    from cartpend_bringup.record import BagRecorder, remove_bag
+    from cartpend_bringup.bags import remove_bag
+    from cartpend_bringup.recorder import BagRecorder
     remove_bag(bag)
     for name in ("plots.png", "demo.gif", "summary.json"):
         (out / name).unlink(missing_ok=True)
@@ -330,7 +331,7 @@ def main(argv: list[str]) -> int:
     import rclpy
     from rclpy.signals import SignalHandlerOptions
 
-    from cartpend_bringup.record import make_executor
+    from cartpend_bringup.recorder import make_executor
 
     interrupted = {"why": None}
 

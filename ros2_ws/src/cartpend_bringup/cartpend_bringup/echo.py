@@ -181,7 +181,7 @@ def main(argv: list[str]) -> int:
         except ValueError as exc:
             print(f"cartpend echo: error: {exc}", file=sys.stderr)
             return 1
-        from cartpend_bringup.record import _qos_for
+        from cartpend_bringup.recorder import qos_for
 
         state = {"n": 0, "header": False}
         limit = 1 if args.once else args.count
@@ -207,7 +207,7 @@ def main(argv: list[str]) -> int:
             out.flush()
             state["n"] += 1
 
-        node.create_subscription(cls, topic, on_msg, _qos_for(node, topic))
+        node.create_subscription(cls, topic, on_msg, qos_for(node, topic))
         start = time.monotonic()
         while not stop["flag"] and (limit is None or state["n"] < limit):
             executor.spin_once(timeout_sec=0.1)

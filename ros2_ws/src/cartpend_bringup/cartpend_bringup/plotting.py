@@ -90,7 +90,7 @@ def is_bag(path) -> bool:
 
 def load_bag(path) -> Run:
     """Read a bag written by ``cartpend record`` / ``ros2 bag record`` (rosbags, our type store)."""
-    from cartpend_bringup.record import read_bag
+    from cartpend_bringup.bags import read_bag
 
     rows, effort = [], []
     cmd, status, energy, tip = [], [], [], []
