@@ -35,7 +35,7 @@ def spin_until(executor, predicate, timeout, step=0.05):
 
 def executable(package: str, name: str) -> str:
     """Path of the installed executable ``name`` of ``package`` (asserts that it is installed)."""
-    from cartpend_bringup.cli import _node_executable
-    path = _node_executable(package, name)
+    from cartpend_bringup.cli import node_executable
+    path = node_executable(package, name)
     assert path, f"{name} of {package} is not installed"
     return path

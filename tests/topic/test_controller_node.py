@@ -322,9 +322,9 @@ def test_state_jump_resets_the_controller(bench):
 ])
 def test_invalid_parameters_one_line_and_exit_2(multiproc_env, args, expected):
     """Every invalid start-up value: exactly one line on stderr naming the rule, exit status 2."""
-    from cartpend_bringup.cli import _node_executable
+    from cartpend_bringup.cli import node_executable
 
-    exe = _node_executable("cartpend_control", "controller")
+    exe = node_executable("cartpend_control", "controller")
     assert exe, "the controller executable is not installed"
     p = subprocess.run([exe, "--ros-args", *args], env=multiproc_env, capture_output=True, text=True,
                        timeout=60)

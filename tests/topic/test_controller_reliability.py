@@ -88,9 +88,9 @@ def test_missed_states_are_reported_in_controller_status_and_diagnostics(ros_con
 
 
 def _controller(multiproc_env, *args):
-    from cartpend_bringup.cli import _node_executable
+    from cartpend_bringup.cli import node_executable
 
-    exe = _node_executable("cartpend_control", "controller")
+    exe = node_executable("cartpend_control", "controller")
     assert exe, "the controller executable is not installed"
     p = subprocess.run([exe, "--ros-args", *args], env=multiproc_env, capture_output=True, text=True, timeout=120)
     lines = [ln for ln in (p.stdout + p.stderr).splitlines() if ln.strip()]

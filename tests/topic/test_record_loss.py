@@ -143,11 +143,11 @@ def test_cartpend_record_reports_its_loss_under_a_burst(tmp_path, multiproc_env)
     from rclpy.qos import QoSProfile, ReliabilityPolicy
 
     from cartpend_bringup import bags
-    from cartpend_bringup.cli import _node_executable
+    from cartpend_bringup.cli import node_executable
 
     topic = f"/burst_{id(tmp_path) % 100000}/force_command"
     bag = tmp_path / "bag"
-    rec = subprocess.Popen([_node_executable("cartpend_bringup", "cartpend"), "record", "-o", str(bag), topic],
+    rec = subprocess.Popen([node_executable("cartpend_bringup", "cartpend"), "record", "-o", str(bag), topic],
                            env=multiproc_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                            start_new_session=True)
     ctx = rclpy.context.Context()

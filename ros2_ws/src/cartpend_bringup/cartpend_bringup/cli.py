@@ -60,8 +60,9 @@ def _simulate(argv: list[str]) -> int:
     return int(simulate_main(argv) or 0)
 
 
-def _node_executable(package: str, executable: str) -> str | None:
-    """Path of an installed node executable (``<prefix>/lib/<package>/<exe>``, as ros2 run finds it)."""
+def node_executable(package: str, executable: str) -> str | None:
+    """Path of an installed node executable (``<prefix>/lib/<package>/<exe>``, as ros2 run finds it),
+    else the ``executable`` on PATH, else None."""
     try:
         from ament_index_python.packages import get_package_prefix
         path = os.path.join(get_package_prefix(package), "lib", package, executable)
@@ -71,6 +72,11 @@ def _node_executable(package: str, executable: str) -> str | None:
         pass
     import shutil
     return shutil.which(executable)
+
+
+#: the former name, kept only for bench/bench_soak.py and bench/bench_realtime.py, which import it
+#: (bench/ is not this change's to edit): remove once they import node_executable
+_node_executable = node_executable
 
 
 def _run(argv: list[str]) -> int:
@@ -89,7 +95,7 @@ def _run(argv: list[str]) -> int:
     args = parser.parse_args(argv[:1])
     rest = argv[1:]
     package, executable, module = NODES[NODE_ALIASES.get(args.node, args.node)]
-    path = _node_executable(package, executable)
+    path = node_executable(package, executable)
     if path is not None:
         os.execv(path, [path, *rest])   # does not return
     # not installed as an executable: run its main in this process

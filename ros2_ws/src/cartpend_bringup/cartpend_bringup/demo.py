@@ -43,9 +43,9 @@ def log(text: str) -> None:
 # ---- processes ----------------------------------------------------------------------------------
 def node_command(package: str, executable: str) -> list[str]:
     """The command that starts a node executable, as ``ros2 run <package> <executable>`` would."""
-    from cartpend_bringup.cli import _node_executable
+    from cartpend_bringup.cli import node_executable
 
-    path = _node_executable(package, executable)
+    path = node_executable(package, executable)
     if path is None:
         raise FileNotFoundError(f"the {executable} executable of {package} is not installed: run 'make setup' "
                                 "and '. ./env.sh'")
