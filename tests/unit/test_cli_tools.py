@@ -83,29 +83,37 @@ def _states(t, err_q2, err_q3):
     return x
 
 
-def test_time_to_upright_of_an_exponential_approach():
-    """|q2 - pi| = 3 e^{-t}: below 0.05 rad from t = ln 60 = 4.094 s on, for good."""
-    from cartpend_bringup.summary import time_to_upright
+def _time_to_upright(t, x):
+    """The demo summary's ``time_to_upright_s`` of states x at times t (control from t = 0)."""
+    from cartpend_bringup.plotting import Run
+    from cartpend_bringup.summary import summarize
 
+    return summarize(Run(t=t, x=x, effort=np.zeros_like(t)))["time_to_upright_s"]
+
+
+def test_summary_time_to_upright_of_an_exponential_approach():
+    """|q2 - pi| = 3 e^{-t}: below 0.05 rad from t = ln 60 = 4.094 s on, for good."""
     t = np.arange(0.0, 10.0 + 1e-9, 0.001)
     x = _states(t, 3.0 * np.exp(-t), 0.01 * np.sin(7 * t))
-    tu = time_to_upright(t, x)
+    tu = _time_to_upright(t, x)
     assert tu == pytest.approx(math.log(60.0), abs=1e-3)
     assert tu >= math.log(60.0)
 
 
-def test_time_to_upright_needs_the_full_hold_and_wraps_angles():
-    from cartpend_bringup.summary import time_to_upright
+def test_summary_time_to_upright_needs_the_full_hold_and_wraps_angles():
+    """The summary reports cartpend_control.metrics.time_to_upright, with None where it is inf."""
+    from cartpend_control.metrics import time_to_upright
 
     t = np.arange(0.0, 6.0 + 1e-9, 0.01)
     e3 = np.where((t > 1.0) & (t < 2.5), 0.0, 1.0)         # inside for 1.5 s only, then out ...
     e3 = np.where(t >= 3.0, 0.0, e3)                        # ... and inside from 3 s on
     x = _states(t, np.zeros_like(t), e3)
-    assert time_to_upright(t, x) == pytest.approx(3.0, abs=1e-9)
+    assert _time_to_upright(t, x) == pytest.approx(3.0, abs=1e-9) == time_to_upright(t, x)
     x[:, 1] += 2 * np.pi * 3                                # q2 = 7 pi is upright too
     x[:, 2] -= 4 * np.pi
-    assert time_to_upright(t, x) == pytest.approx(3.0, abs=1e-9)
-    assert time_to_upright(t[t < 4.5], x[t < 4.5]) is None  # 2 s of hold not in the data
+    assert _time_to_upright(t, x) == pytest.approx(3.0, abs=1e-9)
+    assert _time_to_upright(t[t < 4.5], x[t < 4.5]) is None  # 2 s of hold not in the data
+    assert time_to_upright(t[t < 4.5], x[t < 4.5]) == math.inf
 
 
 def test_summary_figures():

@@ -103,8 +103,8 @@ def check_offline(name: str, params_file: pathlib.Path, duration: float) -> tupl
     """
     import numpy as np
 
-    from cartpend_bringup.summary import time_to_upright
     from cartpend_control import registry
+    from cartpend_control.metrics import time_to_upright
     from cartpend_sim.model.params import PlantParams, load_params_files
 
     flat = load_params_files(presets.files_of(params_file), ["controller"])   # an overlay after its base
@@ -141,7 +141,7 @@ def check_offline(name: str, params_file: pathlib.Path, duration: float) -> tupl
 
     tu = time_to_upright(np.array(ts), np.array(xs))
     travel = float(np.max(np.abs(np.array(xs)[:, 0])))
-    if tu is None:
+    if not math.isfinite(tu):
         return False, f"offline simulation does not end upright within {duration:g} s"
     if rail is not None and travel > rail / 2:
         return False, f"offline simulation leaves the rail (|q1| up to {travel:.3f} m)"
@@ -331,6 +331,7 @@ def main(argv: list[str]) -> int:
     import rclpy
     from rclpy.signals import SignalHandlerOptions
 
+    from cartpend_bringup.plotting import wrap
     from cartpend_bringup.recorder import make_executor
 
     interrupted = {"why": None}
@@ -421,8 +422,7 @@ def main(argv: list[str]) -> int:
             if t >= next_report:
                 next_report += 1.0
                 x = mon.x or [math.nan] * 6
-                up = max(abs(((x[1] - math.pi) + math.pi) % (2 * math.pi) - math.pi),
-                         abs((x[2] + math.pi) % (2 * math.pi) - math.pi))
+                up = max(abs(wrap(x[1] - math.pi)), abs(wrap(x[2])))
                 log(f"  t = {t:5.2f} s  phase {mon.phase or '?':9s} q1 = {x[0]:+.3f} m  "
                     f"max(|q2-pi|, |q3|) = {up:.3f} rad  ({rec.total()} messages recorded)")
             return t >= args.duration

@@ -1,7 +1,8 @@
 """Figures of merit of a run, for the demo's summary: time to upright, cart travel, peak force.
 
-Pure numpy (no ROS): the definitions are those of issue 5's benchmarks, so the demo and the benchmarks
-report the same numbers.
+Pure numpy (no ROS). The swing-up criterion is the project's one, ``cartpend_control.metrics``
+(:func:`~cartpend_control.metrics.time_to_upright`, :func:`~cartpend_control.metrics.upright_mask`), so
+the demo, ``cartpend evaluate`` and the benchmarks report the same numbers.
 """
 from __future__ import annotations
 
@@ -9,67 +10,29 @@ import math
 
 import numpy as np
 
-
-def wrap(a):
-    """Angle(s) wrapped into [-pi, pi), rad."""
-    return (np.asarray(a, dtype=float) + np.pi) % (2.0 * np.pi) - np.pi
-
-
-def upright_error(x) -> np.ndarray:
-    """max(|q2 - pi|, |q3|) (rad, angles wrapped) of states x (n, 6)."""
-    x = np.asarray(x, dtype=float)
-    return np.maximum(np.abs(wrap(x[:, 1] - np.pi)), np.abs(wrap(x[:, 2])))
-
-
-def time_to_upright(t, x, tol: float = 0.05, hold: float = 2.0) -> float | None:
-    """First time after which |q2 - pi| < tol and |q3| < tol (rad) hold for ``hold`` s.
-
-    Parameters
-    ----------
-    t : (n,) s, increasing
-    x : (n, 6) states
-    tol : rad
-    hold : s; the samples in [t_k, t_k + hold] must all be within tol, and the data must reach t_k + hold
-
-    Returns
-    -------
-    t_k (s) of the first such sample, or None if there is none.
-    """
-    t = np.asarray(t, dtype=float)
-    ok = upright_error(x) < tol
-    n = len(t)
-    # index of the last violation at or before each sample, then check the window ahead
-    bad_idx = np.where(~ok)[0]
-    for k in range(n):
-        if not ok[k]:
-            continue
-        end = t[k] + hold
-        if t[-1] < end - 1e-9:
-            return None
-        j = np.searchsorted(bad_idx, k)
-        if j == len(bad_idx) or t[bad_idx[j]] > end + 1e-12:
-            return float(t[k])
-    return None
+from cartpend_control.metrics import time_to_upright, upright_mask
 
 
 def summarize(run, *, t_start: float = 0.0, tol: float = 0.05, hold: float = 2.0) -> dict:
     """The summary dict of a :class:`cartpend_bringup.plotting.Run`.
 
     ``t_start`` (s, run time) is when control started (the first force command); ``time_to_upright_s``
-    counts from it.  Forces are the applied ones (joint_states effort[0]) and the commanded ones.
+    counts from it: the first time after which both arms stay within ``tol`` rad of upright for ``hold``
+    s (:func:`cartpend_control.metrics.time_to_upright`), None if they never do within the run.  Forces
+    are the applied ones (joint_states effort[0]) and the commanded ones.
     """
     t, x = run.t, run.x
     sel = t >= t_start - 1e-12
-    tu = time_to_upright(t[sel], x[sel], tol=tol, hold=hold)
+    tu = time_to_upright(t[sel], x[sel], hold=hold, tol=tol)
     eff = np.asarray(run.effort, dtype=float)
     finite_eff = eff[np.isfinite(eff)]
     return {
         "duration_s": float(t[-1] - t_start),
         "control_start_s": float(t_start),
-        "time_to_upright_s": None if tu is None else float(tu - t_start),
+        "time_to_upright_s": float(tu - t_start) if math.isfinite(tu) else None,
         "upright_tolerance_rad": tol,
         "upright_hold_s": hold,
-        "upright_at_end": bool(upright_error(x[-1:])[0] < tol),
+        "upright_at_end": bool(upright_mask(x[-1:], tol)[0]),
         "cart_travel_m": float(np.max(x[:, 0]) - np.min(x[:, 0])),
         "cart_position_range_m": [float(np.min(x[:, 0])), float(np.max(x[:, 0]))],
         "peak_applied_force_n": float(np.max(np.abs(finite_eff))) if finite_eff.size else None,
