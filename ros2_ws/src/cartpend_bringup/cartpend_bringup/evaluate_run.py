@@ -5,8 +5,8 @@ bench/bench_nmpc.py and bench/bench_controllers.py draw and simulate exactly thi
 ``cartpend evaluate`` (cartpend_bringup.evaluate) distributes it.
 
 Closed loop (:func:`closed_loop`): the plant steps with RK4, ``substeps`` steps per control period
-``dt`` (the numba ``FastPlant`` when it imports, else the numpy stepper: the same equations), with the
-rail end stops of ``EndStops.for_plant`` where there is a rail. At ``t_k = k dt`` the controller is
+``dt`` (the numba ``FastPlant`` of ``cartpend_sim.model.fast``), with the rail end stops of
+``EndStops.for_plant`` where there is a rail. At ``t_k = k dt`` the controller is
 called on the measured state ``x_k + z_k sigma`` (``z_k`` standard normal, only if there is noise),
 its force is clipped to +-force_limit (the controller's, nominal), delayed by ``delay`` periods
 (a FIFO starting with zeros), clipped to the plant's own limit (``force_scale`` times the nominal) and
@@ -36,13 +36,9 @@ from typing import Any
 
 import numpy as np
 
-from cartpend_sim.integrate.stepper import EndStops, rk4_step
+from cartpend_sim.integrate.stepper import EndStops
+from cartpend_sim.model.fast import FastPlant
 from cartpend_sim.model.params import PlantParams
-
-try:  # the numba fast path
-    from cartpend_sim.model.fast import FastPlant
-except ImportError:  # pragma: no cover
-    FastPlant = None
 
 STREAMS = ("per_run", "sequential", "batched")
 UPRIGHT = np.array([0.0, math.pi, 0.0, 0.0, 0.0, 0.0])
@@ -217,7 +213,7 @@ def closed_loop(plant: PlantParams, ctrl, t_final: float, *, dt: float, substeps
     ``timing`` a list that receives the controller's wall time per call (s).
     """
     stops = EndStops.for_plant(plant, rail) if rail is not None else None
-    fast = FastPlant(plant, stops) if FastPlant is not None else None
+    fast = FastPlant(plant, stops)
     K = int(round(t_final / dt))
     x = np.zeros(6) if x0 is None else np.array(x0, dtype=float)
     xs, fs = np.empty((K + 1, 6)), np.empty(K)
@@ -251,7 +247,7 @@ def closed_loop(plant: PlantParams, ctrl, t_final: float, *, dt: float, substeps
         if force_scale != 1.0:
             u = min(max(u, -plant_limit), plant_limit)
         for _ in range(substeps):
-            x = fast.step(x, u, h) if fast is not None else rk4_step(plant, x, u, h, stops)
+            x = fast.step(x, u, h)
         xs[k + 1], fs[k] = x, u
     return xs, fs
 
