@@ -69,8 +69,8 @@ def cpu_seconds(pid: int) -> float:
 
 
 def _executable(package: str, name: str) -> str:
-    from cartpend_bringup.cli import _node_executable
-    path = _node_executable(package, name)
+    from cartpend_bringup.cli import node_executable
+    path = node_executable(package, name)
     if path is None:
         raise SystemExit(f"bench_realtime: {name} of {package} is not installed: run make setup")
     return path

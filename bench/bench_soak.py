@@ -358,10 +358,11 @@ def _soak(seconds: float, seed: int, out_dir: pathlib.Path | None, procs: dict) 
     from sensor_msgs.msg import JointState
 
     from cartpend_bringup import presets
-    from cartpend_bringup.cli import _node_executable
+    from cartpend_bringup.cli import node_executable
     from rclpy.serialization import deserialize_message
 
-    from cartpend_bringup.record import SequenceGaps, bag_loss
+    from cartpend_bringup.bags import bag_loss
+    from cartpend_bringup.sequence_gaps import SequenceGaps
 
     rng = random.Random(seed)
     ns = f"/soak_{os.getpid()}"
@@ -400,7 +401,7 @@ def _soak(seconds: float, seed: int, out_dir: pathlib.Path | None, procs: dict) 
     executor.add_node(node)
 
     topics = [f"{ns}/{t}" for t in (*NODE_TOPICS, "force_command")]
-    procs["recorder"] = subprocess.Popen([_node_executable("cartpend_bringup", "cartpend"), "record", "-o", str(bag),
+    procs["recorder"] = subprocess.Popen([node_executable("cartpend_bringup", "cartpend"), "record", "-o", str(bag),
                                           "--quiet", *topics], env=env, stdout=logs["recorder"],
                                          stderr=subprocess.STDOUT, start_new_session=True,
                                          preexec_fn=_die_with_parent if _LIBC is not None else None)
@@ -416,11 +417,11 @@ def _soak(seconds: float, seed: int, out_dir: pathlib.Path | None, procs: dict) 
                                   if _n.startswith("cartpend_record_") and _n.endswith("_recorder")) >= 1, 60.0):
         raise RuntimeError("the recorder did not start")
     common = ["--ros-args", "--params-file", lab, "-r", f"__ns:={ns}"]
-    procs["simulator"] = subprocess.Popen([_node_executable("cartpend_sim", "simulator"), *common],
+    procs["simulator"] = subprocess.Popen([node_executable("cartpend_sim", "simulator"), *common],
                                           env=env, stdout=logs["simulator"], stderr=subprocess.STDOUT,
                                           start_new_session=True,
                                          preexec_fn=_die_with_parent if _LIBC is not None else None)
-    procs["controller"] = subprocess.Popen([_node_executable("cartpend_control", "controller"), *common,
+    procs["controller"] = subprocess.Popen([node_executable("cartpend_control", "controller"), *common,
                                             "-p", "controller:=lqr_hanging"], env=env, stdout=logs["controller"],
                                            stderr=subprocess.STDOUT, start_new_session=True,
                                          preexec_fn=_die_with_parent if _LIBC is not None else None)

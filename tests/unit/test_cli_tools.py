@@ -83,29 +83,37 @@ def _states(t, err_q2, err_q3):
     return x
 
 
-def test_time_to_upright_of_an_exponential_approach():
-    """|q2 - pi| = 3 e^{-t}: below 0.05 rad from t = ln 60 = 4.094 s on, for good."""
-    from cartpend_bringup.summary import time_to_upright
+def _time_to_upright(t, x):
+    """The demo summary's ``time_to_upright_s`` of states x at times t (control from t = 0)."""
+    from cartpend_bringup.plotting import Run
+    from cartpend_bringup.summary import summarize
 
+    return summarize(Run(t=t, x=x, effort=np.zeros_like(t)))["time_to_upright_s"]
+
+
+def test_summary_time_to_upright_of_an_exponential_approach():
+    """|q2 - pi| = 3 e^{-t}: below 0.05 rad from t = ln 60 = 4.094 s on, for good."""
     t = np.arange(0.0, 10.0 + 1e-9, 0.001)
     x = _states(t, 3.0 * np.exp(-t), 0.01 * np.sin(7 * t))
-    tu = time_to_upright(t, x)
+    tu = _time_to_upright(t, x)
     assert tu == pytest.approx(math.log(60.0), abs=1e-3)
     assert tu >= math.log(60.0)
 
 
-def test_time_to_upright_needs_the_full_hold_and_wraps_angles():
-    from cartpend_bringup.summary import time_to_upright
+def test_summary_time_to_upright_needs_the_full_hold_and_wraps_angles():
+    """The summary reports cartpend_control.metrics.time_to_upright, with None where it is inf."""
+    from cartpend_control.metrics import time_to_upright
 
     t = np.arange(0.0, 6.0 + 1e-9, 0.01)
     e3 = np.where((t > 1.0) & (t < 2.5), 0.0, 1.0)         # inside for 1.5 s only, then out ...
     e3 = np.where(t >= 3.0, 0.0, e3)                        # ... and inside from 3 s on
     x = _states(t, np.zeros_like(t), e3)
-    assert time_to_upright(t, x) == pytest.approx(3.0, abs=1e-9)
+    assert _time_to_upright(t, x) == pytest.approx(3.0, abs=1e-9) == time_to_upright(t, x)
     x[:, 1] += 2 * np.pi * 3                                # q2 = 7 pi is upright too
     x[:, 2] -= 4 * np.pi
-    assert time_to_upright(t, x) == pytest.approx(3.0, abs=1e-9)
-    assert time_to_upright(t[t < 4.5], x[t < 4.5]) is None  # 2 s of hold not in the data
+    assert _time_to_upright(t, x) == pytest.approx(3.0, abs=1e-9)
+    assert _time_to_upright(t[t < 4.5], x[t < 4.5]) is None  # 2 s of hold not in the data
+    assert time_to_upright(t[t < 4.5], x[t < 4.5]) == math.inf
 
 
 def test_summary_figures():
@@ -270,13 +278,13 @@ class _FakeNode:
 def _snapshot_and_recover(partial_dir, tmp_path, name, cut=None):
     """What a kill at this moment leaves (the .mcap's bytes, optionally cut to ``cut`` bytes), recovered."""
     import pathlib
-    from cartpend_bringup import record
+    from cartpend_bringup import bag_recover
 
     src = next(pathlib.Path(partial_dir).glob("*.mcap")).read_bytes()
     snap = tmp_path / f"{name}.partial"
     snap.mkdir()
     (snap / f"{name}.partial.mcap").write_bytes(src if cut is None else src[:cut])
-    result = record.recover(snap)
+    result = bag_recover.recover(snap)
     assert result["path"] == tmp_path / name and (tmp_path / name / "metadata.yaml").is_file()
     return result, len(src)
 
@@ -286,10 +294,10 @@ def test_recorder_flushes_chunks_on_time_and_a_cut_file_recovers_to_its_last_chu
     flush_period s every message written is recoverable; a file cut inside a chunk gives the chunks before."""
     from rosbags.rosbag2 import Reader
 
-    from cartpend_bringup import msgdefs, record
+    from cartpend_bringup import bag_recover, msgdefs, recorder
 
     clock = [100.0]
-    monkeypatch.setattr(record.time, "monotonic", lambda: clock[0])
+    monkeypatch.setattr(recorder.time, "monotonic", lambda: clock[0])
     store = msgdefs.typestore()
     FC = store.types["cartpend_msgs/msg/ForceCommand"]
 
@@ -299,7 +307,7 @@ def test_recorder_flushes_chunks_on_time_and_a_cut_file_recovers_to_its_last_chu
             "cartpend_msgs/msg/ForceCommand"))
 
     node = _FakeNode()
-    rec = record.BagRecorder(node, tmp_path / "bag", ["/force_command"], flush_period=0.5)
+    rec = recorder.BagRecorder(node, tmp_path / "bag", ["/force_command"], flush_period=0.5)
     assert [p for p, _ in node.timers] == [0.5, 0.25]          # discovery, flush check at half the period
     write = node.callbacks["/force_command"]
     for k in range(100):                                        # 0.4 s: no flush due yet
@@ -331,8 +339,8 @@ def test_recorder_flushes_chunks_on_time_and_a_cut_file_recovers_to_its_last_chu
     assert rec.close() == tmp_path / "bag"
     with Reader(tmp_path / "bag") as reader:
         assert reader.message_count == 151
-    with pytest.raises(record.RecoveryError, match="not an MCAP file"):
+    with pytest.raises(bag_recover.RecoveryError, match="not an MCAP file"):
         bad = tmp_path / "junk.partial"
         bad.mkdir()
         (bad / "junk.partial.mcap").write_bytes(b"hello")
-        record.recover(bad)
+        bag_recover.recover(bad)

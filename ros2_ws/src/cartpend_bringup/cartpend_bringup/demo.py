@@ -43,9 +43,9 @@ def log(text: str) -> None:
 # ---- processes ----------------------------------------------------------------------------------
 def node_command(package: str, executable: str) -> list[str]:
     """The command that starts a node executable, as ``ros2 run <package> <executable>`` would."""
-    from cartpend_bringup.cli import _node_executable
+    from cartpend_bringup.cli import node_executable
 
-    path = _node_executable(package, executable)
+    path = node_executable(package, executable)
     if path is None:
         raise FileNotFoundError(f"the {executable} executable of {package} is not installed: run 'make setup' "
                                 "and '. ./env.sh'")
@@ -103,8 +103,8 @@ def check_offline(name: str, params_file: pathlib.Path, duration: float) -> tupl
     """
     import numpy as np
 
-    from cartpend_bringup.summary import time_to_upright
     from cartpend_control import registry
+    from cartpend_control.metrics import time_to_upright
     from cartpend_sim.model.params import PlantParams, load_params_files
 
     flat = load_params_files(presets.files_of(params_file), ["controller"])   # an overlay after its base
@@ -141,7 +141,7 @@ def check_offline(name: str, params_file: pathlib.Path, duration: float) -> tupl
 
     tu = time_to_upright(np.array(ts), np.array(xs))
     travel = float(np.max(np.abs(np.array(xs)[:, 0])))
-    if tu is None:
+    if not math.isfinite(tu):
         return False, f"offline simulation does not end upright within {duration:g} s"
     if rail is not None and travel > rail / 2:
         return False, f"offline simulation leaves the rail (|q1| up to {travel:.3f} m)"
@@ -311,7 +311,8 @@ def main(argv: list[str]) -> int:
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     bag = out / "bag"
-    from cartpend_bringup.record import BagRecorder, remove_bag
+    from cartpend_bringup.bags import remove_bag
+    from cartpend_bringup.recorder import BagRecorder
     remove_bag(bag)
     for name in ("plots.png", "demo.gif", "summary.json"):
         (out / name).unlink(missing_ok=True)
@@ -330,7 +331,8 @@ def main(argv: list[str]) -> int:
     import rclpy
     from rclpy.signals import SignalHandlerOptions
 
-    from cartpend_bringup.record import make_executor
+    from cartpend_sim.model.angles import wrap_angle as wrap
+    from cartpend_bringup.recorder import make_executor
 
     interrupted = {"why": None}
 
@@ -420,8 +422,7 @@ def main(argv: list[str]) -> int:
             if t >= next_report:
                 next_report += 1.0
                 x = mon.x or [math.nan] * 6
-                up = max(abs(((x[1] - math.pi) + math.pi) % (2 * math.pi) - math.pi),
-                         abs((x[2] + math.pi) % (2 * math.pi) - math.pi))
+                up = max(abs(wrap(x[1] - math.pi)), abs(wrap(x[2])))
                 log(f"  t = {t:5.2f} s  phase {mon.phase or '?':9s} q1 = {x[0]:+.3f} m  "
                     f"max(|q2-pi|, |q3|) = {up:.3f} rad  ({rec.total()} messages recorded)")
             return t >= args.duration

@@ -20,6 +20,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from cartpend_sim.model.angles import wrap_angle
+
 STATE_LABELS = ("q1 cart [m]", "q2 shoulder [rad]", "q3 elbow [rad]",
                 "q1' [m/s]", "q2' [rad/s]", "q3' [rad/s]")
 JOINT_NAMES = ("cart_slider", "shoulder", "elbow")
@@ -90,7 +92,7 @@ def is_bag(path) -> bool:
 
 def load_bag(path) -> Run:
     """Read a bag written by ``cartpend record`` / ``ros2 bag record`` (rosbags, our type store)."""
-    from cartpend_bringup.record import read_bag
+    from cartpend_bringup.bags import read_bag
 
     rows, effort = [], []
     cmd, status, energy, tip = [], [], [], []
@@ -187,11 +189,6 @@ def load_run(path) -> Run:
     raise ValueError(f"{path} is neither a bag (a directory with metadata.yaml, or .mcap) nor a .csv file")
 
 
-def wrap(a):
-    """Angle(s) wrapped into [-pi, pi) (rad)."""
-    return (np.asarray(a, dtype=float) + np.pi) % (2.0 * np.pi) - np.pi
-
-
 def model_energy(plant, x) -> np.ndarray:
     """Total mechanical energy (J) of the states x (n, 6) from the plant model."""
     from cartpend_sim.model.dynamics import total_energy
@@ -264,8 +261,8 @@ def plot_run(run: Run, out, plant=None, title: str | None = None) -> pathlib.Pat
         ax.set_yticks(range(len(names)), names)
         ax.set_ylabel("controller phase")
     else:
-        ax.plot(run.t, np.degrees(np.abs(wrap(run.x[:, 1] - np.pi))), lw=0.8, label="|q2 - pi|")
-        ax.plot(run.t, np.degrees(np.abs(wrap(run.x[:, 2]))), lw=0.8, label="|q3|")
+        ax.plot(run.t, np.degrees(np.abs(wrap_angle(run.x[:, 1] - np.pi))), lw=0.8, label="|q2 - pi|")
+        ax.plot(run.t, np.degrees(np.abs(wrap_angle(run.x[:, 2]))), lw=0.8, label="|q3|")
         ax.set_ylabel("distance from upright [deg]")
         ax.legend(fontsize=8)
     ax.set_xlabel("t [s]")
