@@ -38,7 +38,7 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from .integrate.stepper import EndStops, rk4_step
+from .integrate.stepper import EndStops
 from .model import dynamics
 from .model.params import ParameterError, PlantParams
 from .schema import Param, positive
@@ -231,33 +231,22 @@ SimConfig.__doc__ = _SimConfigBase.__doc__
 
 
 # --------------------------------------------------------------------------------------------------
-# Steppers: the compiled kernel when numba is there, the numpy reference otherwise.
-
-class _NumpyStepper:
-    name = "numpy"
-
-    def __init__(self, p: PlantParams, end_stops: EndStops | None):
-        self.p, self.end_stops = p, end_stops
-
-    def __call__(self, x: np.ndarray, force: float, h: float) -> np.ndarray:
-        with np.errstate(all="ignore"):
-            return rk4_step(self.p, x, force, h, self.end_stops)
-
+# The stepper: one RK4 step of the compiled kernel (numba is a pinned dependency of the project).
 
 def _make_stepper(p: PlantParams, end_stops: EndStops | None):
-    """RK4 stepper ``(x, force, h) -> x_next``: ``cartpend_sim.model.fast`` or the numpy reference."""
-    try:
-        from .model import fast
-    except ImportError:  # numba missing: the numpy path is correct, only slower
-        return _NumpyStepper(p, end_stops)
+    """RK4 stepper ``(x, force, h) -> x_next`` of :mod:`cartpend_sim.model.fast` for this plant and these
+    end stops (None: none); its ``name`` is ``"numba"``.  The kernel is loaded at once (~1 s the first
+    time, from numba's disk cache afterwards), not in the first step of the loop."""
+    from .model import fast    # here: numba takes ~0.4 s to import, which readers of the config do not pay
+
     packed = fast.pack(p, end_stops)
     kernel = fast.rk4_step
 
-    def step(x, force, h, _pk=packed, _k=kernel):
-        return _k(_pk, x, force, h)
+    def step(x, force, h, packed=packed, kernel=kernel):
+        return kernel(packed, x, force, h)
 
     step.name = "numba"
-    step(np.zeros(6), 0.0, 1e-3)   # load the compiled kernel now (~1 s the first time), not in the loop
+    step(np.zeros(6), 0.0, 1e-3)
     return step
 
 
@@ -359,8 +348,8 @@ class SimCore:
 
     @property
     def stepper_name(self) -> str:
-        """``"numba"`` (cartpend_sim.model.fast) or ``"numpy"`` (the reference stepper)."""
-        return getattr(self._stepper, "name", "numpy")
+        """``"numba"``: the compiled RK4 of :mod:`cartpend_sim.model.fast`."""
+        return self._stepper.name
 
     def validate_changes(self, plant_changes: Mapping[str, Any] | None = None,
                          config_changes: Mapping[str, Any] | None = None) -> tuple[PlantParams, SimConfig]:
