@@ -149,7 +149,7 @@ def bench_bare_sleep(seconds) -> dict:
     with ``sleep_until_ns``, as the pacing thread does, its instants measured like the node's."""
     import threading
     import numpy as np
-    from cartpend_sim.sim_core import sleep_until_ns
+    from cartpend_sim.pacing import sleep_until_ns
     from cartpend_sim.nodes.simulator import PACING_SPIN_NS
     instants = []
 

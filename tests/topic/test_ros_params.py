@@ -130,7 +130,7 @@ def test_max_catchup_bounds_the_simulated_time_made_up_at_one_tick(ros_context, 
     """The parameter added through the schema alone (one SIM_PARAMS entry): realtime mode makes up at most
     max_catchup s of simulated time at one tick, in whole control periods and at least one."""
     from cartpend_sim.nodes.simulator import Simulator
-    from cartpend_sim.sim_core import RealtimeSchedule
+    from cartpend_sim.pacing import RealtimeSchedule
 
     flat = {k: v for k, v in lab_flat().items() if k.startswith("plant.")}
     flat.update(mode="realtime", physics_rate=1000.0, publish_rate=500.0, max_catchup=max_catchup)

@@ -6,7 +6,9 @@ watchdog, the force limit, the rail end stops, optional sensor noise and command
 protocol (which command may advance the simulation) and the halt on a non-finite state.  The node
 (:mod:`cartpend_sim.nodes.simulator`) turns messages into calls of this class and its properties back
 into messages; this module never imports rclpy, so all of it is tested without ROS
-(``tests/unit/test_sim_core.py``).
+(``tests/unit/test_sim_core.py``).  The settings and their rules are :mod:`cartpend_sim.config`'s (their
+names are exported here too); when the node steps and publishes in each mode is
+:mod:`cartpend_sim.scheduling`'s.
 
 Time
 ----
@@ -30,206 +32,36 @@ Force path, at every physics step from t_k to t_k + h
 from __future__ import annotations
 
 import math
-import time
 from collections import deque
-from dataclasses import dataclass, make_dataclass, replace
+from dataclasses import dataclass, replace
 from fractions import Fraction
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from .config import SIM_PARAMS, ConfigError, SimConfig, check_plant_for_simulation, checked_state
 from .integrate.stepper import EndStops
 from .model import dynamics
 from .model.params import ParameterError, PlantParams
-from .schema import Param, positive
 
 __all__ = [
-    "ConfigError",
-    "SimConfig",
     "SimCore",
     "CommandResult",
-    "RealtimeSchedule",
-    "LockstepPacer",
-    "sleep_until_ns",
+    "Counters",
     "WATCHDOG_WAITING",
     "WATCHDOG_OK",
     "WATCHDOG_TRIPPED",
+    # the settings, from cartpend_sim.config
+    "ConfigError",
+    "SIM_PARAMS",
+    "SimConfig",
+    "check_plant_for_simulation",
 ]
-
-MODES = ("realtime", "lockstep")
-REALTIME_SCHEDULERS = ("thread", "timer")
 
 # Watchdog states.
 WATCHDOG_WAITING = "waiting"   # no command since the start or the last reset: force 0
 WATCHDOG_OK = "ok"             # a command holds
 WATCHDOG_TRIPPED = "tripped"   # the last command expired (or the lockstep watchdog fired): force 0
-
-
-class ConfigError(ParameterError):
-    """An invalid simulator parameter; the message names it, the rule and the value."""
-
-
-# --------------------------------------------------------------------------------------------------
-# Configuration
-
-PLANT_MASS_MAX = 1e6                         # kg: total moving mass the simulator takes (end-stop stiffness)
-GRAVITY_MAX = 1000.0                         # m/s^2: 100 g; beyond it RK4 at any sensible rate is unstable
-
-#: The simulator's settings (its parameters apart from ``plant.*``): the one place each is defined.  The
-#: bounds keep every derived quantity (step counts, timer periods, noise samples) finite and meaningful;
-#: the rules between settings are SimConfig's.  docs/parameters.md is generated from this table.
-SIM_PARAMS: dict[str, Param] = {
-    "mode": Param("realtime", "", "realtime: paced by the wall clock; lockstep: advances one control period "
-                  "per answering command", kind="str", choices=MODES, read_only=True),
-    "physics_rate": Param(1000.0, "Hz", "RK4 steps per simulated second", low=10.0, high=100_000.0,
-                          read_only=True),
-    "publish_rate": Param(500.0, "Hz", "states per simulated second (the control period is 1/publish_rate); "
-                          "at most physics_rate, which it divides into a whole number of RK4 steps",
-                          low=1.0, high=100_000.0, read_only=True),
-    "force_limit": Param(40.0, "N", "largest actuator force magnitude", low=0.0, low_open=True, high=100_000.0),
-    "rail_length": Param(1.0, "m", "total cart travel centred on q1 = 0; end stops at +-rail_length/2",
-                         low=0.0, low_open=True, high=100.0),
-    "command_timeout": Param(0.1, "s", "a force command holds this long (simulated time), then the force is 0 "
-                             "(watchdog); at least one control period", low=0.0, low_open=True, high=3600.0),
-    "initial_state": Param((0.0,) * 6, "m, rad, rad, m/s, rad/s, rad/s", "[q1 q2 q3 q1d q2d q3d] at start "
-                           "and on a plain reset", kind="vector", length=6),
-    "end_stops": Param(True, "", "rail end stops (a stiff spring-damper) on or off", kind="bool"),
-    "sensor_noise_std": Param((0.0,) * 6, "state units", "std of zero-mean Gaussian noise on each published "
-                              "state component (the true state is never perturbed); one number for all",
-                              kind="vector", length=6, low=0.0, high=10.0, broadcast=True),
-    "noise_seed": Param(0, "", "seed of the sensor noise generator (numpy PCG64)", kind="int", low=0,
-                        read_only=True),
-    "command_delay": Param(0.0, "s", "actuator transport delay: a command takes effect this long after it "
-                           "arrives; a whole number of physics steps", low=0.0, high=5.0),
-    "status_rate": Param(10.0, "Hz", "simulator/status rate, wall time", low=0.1, high=1000.0, read_only=True),
-    "diagnostics_rate": Param(2.0, "Hz", "/diagnostics rate, wall time", low=0.1, high=1000.0, read_only=True),
-    "realtime_priority": Param(0, "", "0: normal scheduling; 1..99: SCHED_FIFO priority of the threads that "
-                               "pace realtime mode (needs the permission, e.g. ulimit -r)", kind="int", low=0,
-                               high=99, read_only=True),
-    "realtime_scheduler": Param("thread", "", "what paces realtime mode: thread (sleeps to absolute "
-                                "deadlines) or timer (an executor timer at physics_rate)", kind="str",
-                                choices=REALTIME_SCHEDULERS, read_only=True),
-    "max_catchup": Param(0.1, "s", "realtime: the most simulated time made up at one tick after the loop "
-                         "fell behind (whole control periods, at least one); the rest is dropped, a slip "
-                         "counted in /diagnostics", low=0.0, low_open=True, high=10.0, read_only=True),
-    "max_realtime_factor": Param(0.0, "", "lockstep: 0 = unpaced; else at least 0.01: simulated time never "
-                                 "runs faster than this many simulated seconds per wall second", low=0.0,
-                                 high=1000.0, read_only=True),
-}
-
-
-def check_plant_for_simulation(plant: PlantParams, names: Iterable[str] = ()) -> None:
-    """The simulator's own rules on a (valid) plant: gravity at most ``GRAVITY_MAX`` (a gravity of
-    1e308 was accepted and made every state non-finite), and the total moving mass M at most
-    ``PLANT_MASS_MAX`` (the end stops are a spring of stiffness M (2 pi 50 Hz)^2, which must be finite).
-
-    Raises
-    ------
-    ConfigError
-        Naming the changed ``plant.*`` parameters (``names``) and the rule.
-    """
-    total = float(plant.mass.M)
-    if not plant.gravity <= GRAVITY_MAX:
-        raise ConfigError(f"plant.gravity must be within [0, {GRAVITY_MAX:g}] m/s^2 for the simulator, "
-                          f"got {plant.gravity:g} m/s^2")
-    if not (math.isfinite(total) and 0 < total <= PLANT_MASS_MAX):
-        which = ", ".join(f"plant.{n}" for n in names) or "the plant.* parameters"
-        raise ConfigError(f"{which}: the total moving mass plant.cart_mass + plant.bob_mass + arm masses "
-                          f"must be within (0, {PLANT_MASS_MAX:g}] kg for the simulator, got {total:g} kg")
-
-
-def _state6(name: str, value: Any) -> tuple[float, ...]:
-    """A state [q1 q2 q3 q1d q2d q3d], checked as ``initial_state`` is, named ``name``."""
-    try:
-        return tuple(SIM_PARAMS["initial_state"].check(name, value).tolist())
-    except ParameterError as exc:
-        raise ConfigError(str(exc)) from None
-
-
-class _SimConfigBase:
-    """Simulator settings (the node's parameters apart from ``plant.*``), validated on construction.
-
-    One field per entry of :data:`SIM_PARAMS` (the meaning, unit, bounds and default of each are there,
-    and in docs/parameters.md); each is checked by its entry, then the rules between settings:
-    ``publish_rate <= physics_rate`` and dividing it into a whole number of RK4 steps, ``command_timeout``
-    at least one control period, ``command_delay`` a whole number of physics steps, ``initial_state``
-    within the end stops, ``max_realtime_factor`` 0 or at least 0.01.  Lists are tuples; a
-    ``sensor_noise_std`` of one number stands for all six.
-
-    Raises
-    ------
-    ConfigError
-        With the name, the rule and the value, e.g. ``force_limit must be > 0 N, got 0``.
-    """
-
-    def __post_init__(self) -> None:
-        for name, spec in SIM_PARAMS.items():
-            try:
-                value = spec.check(name, getattr(self, name))
-            except ParameterError as exc:
-                raise ConfigError(str(exc)) from None
-            object.__setattr__(self, name, tuple(value.tolist()) if spec.kind == "vector" else value)
-        if self.publish_rate > self.physics_rate:
-            raise ConfigError(f"publish_rate must be <= physics_rate = {self.physics_rate:g} Hz, "
-                              f"got {self.publish_rate:g} Hz")
-        ratio = self.physics_rate / self.publish_rate
-        if abs(ratio - round(ratio)) > 1e-9 * ratio:
-            raise ConfigError(
-                f"physics_rate / publish_rate must be a whole number of RK4 steps per control period, "
-                f"got {self.physics_rate:g} / {self.publish_rate:g} = {ratio:.6g}")
-        if self.command_timeout < 1.0 / self.publish_rate * (1 - 1e-9):
-            raise ConfigError(
-                f"command_timeout must be at least one control period 1/publish_rate = "
-                f"{1.0 / self.publish_rate:g} s, got {self.command_timeout:g} s")
-        x0 = self.initial_state
-        if self.end_stops and abs(x0[0]) > self.rail_length / 2:
-            raise ConfigError(f"initial_state q1 = {x0[0]:g} m lies beyond the end stops (end_stops true) at "
-                              f"+-rail_length/2 = +-{self.rail_length / 2:g} m")
-        steps = self.command_delay * self.physics_rate
-        if abs(steps - round(steps)) > 1e-6:
-            raise ConfigError(f"command_delay must be a whole number of physics steps "
-                              f"1/physics_rate = {1.0 / self.physics_rate:g} s, got {self.command_delay:g} s")
-        rtf = self.max_realtime_factor
-        if rtf != 0.0 and not 0.01 <= rtf:
-            raise ConfigError(f"max_realtime_factor must be 0 (unpaced) or within [0.01, "
-                              f"{SIM_PARAMS['max_realtime_factor'].high:g}] (sim seconds per wall second), "
-                              f"got {rtf:g}")
-
-    # ------------------------------------------------------------------
-    @property
-    def substeps(self) -> int:
-        """RK4 steps per control period."""
-        return int(round(self.physics_rate / self.publish_rate))
-
-    @property
-    def delay_steps(self) -> int:
-        """``command_delay`` in physics steps."""
-        return int(round(self.command_delay * self.physics_rate))
-
-    @classmethod
-    def names(cls) -> tuple[str, ...]:
-        return tuple(SIM_PARAMS)
-
-    @classmethod
-    def from_mapping(cls, values: Mapping[str, Any]) -> "SimConfig":
-        """From ``{name: value}``; unknown names are an error."""
-        unknown = sorted(set(values) - set(cls.names()))
-        if unknown:
-            raise ConfigError(f"unknown simulator parameter(s) {', '.join(unknown)}; "
-                              f"valid names: {', '.join(cls.names())}")
-        return cls(**values)
-
-    def to_mapping(self) -> dict[str, Any]:
-        return {n: getattr(self, n) for n in self.names()}
-
-
-#: The simulator settings: one field per entry of SIM_PARAMS (see _SimConfigBase).
-SimConfig = make_dataclass("SimConfig", [(n, Any, p.default) for n, p in SIM_PARAMS.items()],
-                           bases=(_SimConfigBase,), frozen=True)
-SimConfig.__module__ = __name__
-SimConfig.__doc__ = _SimConfigBase.__doc__
-
-
 # --------------------------------------------------------------------------------------------------
 # The stepper: one RK4 step of the compiled kernel (numba is a pinned dependency of the project).
 
@@ -676,7 +508,7 @@ class SimCore:
         ConfigError
             If ``state`` is not 6 finite numbers, or puts the cart beyond an end stop.
         """
-        x = self.config.initial_state if state is None else _state6("state", state)
+        x = self.config.initial_state if state is None else checked_state("state", state)
         if self.end_stops is not None and abs(x[0]) > self.end_stops.half_length:
             raise ConfigError(f"state q1 = {x[0]:g} m lies beyond the end stops at "
                               f"+-{self.end_stops.half_length:g} m")
@@ -692,161 +524,3 @@ class SimCore:
         self._k += int(skip_steps)
         self._steps = 0
         self.counters.resets += 1
-
-
-# --------------------------------------------------------------------------------------------------
-
-class RealtimeSchedule:
-    """Steps owed by a fixed-rate loop anchored at an absolute start time (no drift).
-
-    ``owed(now)`` is the number of steps that should have been taken by ``now`` minus those already
-    taken, so that late ticks catch up and the long-run rate is exactly ``rate``.  At most
-    ``max_catchup`` steps are owed at once; when the loop falls further behind (the machine stalled),
-    the schedule *slips*: the excess is dropped, counted in ``slipped``, and the anchor moves so that
-    later ticks do not try to make it up.
-
-    Parameters
-    ----------
-    rate : float
-        Steps per second, Hz.
-    max_catchup : int
-        Largest number of steps owed at one tick.
-    quantum : int
-        Slips drop a whole multiple of this many steps (the node uses one control period, so that
-        published states stay whole control periods apart).
-    """
-
-    def __init__(self, rate: float, max_catchup: int, quantum: int = 1):
-        positive("rate", rate, "Hz")
-        if int(max_catchup) < 1:
-            raise ValueError(f"max_catchup must be >= 1, got {max_catchup!r}")
-        if int(quantum) < 1 or int(max_catchup) % int(quantum):
-            raise ValueError(f"quantum must be >= 1 and divide max_catchup = {max_catchup}, got {quantum!r}")
-        self.rate = float(rate)
-        self.max_catchup = int(max_catchup)
-        self.quantum = int(quantum)
-        self.slipped = 0
-        self.start(0)
-
-    def start(self, now_ns: int) -> None:
-        """Anchor the schedule at ``now_ns`` (monotonic ns): nothing is owed yet."""
-        self._t0 = int(now_ns)
-        self._done = 0
-
-    def due(self, now_ns: int) -> int:
-        """Steps due by ``now_ns`` since the anchor (step n is due at anchor + n / rate)."""
-        return int((int(now_ns) - self._t0) * self.rate // 1_000_000_000) if now_ns >= self._t0 else 0
-
-    def owed(self, now_ns: int) -> int:
-        """Steps to take now (0..max_catchup); call :meth:`took` with what was actually taken."""
-        owed = self.due(now_ns) - self._done
-        if owed > self.max_catchup:
-            excess = -(-(owed - self.max_catchup) // self.quantum) * self.quantum   # whole quanta
-            self.slipped += excess
-            self._done += excess
-            owed -= excess
-        return max(owed, 0)
-
-    def took(self, n: int) -> None:
-        self._done += int(n)
-
-    def next_due_ns(self) -> int:
-        """Monotonic ns at which the next step is due."""
-        return self.deadline_ns(1)
-
-    def deadline_ns(self, n: int) -> int:
-        """Monotonic ns at which ``n`` (>= 1) more steps than those taken are due: the first instant at
-        which :meth:`due` reaches ``taken + n`` (before a slip: the anchor + (taken + n) / rate)."""
-        target = self._done + int(n)
-        t = self._t0 + math.ceil(Fraction(target * 1_000_000_000) / Fraction(self.rate))
-        while self.due(t) < target:     # due() rounds in floating point: agree with it exactly
-            t += 1
-        while self.due(t - 1) >= target:
-            t -= 1
-        return t
-
-
-class LockstepPacer:
-    """Lockstep with ``max_realtime_factor``: the earliest wall-clock instant of the next control period.
-
-    Simulated time advances by one control period per answered state, never faster than
-    ``max_realtime_factor`` simulated seconds per wall second: period n may be taken from
-    ``anchor + n * period / max_realtime_factor`` on (absolute deadlines, so that the rate does not drift).
-    When the loop runs late (the controller or the machine is slow), up to ``slack_ns`` of lateness is
-    made up by taking the next periods at once; lateness beyond that is forgiven (the anchor moves), so
-    that after a stall the simulation does not race to catch up.  Hence over any wall interval T the
-    simulated time advances by at most ``max_realtime_factor * (T + slack) + one period``, and on a slow
-    machine the real-time factor simply drops below the bound; the physics never changes.
-
-    Parameters
-    ----------
-    max_realtime_factor : float
-        > 0, simulated seconds per wall second.
-    period_ns : int
-        The control period, ns of simulated time.
-    slack_ns : int
-        Lateness that is made up, wall ns.
-    """
-
-    def __init__(self, max_realtime_factor: float, period_ns: int, slack_ns: int = 20_000_000):
-        positive("max_realtime_factor", max_realtime_factor)
-        if int(period_ns) <= 0 or int(slack_ns) < 0:
-            raise ValueError(f"period_ns must be > 0 and slack_ns >= 0, got {period_ns!r}, {slack_ns!r}")
-        self.max_realtime_factor = float(max_realtime_factor)
-        self.spacing_ns = int(period_ns) / self.max_realtime_factor   # wall ns per control period
-        self.slack_ns = int(slack_ns)
-        self._next: float | None = None    # earliest wall instant of the next period (None: at once)
-        self.taken = 0
-
-    def restart(self) -> None:
-        """Forget the schedule: the next period may be taken at once."""
-        self._next = None
-
-    def due_ns(self) -> int | None:
-        """Earliest monotonic ns of the next period, or None (at once)."""
-        return None if self._next is None else math.ceil(self._next)
-
-    def wait_ns(self, now_ns: int) -> int:
-        """How long the next period must still wait at ``now_ns``, ns (0: it may be taken now)."""
-        due = self.due_ns()
-        return 0 if due is None else max(0, due - int(now_ns))
-
-    def took(self, now_ns: int) -> None:
-        """A period was taken at ``now_ns`` (which must not be before :meth:`due_ns`)."""
-        now = int(now_ns)
-        base = now if self._next is None else max(self._next, now - self.slack_ns)
-        self._next = base + self.spacing_ns
-        self.taken += 1
-
-
-def sleep_until_ns(deadline_ns: int, spin_ns: int = 200_000, clock=time.monotonic_ns, sleep=time.sleep) -> int:
-    """Return at ``deadline_ns`` (monotonic ns), not before: sleep until ``spin_ns`` before it, then
-    yield the CPU in a loop (``sleep(0)``) until the deadline has passed.
-
-    The coarse sleep lets other threads and processes run; the short yield loop absorbs the wake-up
-    latency of the OS timer (tens to hundreds of microseconds on a busy machine) without burning a whole
-    period.
-
-    Parameters
-    ----------
-    deadline_ns : int
-        Monotonic clock instant to wait for, ns.
-    spin_ns : int
-        Length of the final yield loop, ns (0: sleep all the way).
-    clock, sleep
-        The clock (ns) and the sleep function (s); injectable for tests.
-
-    Returns
-    -------
-    int
-        The lateness ``clock() - deadline_ns`` at return, ns (>= 0).
-    """
-    now = clock()
-    coarse = deadline_ns - spin_ns - now
-    if coarse > 0:
-        sleep(coarse * 1e-9)
-        now = clock()
-    while now < deadline_ns:
-        sleep(0)
-        now = clock()
-    return now - deadline_ns

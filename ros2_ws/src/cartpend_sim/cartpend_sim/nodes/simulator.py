@@ -36,8 +36,9 @@ from std_srvs.srv import SetBool
 from ..cdr import JointStateEncoder, decode_force_command
 from ..model.params import PLANT_PARAMS, PLANT_PREFIX, ParameterError, PlantParams
 from ..schema import plain
-from ..sim_core import (SIM_PARAMS, WATCHDOG_TRIPPED, WATCHDOG_WAITING, CommandResult, ConfigError,
-                        LockstepPacer, RealtimeSchedule, SimConfig, SimCore, sleep_until_ns)
+from ..pacing import LockstepPacer, RealtimeSchedule, sleep_until_ns
+from ..sim_core import (SIM_PARAMS, WATCHDOG_TRIPPED, WATCHDOG_WAITING, CommandResult, ConfigError, SimConfig,
+                        SimCore)
 from .common import decode_sample, prioritise_node_threads, run_node, stream_qos, subscribe_draining
 from .ros_params import RosParameters, given_names
 from ..urdf import JOINT_NAMES, robot_description
