@@ -41,7 +41,7 @@ def main(argv=None) -> int:
     node.create_subscription(JointState, "joint_states", relay,
                              QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))
     if priority > 0:
-        from cartpend_sim.nodes.common import fifo_all_threads
+        from cartpend_ros.realtime import fifo_all_threads
         try:
             fifo_all_threads(priority)
         except OSError as exc:

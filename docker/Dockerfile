@@ -13,6 +13,7 @@ ENV DEBIAN_FRONTEND=noninteractive \
 WORKDIR /cartpend
 # Only the package manifests first, so that the dependency layers are cached across source edits.
 COPY ros2_ws/src/cartpend_msgs/package.xml ros2_ws/src/cartpend_msgs/package.xml
+COPY ros2_ws/src/cartpend_ros/package.xml ros2_ws/src/cartpend_ros/package.xml
 COPY ros2_ws/src/cartpend_sim/package.xml ros2_ws/src/cartpend_sim/package.xml
 COPY ros2_ws/src/cartpend_control/package.xml ros2_ws/src/cartpend_control/package.xml
 COPY ros2_ws/src/cartpend_bringup/package.xml ros2_ws/src/cartpend_bringup/package.xml

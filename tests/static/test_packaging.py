@@ -46,7 +46,7 @@ MODULE_TO_ROSDEP = {
 # ROS packages whose Python module has the package's name.
 for _name in ("builtin_interfaces", "std_msgs", "sensor_msgs", "geometry_msgs", "diagnostic_msgs",
               "rosgraph_msgs", "std_srvs", "visualization_msgs", "action_msgs", "rcl_interfaces",
-              "cartpend_msgs", "cartpend_sim", "cartpend_control", "cartpend_bringup"):
+              "cartpend_msgs", "cartpend_ros", "cartpend_sim", "cartpend_control", "cartpend_bringup"):
     MODULE_TO_ROSDEP[_name] = _name
 
 # Keys rosdep cannot resolve to an apt package on the docker image: docker/Dockerfile skips them in
@@ -114,8 +114,9 @@ def python_sources(pkg_dir: pathlib.Path):
         yield path, rel
 
 
-def test_there_are_four_packages():
-    assert [p.name for p in package_dirs()] == ["cartpend_bringup", "cartpend_control", "cartpend_msgs", "cartpend_sim"]
+def test_there_are_five_packages():
+    assert [p.name for p in package_dirs()] == ["cartpend_bringup", "cartpend_control", "cartpend_msgs", "cartpend_ros",
+                                               "cartpend_sim"]
 
 
 @pytest.mark.parametrize("pkg_dir", package_dirs(), ids=lambda p: p.name)

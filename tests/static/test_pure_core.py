@@ -1,5 +1,6 @@
 """The model and the controllers are plain Python: importing every library module of cartpend_sim and
-cartpend_control (everything but their ``nodes`` packages) loads no rclpy, in a fresh interpreter."""
+cartpend_control (everything but their ``nodes`` packages), and cartpend_ros's CDR codec, loads no rclpy,
+in a fresh interpreter."""
 import pathlib
 import subprocess
 import sys
@@ -16,7 +17,7 @@ def library_modules():
             if "nodes" in rel.parts:
                 continue
             out.append(".".join(rel.parts[:-1] if rel.name == "__init__" else rel.parts))
-    return out
+    return out + ["cartpend_ros", "cartpend_ros.cdr"]     # the package itself imports none of its modules
 
 
 def test_library_modules_import_without_rclpy():
@@ -33,8 +34,8 @@ def test_library_modules_import_without_rclpy():
 
 
 def test_the_nodes_do_load_rclpy():
-    """The check above can fail: importing a node module does load rclpy."""
-    code = "import sys, cartpend_sim.nodes.common; print('rclpy' in sys.modules)"
+    """The check above can fail: importing the nodes' ROS glue does load rclpy."""
+    code = "import sys, cartpend_ros.run; print('rclpy' in sys.modules)"
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
     assert res.stdout.strip() == "True"

@@ -10,7 +10,7 @@ from rclpy.serialization import serialize_message
 from sensor_msgs.msg import JointState
 
 from cartpend_msgs.msg import ForceCommand
-from cartpend_sim.cdr import CdrError, decode_force_command, decode_joint_state, peek_stamp_ns
+from cartpend_ros.cdr import CdrError, decode_force_command, decode_joint_state, peek_stamp_ns
 
 
 def _random_joint_state(rng):
@@ -67,7 +67,7 @@ def test_big_endian_force_command_built_by_hand():
 def test_joint_states_the_simulator_encodes_read_back_by_rclpy():
     from rclpy.serialization import deserialize_message
 
-    from cartpend_sim.cdr import JointStateEncoder
+    from cartpend_ros.cdr import JointStateEncoder
 
     rng = random.Random(11)
     for names in (["cart_slider", "shoulder", "elbow"], [], ["a"], ["ab", "cde", "f", "ghij"]):
@@ -87,7 +87,7 @@ def test_joint_states_the_simulator_encodes_read_back_by_rclpy():
 def test_force_commands_the_controller_encodes_read_back_by_rclpy():
     from rclpy.serialization import deserialize_message
 
-    from cartpend_sim.cdr import encode_force_command
+    from cartpend_ros.cdr import encode_force_command
 
     rng = random.Random(12)
     for frame in ("", "w", "ab", "abc", "abcd", "world", "base_link_x"):

@@ -25,7 +25,7 @@ controller:
 
 
 def test_given_names_of_a_node_alone_leave_out_the_shared_section(tmp_path):
-    from cartpend_sim.nodes.ros_params import given_names
+    from cartpend_sim.ros_args import given_names
 
     path = tmp_path / "typo.yaml"
     path.write_text(PRESET)

@@ -166,8 +166,9 @@ def test_a_draining_subscription_takes_what_waits_behind_its_sample(ros_context,
     from rclpy.duration import Duration
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-    from cartpend_sim.cdr import decode_force_command
-    from cartpend_sim.nodes.common import make_executor, subscribe_draining
+    from cartpend_ros.cdr import decode_force_command
+    from cartpend_ros.executor import make_executor
+    from cartpend_ros.subscriptions import subscribe_draining
 
     qos = QoSProfile(depth=500, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE)
     sender = ros_context.make_node("test_flood")

@@ -7,7 +7,7 @@ From that entry, and from nothing else, come:
 
 * the validation (:meth:`Param.check`), the same at start-up, at run time (the nodes' set-parameter
   callbacks), in the offline command line (``cartpend simulate``) and in the controllers;
-* the typed ROS declaration (type, range, read-only, description; ``cartpend_sim.nodes.ros_params``);
+* the typed ROS declaration (type, range, read-only, description; ``cartpend_ros.params``);
 * the parameter tables of docs/parameters.md (:func:`markdown_table`, ``tools/gen_parameter_docs.py``).
 
 This module never imports rclpy.
@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, ClassVar, Mapping
 
 import numpy as np
 
@@ -97,7 +97,12 @@ class Param:
         Read at start-up only: declared read-only, refused at run time.
     broadcast : bool
         A vector that also takes one number, standing for every element.
+
+    ``Param.Error`` is the exception its checks raise, :class:`ParameterError`; the ROS glue
+    (``cartpend_ros.params``, which does not import this module) raises it too for a name it refuses.
     """
+
+    Error: ClassVar[type[ParameterError]] = ParameterError
 
     default: Any
     unit: str

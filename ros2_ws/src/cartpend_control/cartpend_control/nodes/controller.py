@@ -62,11 +62,14 @@ from cartpend_control.controller_core import (  # noqa: F401 (NODE_PARAMS & co. 
     ESTIMATOR_CHOICES, JOINT_NAMES, MODES, NODE_PARAMS, STATE_QOS, ControllerConfigError, ControllerCore,
     CoreConfig, StateParseError, jump_error, parse_joint_state)
 from cartpend_control.estimator import StateEstimator
-from cartpend_sim.cdr import decode_joint_state, encode_force_command, peek_stamp_ns
+from cartpend_ros.cdr import decode_joint_state, encode_force_command, peek_stamp_ns
+from cartpend_ros.params import RosParameters
+from cartpend_ros.qos import stream_qos
+from cartpend_ros.realtime import prioritise_node_threads
+from cartpend_ros.run import run_node
+from cartpend_ros.subscriptions import decode_sample, subscribe_draining
 from cartpend_sim.model.params import PLANT_PARAMS, PLANT_PREFIX, ParameterError, PlantParams
-from cartpend_sim.nodes.common import (decode_sample, prioritise_node_threads, run_node, stream_qos,
-                                        subscribe_draining)
-from cartpend_sim.nodes.ros_params import RosParameters, given_names
+from cartpend_sim.ros_args import given_names
 from cartpend_sim.schema import Param
 
 #: s: a controller build shorter than this is answered with its result; longer ones are accepted at once

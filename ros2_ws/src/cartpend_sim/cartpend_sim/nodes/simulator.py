@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import functools
 import math
-import os
 import sys
 import threading
 import time
@@ -33,14 +32,18 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from std_srvs.srv import SetBool
 
-from ..cdr import JointStateEncoder, decode_force_command
+from cartpend_ros.cdr import JointStateEncoder, decode_force_command
+from cartpend_ros.params import RosParameters, plain_value
+from cartpend_ros.qos import stream_qos
+from cartpend_ros.realtime import fifo_this_thread, prioritise_node_threads, set_timer_slack_ns
+from cartpend_ros.run import run_node
+from cartpend_ros.subscriptions import decode_sample, subscribe_draining
+
 from ..model.params import PLANT_PARAMS, PLANT_PREFIX, ParameterError, PlantParams
-from ..schema import plain
 from ..pacing import LockstepPacer, RealtimeSchedule, sleep_until_ns
 from ..sim_core import (SIM_PARAMS, WATCHDOG_TRIPPED, WATCHDOG_WAITING, CommandResult, ConfigError, SimConfig,
                         SimCore)
-from .common import decode_sample, prioritise_node_threads, run_node, stream_qos, subscribe_draining
-from .ros_params import RosParameters, given_names
+from ..ros_args import given_names
 from ..urdf import JOINT_NAMES, robot_description
 
 __all__ = ["Simulator", "main"]
@@ -96,7 +99,7 @@ class Simulator(Node):
     Parameters
     ----------
     given_names : iterable of str
-        Parameter names given on the command line (:func:`ros_params.given_names`; ``main`` passes
+        Parameter names given on the command line (:func:`cartpend_sim.ros_args.given_names`; ``main`` passes
         them): an unknown ``plant.*`` name among them, or among ``parameter_overrides``, is an error.
     own_names : iterable of str
         The names given to this node alone (``given_names(..., shared=False)``: ``-p`` and its own section
@@ -141,7 +144,7 @@ class Simulator(Node):
         self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", qos)
         self._pub_status = self.create_publisher(SimulatorStatus, "~/status", stream_qos(c.status_rate))
         self._pub_urdf = self.create_publisher(String, "robot_description", latched)
-        # raw: the force and the stamp read from the bytes (cartpend_sim.cdr), 1.6 instead of 13.5 us of
+        # raw: the force and the stamp read from the bytes (cartpend_ros.cdr), 1.6 instead of 13.5 us of
         # rclpy's message object per command.  Realtime: best effort (it matches every publisher; a
         # command repaired a period later is of no use, and the acknowledgements of a reliable match cost
         # the controller's publish about 0.03 of a core at 200 Hz); lockstep: reliable (a lost answer
@@ -154,7 +157,7 @@ class Simulator(Node):
         self.create_service(Step, "~/step", self._on_step)
 
         # reusable messages (publish() serialises at once, so mutating them afterwards is safe)
-        # joint_states goes out as bytes packed by cartpend_sim.cdr (one struct.pack instead of rclpy's
+        # joint_states goes out as bytes packed by cartpend_ros.cdr (one struct.pack instead of rclpy's
         # message object and its conversion, 500 times a second); the last one is kept for repeats
         self._js_encoder = JointStateEncoder(JOINT_NAMES, "")
         self._js = None
@@ -267,7 +270,7 @@ class Simulator(Node):
         plant_changes, config_changes = {}, {}
         plant_names = PlantParams.names()
         for prm in params:
-            name, value = prm.name, plain(prm.value)
+            name, value = prm.name, plain_value(prm.value)
             if name.startswith(PLANT_PREFIX):
                 if name[len(PLANT_PREFIX):] not in plant_names:
                     return self._refuse(f"unknown plant parameter {name}; valid names: "
@@ -513,7 +516,7 @@ class Simulator(Node):
         if priority <= 0:
             return
         try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            fifo_this_thread(priority)
         except (OSError, AttributeError) as exc:
             self.get_logger().warn(f"realtime_priority {priority}: SCHED_FIFO not granted ({exc}); "
                                    "running with normal scheduling (allow it with 'ulimit -r' or run as root)")
@@ -532,7 +535,7 @@ class Simulator(Node):
         # cost 0.07-0.08 of a core at 500 Hz publishing (the node at 0.28 of a core with a controller,
         # 0.20 without the loop, idle machine) to publish a state some 50 us sooner, 2.5 % of its period;
         # the stamps are exact either way. The timer slack is cut to 1 us instead.
-        _set_timer_slack(PACING_TIMER_SLACK_NS)
+        set_timer_slack_ns(PACING_TIMER_SLACK_NS)
         core, schedule, stop = self.core, self._schedule, self._stop_pacing
         while not stop.is_set() and self.context.ok():
             with self._lock:
@@ -562,7 +565,7 @@ class Simulator(Node):
         prio = int(self.core.config.realtime_priority) if self.core.config.mode == "realtime" else 0
         return prioritise_node_threads(self, prio)
 
-    stop_threads = stop_pacing      # what common.run_node calls first on the way out
+    stop_threads = stop_pacing      # what cartpend_ros.run.run_node calls first on the way out
 
     def destroy_node(self) -> None:
         self.stop_pacing()
@@ -815,17 +818,6 @@ class Simulator(Node):
 
 
 # ====================================================================== entry point
-def _set_timer_slack(ns: int) -> bool:
-    """prctl(PR_SET_TIMERSLACK) for the calling thread: how late the kernel may wake its sleeps (Linux;
-    False where unavailable, which changes only the wake-up precision)."""
-    try:
-        import ctypes
-
-        return ctypes.CDLL(None, use_errno=True).prctl(29, int(ns), 0, 0, 0) == 0   # PR_SET_TIMERSLACK
-    except (OSError, AttributeError):
-        return False
-
-
 def main(args=None) -> int:
     """Run the simulator until Ctrl-C or shutdown; invalid parameters give one line and exit code 2."""
     def build(a):

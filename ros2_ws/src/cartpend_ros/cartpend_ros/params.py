@@ -1,9 +1,9 @@
-"""Typed ROS 2 parameters from the schema (:mod:`cartpend_sim.schema`): the adapter both nodes use.
+"""Typed ROS 2 parameters from a parameter schema: the adapter both nodes use.
 
 :class:`RosParameters` declares each entry of a table on a node with its ROS type, a
 ``FloatingPointRange``/``IntegerRange`` where it is bounded, ``read_only`` for the start-up-only ones and
 the description with unit and rule (no ``dynamic_typing``), and checks every run-time change with the
-same :meth:`Param.check` that the start-up, the offline command line and the controllers use:
+entry's own ``check``, the one that the start-up, the offline command line and the controllers use:
 
 * start-up: each parameter is declared (taking the value of ``--params-file`` / ``-p`` / the node's
   ``parameter_overrides``), checked, stored in its ROS type (an integer given for a double becomes the
@@ -16,6 +16,15 @@ same :meth:`Param.check` that the start-up, the offline command line and the con
   sees is the schema's (``force_limit must be > 0 N, got 0``), not only rclpy's range message.
 
 A read-only parameter is refused by rclpy itself ("Trying to set a read-only parameter").
+
+Entries
+-------
+The schema is passed in, never imported (cartpend's is ``cartpend_sim.schema.Param``): an entry is any
+object with ``kind`` (``float``, ``int``, ``bool``, ``str``, ``vector``, ``str_list``), ``low`` and
+``high`` (bounds or None), ``read_only``, ``description()`` and ``rule()`` (text), ``resolve_default(plant,
+dt)`` (the default, which may derive from a plant and a control period dt) and ``check(name, value)``
+(the value converted, or a ValueError naming the rule); its type names, as ``Error``, the exception its
+checks raise, which :meth:`RosParameters.refuse_unknown` raises too (ValueError where it names none).
 """
 from __future__ import annotations
 
@@ -26,20 +35,29 @@ from typing import Any, Iterable, Mapping
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.parameter import Parameter
 
-from ..schema import Param, ParameterError, plain
+__all__ = ["ROS_TYPES", "RosParameters", "descriptor", "plain_value", "to_ros"]
 
-__all__ = ["RosParameters", "descriptor", "given_names", "to_ros"]
-
-_TYPES = {"float": Parameter.Type.DOUBLE, "int": Parameter.Type.INTEGER, "bool": Parameter.Type.BOOL,
-          "str": Parameter.Type.STRING, "vector": Parameter.Type.DOUBLE_ARRAY,
-          "str_list": Parameter.Type.STRING_ARRAY}
+#: the ROS parameter type of each kind of entry
+ROS_TYPES = {"float": Parameter.Type.DOUBLE, "int": Parameter.Type.INTEGER, "bool": Parameter.Type.BOOL,
+             "str": Parameter.Type.STRING, "vector": Parameter.Type.DOUBLE_ARRAY,
+             "str_list": Parameter.Type.STRING_ARRAY}
 _INT64 = (-(2 ** 63), 2 ** 63 - 1)
 _DBL_MAX = sys.float_info.max
 
 
-def to_ros(spec: Param, value: Any) -> Any:
-    """A checked value in the ROS type of ``spec`` (double, list of doubles, list of str, ...)."""
-    value = plain(value)
+def plain_value(value: Any) -> Any:
+    """``value`` as the plain Python that rclpy takes and that compares with what it gives back: anything
+    with a ``tolist`` (numpy arrays and scalars, the ``array.array`` of a double-array parameter) through
+    it, lists and tuples as lists, item by item; everything else as it is."""
+    if isinstance(value, (list, tuple)):
+        return [plain_value(v) for v in value]
+    tolist = getattr(value, "tolist", None)
+    return tolist() if callable(tolist) else value
+
+
+def to_ros(spec, value: Any) -> Any:
+    """A checked value in the ROS type of the entry ``spec`` (double, list of doubles, list of str, ...)."""
+    value = plain_value(value)
     if spec.kind == "float":
         return float(value)
     if spec.kind == "vector":
@@ -49,13 +67,13 @@ def to_ros(spec: Param, value: Any) -> Any:
     return value
 
 
-def descriptor(name: str, spec: Param) -> ParameterDescriptor:
+def descriptor(name: str, spec) -> ParameterDescriptor:
     """The typed ParameterDescriptor of an entry: type, description (unit and rule), read-only, range.
 
     A float range shows an open bound as its closure (ROS ranges are closed) and a missing bound as the
     largest double; an integer range uses step 1 and the int64 limits for a missing bound.
     """
-    d = ParameterDescriptor(name=name, type=_TYPES[spec.kind].value, description=spec.description(),
+    d = ParameterDescriptor(name=name, type=ROS_TYPES[spec.kind].value, description=spec.description(),
                             additional_constraints=spec.rule(), read_only=spec.read_only)
     if spec.low is None and spec.high is None:
         return d
@@ -69,40 +87,8 @@ def descriptor(name: str, spec: Param) -> ParameterDescriptor:
     return d
 
 
-def given_names(node_name: str, args: list[str] | None = None, *, shared: bool = True) -> list[str]:
-    """The parameter names the command line gives node ``node_name``: ``-p name:=value`` (and
-    ``-p node_name:name:=value``) and the ``/**`` and ``node_name`` sections of each ``--params-file``
-    (``shared=False``: without the ``/**`` sections, i.e. the names meant for this node alone).
-
-    rclpy has no public accessor for a node's parameter overrides; the nodes use this (and their
-    ``parameter_overrides`` argument) only to refuse names they do not know under their own prefixes
-    (``plant.bob_mas``), since a typo must not pass silently.
-    """
-    from ..model.params import load_ros_params
-
-    argv = list(sys.argv if args is None else args)
-    names, inside, i = [], False, 0
-    while i < len(argv):
-        tok = argv[i]
-        if tok == "--ros-args":
-            inside = True
-        elif tok == "--":
-            inside = False
-        elif inside and tok in ("-p", "--param") and i + 1 < len(argv):
-            i += 1
-            target, _, _ = argv[i].partition(":=")
-            node, sep, name = target.rpartition(":")
-            if not sep or node.lstrip("/") == node_name:
-                names.append(name)
-        elif inside and tok == "--params-file" and i + 1 < len(argv):
-            i += 1
-            names.extend(load_ros_params(argv[i], [node_name], missing_ok=True, shared=shared))
-        i += 1
-    return names
-
-
 class RosParameters:
-    """The schema's parameters of one node.
+    """The schema's parameters of one node (the entries: see the module docstring).
 
     Parameters
     ----------
@@ -111,33 +97,34 @@ class RosParameters:
 
     def __init__(self, node):
         self.node = node
-        self.entries: dict[str, Param] = {}
+        self.entries: dict[str, Any] = {}
         self._refused = threading.local()
         node.add_pre_set_parameters_callback(self._pre_set)
 
-    def declare(self, entries: Mapping[str, Param], plant: Any = None, dt: float | None = None) -> dict[str, Any]:
-        """Declare ``entries`` (full ROS names -> Param); the checked values by name.
+    def declare(self, entries: Mapping[str, Any], plant: Any = None, dt: float | None = None) -> dict[str, Any]:
+        """Declare ``entries`` (full ROS names -> entries); the checked values by name.
 
         Defaults derived from the plant take ``plant`` and ``dt``.  Names already declared are skipped
         (their current values are returned).
 
         Raises
         ------
-        ParameterError
-            For a given value that breaks its entry's rule (the message names it and the rule).
+        ValueError
+            The entry's error (``ParameterError`` of cartpend's schema), for a given value that breaks its
+            rule (the message names it and the rule).
         """
         node, values = self.node, {}
         for name, spec in entries.items():
             if node.has_parameter(name):
-                values[name] = spec.check(name, plain(node.get_parameter(name).value))
+                values[name] = spec.check(name, plain_value(node.get_parameter(name).value))
                 continue
             default = to_ros(spec, spec.check(name, spec.resolve_default(plant, dt)))
             given = node.declare_parameter(name, default, ParameterDescriptor(dynamic_typing=True)).value
-            value = spec.check(name, plain(given))
+            value = spec.check(name, plain_value(given))
             ros_value = to_ros(spec, value)
             current = node.get_parameter(name)
-            if current.type_ != _TYPES[spec.kind] or plain(current.value) != ros_value:
-                node.set_parameters([Parameter(name, _TYPES[spec.kind], ros_value)])   # still dynamic here
+            if current.type_ != ROS_TYPES[spec.kind] or plain_value(current.value) != ros_value:
+                node.set_parameters([Parameter(name, ROS_TYPES[spec.kind], ros_value)])   # still dynamic here
             node.set_descriptor(name, descriptor(name, spec))
             self.entries[name] = spec
             values[name] = value
@@ -147,12 +134,19 @@ class RosParameters:
         return tuple(self.entries)
 
     def refuse_unknown(self, given: Iterable[str], prefix: str, what: str) -> None:
-        """ParameterError for a name under ``prefix`` (e.g. ``plant.``) that was given but is not declared,
-        listing the valid names."""
+        """Raise the entries' ``Error`` (ValueError where they name none) for a name under ``prefix`` (e.g.
+        ``plant.``) that was given but is not declared, listing the valid names; ``what`` names the kind
+        (``unknown plant parameter(s) plant.bob_mas; valid names: ...``)."""
         unknown = sorted({n for n in given if n.startswith(prefix) and n not in self.entries})
         if unknown:
             valid = ", ".join(n for n in self.entries if n.startswith(prefix))
-            raise ParameterError(f"unknown {what} parameter(s) {', '.join(unknown)}; valid names: {valid}")
+            raise self._error()(f"unknown {what} parameter(s) {', '.join(unknown)}; valid names: {valid}")
+
+    def _error(self) -> type[Exception]:
+        """The exception the entries' checks raise (their type's ``Error``), ValueError if none is named."""
+        for spec in self.entries.values():
+            return getattr(type(spec), "Error", ValueError)
+        return ValueError
 
     # ------------------------------------------------------------------ run time
     def _pre_set(self, params: Iterable[Parameter]) -> list[Parameter]:
@@ -164,12 +158,12 @@ class RosParameters:
                 out.append(p)
                 continue
             try:
-                value = to_ros(spec, spec.check(p.name, plain(p.value)))
-            except (ParameterError, TypeError, ValueError, OverflowError) as exc:
+                value = to_ros(spec, spec.check(p.name, plain_value(p.value)))
+            except (TypeError, ValueError, OverflowError) as exc:    # the entry's error is a ValueError
                 refused[p.name] = str(exc)
                 out.append(self.node.get_parameter(p.name))   # passes the descriptor; refused in refusal()
                 continue
-            out.append(Parameter(p.name, _TYPES[spec.kind], value))
+            out.append(Parameter(p.name, ROS_TYPES[spec.kind], value))
         return out
 
     def refusal(self, params: Iterable[Parameter]) -> str | None:
