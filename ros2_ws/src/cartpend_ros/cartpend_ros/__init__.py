@@ -7,6 +7,7 @@ Modules (import the one you need; this package imports none of them itself):
 ``qos``            :func:`~cartpend_ros.qos.stream_qos`, the QoS of the published streams
 ``subscriptions``  raw subscriptions that drain their backlog, and decoding their samples
 ``realtime``       SCHED_FIFO for a node's threads, timer slack
+``logs``           log lines by level name, throttled per key
 ``params``         :class:`~cartpend_ros.params.RosParameters`, typed ROS parameters from a schema
 ``cdr``            reading and writing the two hot messages as CDR bytes (pure Python, no rclpy)
 

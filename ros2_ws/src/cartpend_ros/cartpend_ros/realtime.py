@@ -2,7 +2,7 @@
 
 A node with ``realtime_priority`` > 0 puts its threads on SCHED_FIFO at that priority: the one that
 spins the executor and the middleware's receive threads (:func:`prioritise_node_threads`, after the
-executor exists), and a pacing thread of its own (:func:`fifo_this_thread`, from that thread).  It needs
+executor exists), and a pacing thread of its own (:func:`prioritise_this_thread`, from that thread).  It needs
 the permission (``ulimit -r``, or root); where the OS refuses, the node runs with normal scheduling and
 says so.  docs/realtime.md and docs/simulator.md have the measurements.
 """
@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import ctypes
 import os
+import threading
 
-__all__ = ["fifo_all_threads", "fifo_this_thread", "prioritise_node_threads", "set_timer_slack_ns"]
+__all__ = ["fifo_all_threads", "fifo_this_thread", "prioritise_node_threads", "prioritise_this_thread",
+           "set_timer_slack_ns"]
 
 PR_SET_TIMERSLACK = 29     # prctl option, <linux/prctl.h>
 
@@ -47,6 +49,22 @@ def prioritise_node_threads(node, priority: int) -> bool:
                                "running with normal scheduling")
         return False
     node.get_logger().info(f"the node's threads and the middleware's on SCHED_FIFO priority {priority}")
+    return True
+
+
+def prioritise_this_thread(node, priority: int) -> bool:
+    """:func:`fifo_this_thread` for a node's ``realtime_priority`` (0: nothing), logged by the node: an info
+    line naming the thread when granted, a warning (and normal scheduling) where the OS refuses it.  True if
+    granted."""
+    if priority <= 0:
+        return False
+    try:
+        fifo_this_thread(priority)
+    except (OSError, AttributeError) as exc:
+        node.get_logger().warn(f"realtime_priority {priority}: SCHED_FIFO not granted ({exc}); running with "
+                               "normal scheduling (allow it with 'ulimit -r' or run as root)")
+        return False
+    node.get_logger().info(f"{threading.current_thread().name} thread scheduled SCHED_FIFO at priority {priority}")
     return True
 
 
