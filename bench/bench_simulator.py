@@ -103,7 +103,8 @@ def _percentiles(values):
 # ------------------------------------------------------------------------------------------ realtime
 def bench_realtime(kind="events", seconds=REALTIME_S, priority=0, scheduler="thread") -> dict:
     import numpy as np
-    from cartpend_sim.nodes.simulator import PUBLISH_LOG_SIZE, Simulator
+    from cartpend_sim.nodes.simulator import Simulator
+    from cartpend_sim.reports import PUBLISH_LOG_SIZE
 
     ctx = _context(_domain())
     policy = os.sched_getscheduler(0), os.sched_getparam(0)
@@ -115,14 +116,14 @@ def bench_realtime(kind="events", seconds=REALTIME_S, priority=0, scheduler="thr
     t_end = time.monotonic() + 1.0
     while time.monotonic() < t_end:
         executor.spin_once(timeout_sec=0.05)
-    n0, sim_t0, slipped0 = sim.publish_count, sim.core.time, sim._schedule.slipped
+    n0, sim_t0, slipped0 = sim.report.publishes.count, sim.core.time, sim.mode.schedule.slipped
     wall0, cpu0 = time.monotonic(), _cpu()
     t_end = wall0 + seconds
     while time.monotonic() < t_end:
         executor.spin_once(timeout_sec=0.05)
     wall1, cpu1 = time.monotonic(), _cpu()
-    n1, sim_t1 = sim.publish_count, sim.core.time
-    slipped = sim._schedule.slipped - slipped0
+    n1, sim_t1 = sim.report.publishes.count, sim.core.time
+    slipped = sim.mode.schedule.slipped - slipped0
     granted = sim.sched_fifo_granted
     sim.destroy_node()
     executor.shutdown()
@@ -131,7 +132,7 @@ def bench_realtime(kind="events", seconds=REALTIME_S, priority=0, scheduler="thr
     count = n1 - n0
     assert count < PUBLISH_LOG_SIZE, "run longer than the publish log; raise PUBLISH_LOG_SIZE"
     idx = np.arange(n0, n1) % PUBLISH_LOG_SIZE
-    periods_ms = np.diff(sim.publish_log[idx]) * 1e-6
+    periods_ms = np.diff(sim.report.publishes.instants[idx]) * 1e-6
     jitter = np.abs(periods_ms - 2.0)
     p50, p99, mx = _percentiles(jitter)
     return {"scheduler": scheduler, "executor": kind, "priority_asked": priority,
@@ -274,7 +275,8 @@ class _TimedController(_Controller):
 def bench_lockstep_paced(max_rtf, seconds=LOCKSTEP_S, kind="events") -> dict:
     import numpy as np
     import rclpy.node
-    from cartpend_sim.nodes.simulator import PACER_SLACK_NS, Simulator
+    from cartpend_sim.nodes.simulator import Simulator
+    from cartpend_sim.scheduling import PACER_SLACK_NS
     ctx = _context(_domain())
     sim = Simulator(context=ctx, parameter_overrides=_params({"mode": "lockstep", "command_timeout": 5.0,
                                                                "max_realtime_factor": float(max_rtf)}))
@@ -323,7 +325,7 @@ def bench_step_call(kind="events") -> dict:
     executor.add_node(node)
     try:
         sim._on_pause(SetBool.Request(data=True), SetBool.Response())
-        most = sim.max_step_request()
+        most = sim.mode.max_step_request()
         t0 = time.perf_counter()
         ok = sim._on_step(Step.Request(steps=most), Step.Response()).success
         t_most = time.perf_counter() - t0

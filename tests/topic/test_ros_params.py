@@ -137,7 +137,7 @@ def test_max_catchup_bounds_the_simulated_time_made_up_at_one_tick(ros_context, 
     sim = Simulator(context=ros_context.context, parameter_overrides=parameter_overrides(flat))
     try:
         assert sim.describe_parameter("max_catchup").read_only
-        schedule = sim._schedule
+        schedule = sim.mode.schedule
         assert schedule.max_catchup == periods * sim.core.config.substeps
         # the schedule it makes: a stall of 1 s owes at most that many steps, whole control periods
         ref = RealtimeSchedule(1000.0, schedule.max_catchup, quantum=schedule.quantum)

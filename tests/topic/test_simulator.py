@@ -363,7 +363,7 @@ def test_pause_and_step_advance_exactly_the_requested_control_periods(rig):
 def test_step_requests_are_bounded_and_realtime_stamps_never_run_ahead_of_ros_time(rig):
     """Issue 12, item 5: simulator/step with 100000 periods blocked the node for 15-40 s, and in realtime the
     stamps ran ~200 s ahead of ROS time for good afterwards."""
-    from cartpend_sim.nodes.simulator import MAX_STEP_PHYSICS
+    from cartpend_sim.scheduling import MAX_STEP_PHYSICS
     # 10 Hz states, 100 physics steps each: one call may step at most 100 periods = 10 s of sim time
     sim = rig.start(mode="realtime", publish_rate=10.0)
     probe = rig.probe
@@ -371,7 +371,7 @@ def test_step_requests_are_bounded_and_realtime_stamps_never_run_ahead_of_ros_ti
     rig.run_until_states(2)
     assert rig.call(probe.pause, probe.SetBool.Request(data=True)).success
     most = MAX_STEP_PHYSICS // 100
-    assert sim.max_step_request() == most
+    assert sim.mode.max_step_request() == most
     answer = rig.call(probe.step, probe.Step.Request(steps=100_000))
     assert not answer.success and f"steps must be 1..{most} control periods per call" in answer.message
     answer = rig.call(probe.step, probe.Step.Request(steps=most))   # 10 s: longer than the pause so far
@@ -392,13 +392,13 @@ def test_step_requests_are_bounded_and_realtime_stamps_never_run_ahead_of_ros_ti
 
 
 def test_lockstep_step_requests_up_to_the_bound_are_exact(rig):
-    from cartpend_sim.nodes.simulator import MAX_STEP_PERIODS
+    from cartpend_sim.scheduling import MAX_STEP_PERIODS
     sim = rig.start(command_timeout=10.0)
     probe = rig.probe
     probe.policy = lambda msg: None
     rig.run_until_states(1)
     assert rig.call(probe.pause, probe.SetBool.Request(data=True)).success
-    assert sim.max_step_request() == MAX_STEP_PERIODS
+    assert sim.mode.max_step_request() == MAX_STEP_PERIODS
     t0 = sim.core.time_ns
     answer = rig.call(probe.step, probe.Step.Request(steps=MAX_STEP_PERIODS))
     assert answer.success, answer.message
@@ -483,9 +483,9 @@ def test_a_non_finite_measurement_is_never_published_but_counted(rig):
     rig.run_until_states(3)
     real = sim.core.measure
     sim.core.measure = lambda: np.append(real()[:5], np.inf)   # a broken sensor model
-    published = sim.publish_count
-    rig.spin_until(lambda: sim.suppressed_nonfinite >= 1, what="a suppressed state")
-    assert sim.publish_count == published
+    published = sim.report.publishes.count
+    rig.spin_until(lambda: sim.report.suppressed_nonfinite >= 1, what="a suppressed state")
+    assert sim.report.publishes.count == published
     sim.core.measure = real
     rig.spin_until(lambda: latest_diag(probe, "integration") is not None
                    and latest_diag(probe, "integration").level == b"\x01", what="a WARN diagnostic")
@@ -671,6 +671,6 @@ def test_realtime_pacing_publishes_whole_control_periods_in_order(rig, scheduler
     if scheduler == "thread":       # the pacing thread stops and is joined; nothing is published afterwards
         sim.stop_pacing()
         assert not sim._pacing_thread.is_alive()
-        count = sim.publish_count
+        count = sim.report.publishes.count
         rig.spin_for(0.05)
-        assert sim.publish_count == count
+        assert sim.report.publishes.count == count

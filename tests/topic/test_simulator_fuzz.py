@@ -182,7 +182,7 @@ def test_fuzzed_parameters_commands_and_services_never_crash_publish_non_finite_
         elif op < 0.75:
             force = float(rng.choice([math.nan, math.inf, -math.inf, 1e308, -1e308, 0.0, 12.5, -80.0,
                                       float(rng.normal(0, 30))]))
-            latest = sim.core.time_ns + sim._stamp_offset_ns
+            latest = sim.mode.stamp_ns()
             stamp_ns = int(rng.choice([latest, latest, latest - 2_000_000, latest + 2_000_000, 0,
                                        int(rng.integers(0, 2 ** 62)), latest + 1]))
             stamp_ns = min(max(stamp_ns, 0), (2 ** 31 - 1) * 10 ** 9)

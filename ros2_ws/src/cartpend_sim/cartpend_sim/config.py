@@ -3,9 +3,10 @@
 :data:`SIM_PARAMS` is the one definition of each setting of the ``simulator`` node apart from ``plant.*``
 (default, unit, bounds, start-up only; docs/parameters.md is generated from it), :class:`SimConfig` a
 validated set of them with the rules between settings, and :func:`check_plant_for_simulation` the
-simulator's own rules on a plant.  :func:`split_changes` sorts a parameter change of the node into
-plant and simulator changes.  Every error is a :class:`ConfigError` naming the parameter, the rule and
-the value.  :mod:`cartpend_sim.sim_core` uses them (and exports them under its own name too).
+simulator's own rules on a plant.  :func:`split_changes` sorts a parameter change of the node into plant
+and simulator changes, :func:`describe_changes` says what changed.  Every error is a :class:`ConfigError`
+naming the parameter, the rule and the value.  :mod:`cartpend_sim.sim_core` uses them (and exports them
+under its own name too).
 """
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ from .model.params import PLANT_PREFIX, ParameterError, PlantParams
 from .schema import Param
 
 __all__ = ["ConfigError", "GRAVITY_MAX", "MODES", "PLANT_MASS_MAX", "REALTIME_SCHEDULERS", "SIM_PARAMS",
-           "SimConfig", "check_plant_for_simulation", "checked_state", "split_changes"]
+           "SimConfig", "check_plant_for_simulation", "checked_state", "describe_changes", "split_changes"]
 
 MODES = ("realtime", "lockstep")
 REALTIME_SCHEDULERS = ("thread", "timer")
@@ -210,3 +211,9 @@ def split_changes(changes: Mapping[str, Any], known_elsewhere: Callable[[str], b
             raise ConfigError(f"unknown parameter {name}; the simulator's parameters are "
                               f"{', '.join(SIM_PARAMS)} and plant.* ({', '.join(plant_names)})")
     return plant, config
+
+
+def describe_changes(plant_changes: Mapping[str, Any], config_changes: Mapping[str, Any]) -> str:
+    """``plant.bob_mass=0.3, force_limit=10.0``: the changes of :func:`split_changes`, by full name."""
+    full = {**{PLANT_PREFIX + k: v for k, v in plant_changes.items()}, **config_changes}
+    return ", ".join(f"{k}={v}" for k, v in full.items())

@@ -283,6 +283,16 @@ class SimCore:
         with np.errstate(all="ignore"):   # the node checks the result before publishing
             return self._x + self._noise * self._rng.standard_normal(6)
 
+    def published_state(self) -> tuple[list[float], list[float], list[float]] | None:
+        """The state as the node publishes it: position [q1 q2 q3] and velocity [q1' q2' q3'] as measured
+        (:meth:`measure`), effort [applied force, 0, 0] (m, rad, m/s, rad/s, N); None if a value is not
+        finite (nothing non-finite is published)."""
+        x = self.measure().tolist()
+        x.append(float(self.applied_force))
+        if not all(map(math.isfinite, x)):
+            return None
+        return x[:3], x[3:6], [x[6], 0.0, 0.0]
+
     def tip_position(self) -> tuple[float, float]:
         """Position of the bob B (x, y) in ``world`` (m, y up, pivot C at height 0), true state.
 
