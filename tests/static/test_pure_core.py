@@ -1,5 +1,5 @@
 """The model and the controllers are plain Python: importing every library module of cartpend_sim and
-cartpend_control (everything but their ``nodes`` packages), and cartpend_ros's CDR codec, loads no rclpy,
+cartpend_control (everything but their ``nodes`` packages), and cartpend_ros's CDR codec and logs, loads no rclpy,
 in a fresh interpreter."""
 import pathlib
 import subprocess
@@ -17,7 +17,7 @@ def library_modules():
             if "nodes" in rel.parts:
                 continue
             out.append(".".join(rel.parts[:-1] if rel.name == "__init__" else rel.parts))
-    return out + ["cartpend_ros", "cartpend_ros.cdr"]     # the package itself imports none of its modules
+    return out + ["cartpend_ros", "cartpend_ros.cdr", "cartpend_ros.logs"]   # the package imports none of its modules
 
 
 def test_library_modules_import_without_rclpy():

@@ -106,6 +106,19 @@ def test_config_from_mapping_rejects_unknown_names_and_accepts_integers():
     assert c.sensor_noise_std == (0.01,) * 6 and c.initial_state == (0.0, 1.0, 0.0, 0.0, 0.0, 0.0)
 
 
+def test_a_parameter_change_is_split_into_plant_and_simulator_changes_naming_unknown_ones():
+    from cartpend_sim.config import describe_changes, split_changes
+
+    plant, config = split_changes({"plant.bob_mass": 0.3, "force_limit": 10.0, "use_sim_time": False},
+                                  known_elsewhere=lambda name: name == "use_sim_time")
+    assert (plant, config) == ({"bob_mass": 0.3}, {"force_limit": 10.0})
+    assert describe_changes(plant, config) == "plant.bob_mass=0.3, force_limit=10.0"
+    with pytest.raises(ConfigError, match=r"^unknown plant parameter plant.foo; valid names: plant.cart_mass, "):
+        split_changes({"plant.foo": 1.0})
+    with pytest.raises(ConfigError, match=r"^unknown parameter forse_limit; the simulator's parameters are mode, "):
+        split_changes({"forse_limit": 1.0})
+
+
 def test_a_list_given_as_a_string_is_parsed_as_numbers():
     # `ros2 param set /simulator initial_state "[0.0, 0.1, 0, 0, 0, 0]"` sends a STRING (mixed list)
     c = SimConfig(initial_state="[0.0, 0.1, 0, 0, 0, 0]", sensor_noise_std="0.01 0.02 0.03 0.1 0.2 0.3")
