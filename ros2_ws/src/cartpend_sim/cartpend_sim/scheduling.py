@@ -95,7 +95,6 @@ class Mode:
     :meth:`priority` for the threads that pace the mode.
     """
 
-    name = ""
     lockstep = False
     timer_period_s: float | None = None
     uses_thread = False
@@ -232,7 +231,6 @@ class Realtime(Mode):
     reset or a slip moves that origin forward to the ROS time again, never backwards.
     """
 
-    name = "realtime"
     missed_how = "estimated from gaps in the stamps of the answered states"
     thread_timer_slack_ns = 1_000   # the pacing thread wakes within 1 us of its deadline, not the kernel's 50 us
 
@@ -348,7 +346,6 @@ class Lockstep(Mode):
     :meth:`watchdog_tick` every :attr:`watchdog_period_s` (s, wall time).
     """
 
-    name = "lockstep"
     lockstep = True
     missed_how = "advanced by the watchdog without their answer"
 
