@@ -1,7 +1,8 @@
 """The import structure of ros2_ws/src: one direction of imports, no cycles, no private names taken.
 
 Every import is counted, the ones inside functions too (a lazy import is still a dependency).  The
-rules, with the layers of :data:`LAYERS` (lowest first):
+rules, with the layers of :data:`LAYERS` (lowest first; the ROS-free libraries also never load rclpy,
+tests/static/test_pure_core.py):
 
 * **no cycle** among the modules of the workspace;
 * **no upward or sideways import**: a module imports only modules of its own unit (the longest
@@ -26,12 +27,12 @@ SRC = ROOT / "ros2_ws" / "src"
 
 #: unit (module prefix) -> layer; a module belongs to the longest prefix that names it
 LAYERS: dict[str, int] = {
+    "cartpend_ros": 0,                      # both nodes' ROS glue: depends on no other cartpend package
     "cartpend_sim.schema": 0,
     "cartpend_sim.model": 1,
     "cartpend_sim.integrate": 2,
     "cartpend_sim.urdf": 2,
-    "cartpend_sim": 3,                      # the simulator's ROS-free core
-    "cartpend_ros": 4,                      # both nodes' ROS glue
+    "cartpend_sim": 3,                      # the simulator's ROS-free core (config, core, scheduling)
     "cartpend_sim.nodes": 5,
     "cartpend_control.base": 10,            # the controller interface
     "cartpend_control.metrics": 10,

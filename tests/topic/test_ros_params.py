@@ -130,14 +130,14 @@ def test_max_catchup_bounds_the_simulated_time_made_up_at_one_tick(ros_context, 
     """The parameter added through the schema alone (one SIM_PARAMS entry): realtime mode makes up at most
     max_catchup s of simulated time at one tick, in whole control periods and at least one."""
     from cartpend_sim.nodes.simulator import Simulator
-    from cartpend_sim.sim_core import RealtimeSchedule
+    from cartpend_sim.pacing import RealtimeSchedule
 
     flat = {k: v for k, v in lab_flat().items() if k.startswith("plant.")}
     flat.update(mode="realtime", physics_rate=1000.0, publish_rate=500.0, max_catchup=max_catchup)
     sim = Simulator(context=ros_context.context, parameter_overrides=parameter_overrides(flat))
     try:
         assert sim.describe_parameter("max_catchup").read_only
-        schedule = sim._schedule
+        schedule = sim.mode.schedule
         assert schedule.max_catchup == periods * sim.core.config.substeps
         # the schedule it makes: a stall of 1 s owes at most that many steps, whole control periods
         ref = RealtimeSchedule(1000.0, schedule.max_catchup, quantum=schedule.quantum)

@@ -14,6 +14,7 @@
   <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>cartpend_msgs</exec_depend>
   <exec_depend>cartpend_sim</exec_depend>
+  <exec_depend>cartpend_ros</exec_depend>
   <exec_depend>cartpend_control</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-rosbags</exec_depend>

@@ -332,7 +332,7 @@ def main(argv: list[str]) -> int:
     from rclpy.signals import SignalHandlerOptions
 
     from cartpend_sim.model.angles import wrap_angle as wrap
-    from cartpend_bringup.recorder import make_executor
+    from cartpend_ros.executor import make_executor
 
     interrupted = {"why": None}
 

@@ -26,7 +26,8 @@ import time
 
 from cartpend_bringup import msgdefs
 from cartpend_bringup.bag_recover import RecoveryError, recover
-from cartpend_bringup.recorder import BagRecorder, make_executor
+from cartpend_bringup.recorder import BagRecorder
+from cartpend_ros.executor import make_executor
 
 #: the recorder's library as the former module offered it (``cartpend_bringup.record.X``)
 __all__ = ["build_parser", "main"]

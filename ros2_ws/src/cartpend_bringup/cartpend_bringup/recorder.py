@@ -441,21 +441,3 @@ class BagRecorder:
         os.replace(self.partial, self.path)
         return self.path
 
-
-# ---- executor: TEMPORARY ------------------------------------------------------------------------
-# The executor of cartpend record and of the demo (both spin the node that hosts a BagRecorder). It
-# differs from the nodes' helper; it is to be switched to the shared executor helper of the new
-# cartpend_ros package, and removed from here then.
-
-def make_executor(context=None):
-    """rclpy's EventsExecutor (much less overhead per message), else the SingleThreadedExecutor, in
-    ``context`` (None: the default context).
-
-    TEMPORARY: to be replaced by the shared executor helper of the cartpend_ros package."""
-    try:
-        from rclpy.experimental import EventsExecutor
-        return EventsExecutor(context=context)
-    except ImportError:
-        from rclpy.executors import SingleThreadedExecutor
-        return SingleThreadedExecutor(context=context)
-

@@ -63,11 +63,14 @@ from cartpend_control.controller_config import (  # noqa: F401 (NODE_PARAMS & co
 from cartpend_control.controller_core import (  # noqa: F401 (re-exported for the node's users)
     JOINT_NAMES, ControllerCore, StateParseError, jump_error, parse_joint_state)
 from cartpend_control.estimation.estimator import StateEstimator
-from cartpend_sim.cdr import decode_joint_state, encode_force_command, peek_stamp_ns
+from cartpend_ros.cdr import decode_joint_state, encode_force_command, peek_stamp_ns
+from cartpend_ros.params import RosParameters
+from cartpend_ros.qos import stream_qos
+from cartpend_ros.realtime import prioritise_node_threads
+from cartpend_ros.run import run_node
+from cartpend_ros.subscriptions import decode_sample, subscribe_draining
 from cartpend_sim.model.params import PLANT_PARAMS, PLANT_PREFIX, ParameterError, PlantParams
-from cartpend_sim.nodes.common import (decode_sample, prioritise_node_threads, run_node, stream_qos,
-                                        subscribe_draining)
-from cartpend_sim.nodes.ros_params import RosParameters, given_names
+from cartpend_sim.ros_args import given_names
 from cartpend_sim.schema import Param
 
 #: s: a controller build shorter than this is answered with its result; longer ones are accepted at once
@@ -80,7 +83,7 @@ def _read_only(entries, prefix: str) -> dict[str, Param]:
 
 
 def _joint_state_fields(msg) -> tuple:
-    """What the node reads of a ``JointState`` object, as ``cartpend_sim.cdr.decode_joint_state`` gives it."""
+    """What the node reads of a ``JointState`` object, as ``cartpend_ros.cdr.decode_joint_state`` gives it."""
     stamp = msg.header.stamp
     return (stamp.sec * 1_000_000_000 + stamp.nanosec, msg.name, msg.position, msg.velocity, msg.effort,
             msg.header.frame_id)
@@ -199,7 +202,7 @@ class ControllerNode(Node):
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                          reliability=ReliabilityPolicy.BEST_EFFORT if best_effort else ReliabilityPolicy.RELIABLE)
         self.state_qos = "best_effort" if best_effort else "reliable"
-        # raw: the node reads the few fields it uses from the bytes (cartpend_sim.cdr), 8 instead of
+        # raw: the node reads the few fields it uses from the bytes (cartpend_ros.cdr), 8 instead of
         # 18-26 us of rclpy's message object per state at 500 Hz (docs/realtime.md); draining: a state
         # flood cannot build up the executor's queue of events (subscribe_draining)
         subscribe_draining(self, JointState, "joint_states", self._on_state, qos)
@@ -450,7 +453,7 @@ class ControllerNode(Node):
 
     def _publish(self, stamp_ns: int, force: float, frame_id: str = "") -> None:
         """The force command answering the state stamped ``stamp_ns``, serialised here (one
-        struct.pack, cartpend_sim.cdr) instead of through rclpy's message objects."""
+        struct.pack, cartpend_ros.cdr) instead of through rclpy's message objects."""
         if not self._send(self.pub_force, encode_force_command(stamp_ns, float(force), frame_id)):
             return
         if self.pub_effort is not None:
