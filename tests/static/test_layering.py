@@ -285,3 +285,22 @@ def test_the_checker_finds_private_names(tmp_path):
     files = [(p, m) for m, p in modules.items()]
     found = private_names(files, modules)
     assert len(found) == 2 and "imports _hidden" in found[0] and "reads a._hidden" in found[1]
+
+
+# ---- sizes: a module a reader can hold in mind ---------------------------------------------------
+
+#: lines; a module that outgrows this is split by job (the nodes stay far below: see the next test)
+MAX_MODULE_LINES = 600
+#: lines of the simulator node: it translates messages, parameters and timers, nothing more
+MAX_SIMULATOR_NODE_LINES = 400
+
+
+def test_no_module_of_the_workspace_is_over_600_lines():
+    modules = workspace_modules(SRC)
+    long = {m: n for m, p in modules.items() if (n := len(p.read_text().splitlines())) > MAX_MODULE_LINES}
+    assert long == {}
+
+
+def test_the_simulator_node_stays_thin():
+    path = SRC / "cartpend_sim" / "cartpend_sim" / "nodes" / "simulator.py"
+    assert len(path.read_text().splitlines()) <= MAX_SIMULATOR_NODE_LINES
