@@ -12,21 +12,35 @@ simulators advance too), and checks
                that measures positions only: the controller estimates the rates)
   finite       every value of the three joints is finite
   stamps       header stamps strictly increase
-  rate         the publish rate is at least --min-rate Hz (measured in wall time)
-  effort       effort[0] equals the commanded force (a small --test-force) within --force-tolerance
-  limit        a command far beyond the force limit is applied as +-force_limit (both signs)
-  units        velocities agree with the finite differences of positions over stamps (SI, same units)
-  nan          a NaN command is rejected: effort[0] stays finite (the held command, or 0 after the watchdog)
-  watchdog     without commands, effort[0] becomes exactly 0 within command_timeout (+ one period and
-               a margin for the wall-clock scheduling of this checker)
+  rate         the publish rate is at least --min-rate Hz (from the publisher's sequence numbers over its
+               write times, so states this checker missed still count)
+  effort       effort[0] shows the commanded force (a small --test-force) within --force-tolerance, within
+               0.1 s (or 10 periods) of the first command, and keeps it
+  limit        a command of 10 x force_limit is applied as exactly +-force_limit (both signs, each held for
+               --pulse s of stamps once it shows), and effort[0] never exceeds the limit
+  units        velocities agree with the finite differences of positions between consecutive states over
+               the pulses, within 20 % (SI, same units: catches mm vs m, deg vs rad)
+  nan          NaN commands are rejected: effort[0] stays finite and at the command before them, or 0 only
+               where the watchdog may have tripped (0.8 command_timeout or more after the last valid
+               command), and the next valid command shows
+  watchdog     without commands, effort[0] holds the last command, becomes exactly 0 between 0.8
+               command_timeout and command_timeout + one period + 0.1 s after it, and stays 0
   tip          tip_position, if published, is finite and in frame 'world' (optional for a driver)
+
+Timing is taken from the middleware: a state counts from when it reached the checker's reader (rmw's
+receive timestamp), not from when the checker's Python callback got to it, and each callback takes every
+state waiting and answers the newest.  On a busy machine the checker falls behind a 500 Hz driver; before,
+its queue of 100 states (0.2 s) was counted against the driver.  A phase in which the checker itself went
+without commanding for half of command_timeout (it could have tripped a correct watchdog) is repeated, up
+to three times.
 
 ``force_limit`` and ``command_timeout`` are read from the driver node's parameters when it has them, else
 given with --force-limit / --command-timeout.  Prints PASS / FAIL / SKIP per check; exit status 0 only if
 no check fails.
 
 Caution on real hardware: the limit check drives the cart at the full force limit for --pulse seconds in
-each direction (about 3 cm on the lab rig); keep the rail clear and the pendulum free.
+each direction once the limit shows (about 3 cm each way on the lab rig, plus what the cart travels
+during the driver's latency); keep the rail clear and the pendulum free.
 """
 from __future__ import annotations
 
@@ -35,6 +49,7 @@ import math
 import os
 import sys
 import time
+from typing import NamedTuple
 
 import numpy as np
 
@@ -49,6 +64,27 @@ class Result:
 
     def line(self) -> str:
         return f"{self.status:4s} {self.name}: {self.detail}"
+
+
+class State(NamedTuple):
+    """A joint_states message as the checker received it."""
+    recv: float       # s, system clock: when it reached this node's reader (the middleware's receive time)
+    msg: object
+    seq: int          # the publisher's sequence number (0: the middleware did not say)
+    sent: float       # s, system clock: when the driver wrote it (0.0: unknown)
+
+
+class Phase(NamedTuple):
+    """What the driver reported while the checker answered every state with one force (``_command``)."""
+    reached: bool      # effort[0] reached the target within the latency bound
+    latency: float     # s from the phase's first command to the first state showing the target (inf if none)
+    held: np.ndarray   # effort[0] from that state to the end of the phase
+    seen: np.ndarray   # effort[0] of every state received during the phase
+    stall: float       # s, the longest time the checker itself went without commanding during the phase
+
+
+def _stamp_s(msg) -> float:
+    return msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
 
 
 class DriverChecker:
@@ -67,38 +103,68 @@ class DriverChecker:
         self.force_limit, self.command_timeout, self.pulse = force_limit, command_timeout, pulse
         self.out = out or sys.stdout
         self.results: list[Result] = []
-        self.states: list[tuple[float, object]] = []   # (wall receive time, msg)
+        self.states: list[State] = []
+        self.sends: list[tuple[float, float]] = []      # (system clock s, force) of every command
         self.tips: list = []
         self.answer = None                              # float, nan, or None (silent)
-        self.last_command_wall = None
-        self._ForceCommand = ForceCommand
+        self._ForceCommand, self._JointState = ForceCommand, JointState
         self.pub = node.create_publisher(ForceCommand, "force_command", 10)
         from rclpy.qos import QoSProfile, ReliabilityPolicy
         # best effort matches reliable and best-effort (sensor-data) publishers alike, as the controller does
-        node.create_subscription(JointState, "joint_states", self._on_state,
-                                 QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT))
-        node.create_subscription(PointStamped, "tip_position", self.tips.append, 10)
+        self._js_sub = node.create_subscription(JointState, "joint_states", self._on_state,
+                                                QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT))
+        self._tip_sub = node.create_subscription(PointStamped, "tip_position", self.tips.append, 10)
         self.js_topic = msgdefs.absolute_topic("joint_states", node.get_namespace())
         self.fc_topic = msgdefs.absolute_topic("force_command", node.get_namespace())
 
-    # ---- plumbing -------------------------------------------------------------------------
-    def _on_state(self, msg) -> None:
-        self.states.append((time.monotonic(), msg))
-        if self.answer is not None:
-            self.pub.publish(self._ForceCommand(header=msg.header, force=float(self.answer)))
-            self.last_command_wall = time.monotonic()
+    @property
+    def last_command_wall(self):
+        return self.sends[-1][0] if self.sends else None
 
-    def spin_for(self, seconds: float) -> None:
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            self.executor.spin_once(timeout_sec=min(0.01, max(0.0, end - time.monotonic())))
+    # ---- plumbing -------------------------------------------------------------------------
+    def _record(self, msg, info: dict) -> None:
+        recv = info.get("received_timestamp") or 0
+        self.states.append(State(recv * 1e-9 if recv > 0 else time.time(), msg,
+                                 int(info.get("publication_sequence_number") or 0),
+                                 (info.get("source_timestamp") or 0) * 1e-9))
+
+    def _on_state(self, msg, info) -> None:
+        """Record the state and every state waiting behind it, then answer the newest one.  (Two
+        parameters, neither optional: that is how rclpy knows to pass the message info.)
+
+        Timing is taken from the middleware (when each state reached this reader), not from when this
+        callback ran: on a busy machine the checker falls behind a 500 Hz driver, and a queue of 100 states
+        is 0.2 s that belong to the checker, not to the driver."""
+        from rclpy.exceptions import InvalidHandle
+
+        self._record(msg, info)
+        try:
+            handle = self._js_sub.handle
+            with handle:
+                for _ in range(100):
+                    taken = handle.take_message(self._JointState, False)
+                    if taken is None:
+                        break
+                    self._record(*taken)
+        except InvalidHandle:
+            pass
+        if self.answer is not None:
+            newest = self.states[-1].msg
+            self.pub.publish(self._ForceCommand(header=newest.header, force=float(self.answer)))
+            self.sends.append((time.time(), float(self.answer)))
+
+    def _spin_once(self, timeout_sec: float) -> None:
+        self.executor.spin_once(timeout_sec=timeout_sec)
+        if self._tip_sub is not None and len(self.tips) >= 20:   # enough to check: spare the CPU
+            self.node.destroy_subscription(self._tip_sub)
+            self._tip_sub = None
 
     def spin_until(self, predicate, timeout: float) -> bool:
         end = time.monotonic() + timeout
         while not predicate():
             if time.monotonic() > end:
                 return False
-            self.executor.spin_once(timeout_sec=0.01)
+            self._spin_once(0.01)
         return True
 
     def report(self, name: str, ok: bool | None, detail: str) -> bool:
@@ -111,34 +177,49 @@ class DriverChecker:
         names = list(msg.name)
         return [names.index(j) for j in JOINT_NAMES] if all(j in names for j in JOINT_NAMES) else None
 
-    def _efforts(self, since_wall: float, skip: int = 3, settle: float = 0.05) -> np.ndarray:
-        """effort[0] of the states received after ``since_wall`` + ``settle`` s, skipping ``skip`` states."""
-        sel = [(w, m) for w, m in self.states if w >= since_wall][skip:]
-        sel = [(w, m) for w, m in sel if w >= since_wall + settle] or sel
-        out = []
-        for _, m in sel:
-            idx = self._joint_index(m)
-            if idx is not None and len(m.effort) > idx[0]:
-                out.append(m.effort[idx[0]])
-        return np.asarray(out, dtype=float)
+    def _effort(self, msg):
+        idx = self._joint_index(msg)
+        return msg.effort[idx[0]] if idx is not None and len(msg.effort) > idx[0] else None
 
-    def _settled(self, since_wall: float, target: float, max_latency: float):
-        """Did effort[0] reach ``target`` within ``max_latency`` s of ``since_wall`` and stay there?
+    def _command(self, force: float, target, hold: float, latency_bound: float) -> Phase:
+        """Answer every state with ``force`` until effort[0] shows ``target`` (a value, or a predicate of
+        effort[0]), then for ``hold`` s of the driver's stamps; stop waiting for the target once a state
+        has arrived ``latency_bound`` s after the phase's first command without it (so a driver that never
+        shows it is pushed no longer than that).  Every wait ends on states received, not on this
+        process's clock, except for the guard ``timeout`` (a driver that stops publishing)."""
+        hit = target if callable(target) else (lambda e: abs(e - target) <= self.tol)
+        self.answer = force
+        i0, k0 = len(self.states), len(self.sends)
+        first, cursor = None, i0
 
-        Returns (ok, latency s, efforts after the transition).
-        """
-        rows = []
-        for w, m in self.states:
-            idx = self._joint_index(m)
-            if w >= since_wall and idx is not None and len(m.effort) > idx[0]:
-                rows.append((w, m.effort[idx[0]]))
-        first = next((k for k, (_, e) in enumerate(rows) if abs(e - target) <= self.tol), None)
+        def reached_or_late() -> bool:
+            nonlocal first, cursor
+            if len(self.sends) == k0:
+                return False
+            t_cmd = self.sends[k0][0]
+            while first is None and cursor < len(self.states):
+                st = self.states[cursor]
+                e = self._effort(st.msg)
+                if st.recv >= t_cmd and e is not None and math.isfinite(e) and hit(e):
+                    first = cursor
+                elif st.recv > t_cmd + latency_bound:
+                    return True
+                cursor += 1
+            return first is not None
+        self.spin_until(reached_or_late, self.timeout)
+        if first is not None:
+            s_end = _stamp_s(self.states[first].msg) + hold
+            self.spin_until(lambda: _stamp_s(self.states[-1].msg) >= s_end, self.timeout)
+        seen = [(st.recv, self._effort(st.msg)) for st in self.states[i0:]]
+        seen = np.asarray([e for _, e in seen if e is not None], dtype=float)
+        sends = [w for w, _ in self.sends[k0:]]
+        stall = float(np.max(np.diff([*sends, time.time()]))) if sends else math.inf
         if first is None:
-            return False, math.inf, np.asarray([e for _, e in rows], dtype=float)
-        latency = rows[first][0] - since_wall
-        after = np.asarray([e for _, e in rows[first:]], dtype=float)
-        ok = latency <= max_latency and bool(np.all(np.abs(after - target) <= self.tol))
-        return ok, latency, after
+            return Phase(False, math.inf, np.asarray([], dtype=float), seen, stall)
+        latency = self.states[first].recv - sends[0]
+        held = np.asarray([e for e in (self._effort(st.msg) for st in self.states[first:]) if e is not None],
+                          dtype=float)
+        return Phase(latency <= latency_bound, latency, held, seen, stall)
 
     def _driver_parameters(self) -> dict:
         """force_limit and command_timeout of the node publishing joint_states, if it exposes them."""
@@ -213,100 +294,141 @@ class DriverChecker:
         self.answer = 0.0
         n0, w0 = len(self.states), time.monotonic()
         self.spin_until(lambda: len(self.states) - n0 >= 20 and time.monotonic() - w0 >= 0.2, self.timeout)
-        t_start = time.monotonic()
         n1 = len(self.states)
-        if not self.spin_until(lambda: len(self.states) - n1 >= 20 and time.monotonic() - t_start >= 1.0,
+        t_start = self.states[-1].recv if self.states else time.time()
+        if not self.spin_until(lambda: len(self.states) - n1 >= 20 and self.states[-1].recv - t_start >= 1.0,
                                self.timeout):
             self.report("rate", False, f"only {len(self.states) - n1} joint_states in {self.timeout:g} s")
             return False
-        self._check_messages([m for w, m in self.states if w >= t_start])
-        walls = np.array([w for w, _ in self.states if w >= t_start])
-        rate = (len(walls) - 1) / (walls[-1] - walls[0]) if len(walls) > 1 and walls[-1] > walls[0] else 0.0
-        self.report("rate", rate >= self.min_rate, f"{rate:.1f} Hz (needs >= {self.min_rate:g} Hz)")
+        window = self.states[n1:]
+        self._check_messages([st.msg for st in window])
+        rate, how = self._rate(window)
+        self.report("rate", rate >= self.min_rate, f"{rate:.1f} Hz (needs >= {self.min_rate:g} Hz; {how}, "
+                                                   f"{len(window)} states received)")
         period = 1.0 / rate if rate > 0 else 0.1
+        # the checker's own pauses (it answers from a Python callback) may trip a correct driver's watchdog
+        # when they approach command_timeout: a phase in which it paused for half of that is repeated
+        own_pause = 0.5 * cmd_timeout if cmd_timeout else 0.05
 
         # -- 2: effort reflects a small command
         latency_bound = max(0.1, 10 * period)
-        self.answer = self.test_force
-        t0 = time.monotonic()
-        self.spin_for(max(0.3, 3 * latency_bound))
-        good, lat, e = self._settled(t0, self.test_force, latency_bound)
+        hold = max(0.2, 20 * period)
+        for attempt in range(3):
+            ph = self._command(self.test_force, self.test_force, hold, latency_bound)
+            good = ph.reached and bool(np.all(np.abs(ph.held - self.test_force) <= self.tol))
+            if good or ph.stall <= own_pause:
+                break
+            self._command(0.0, 0.0, 0.05, latency_bound)     # and again from rest
+        again = f" (attempt {attempt + 1}: the checker paused before)" if attempt else ""
         self.report("effort", good, f"commanded {self.test_force:g} N: effort[0] = {self.test_force:g} N within "
-                                    f"{self.tol:g} N after {lat * 1e3:.1f} ms and over the next {len(e)} states"
-                    if good else f"commanded {self.test_force:g} N: effort[0] in "
-                                 f"[{np.min(e) if len(e) else math.nan:.6g}, "
-                                 f"{np.max(e) if len(e) else math.nan:.6g}] N, "
-                                 f"settled after {lat:.3f} s (allowed {latency_bound:.3f} s)")
+                                    f"{self.tol:g} N after {ph.latency * 1e3:.1f} ms and over the next "
+                                    f"{len(ph.held)} states{again}"
+                    if good else f"commanded {self.test_force:g} N: effort[0] in {_span(ph.seen)} N, "
+                                 f"{_reached(ph, latency_bound)}{again}")
 
-        # -- 3: the force limit, both signs
+        # -- 3: the force limit, both signs: full force for --pulse s of stamps each way, once it shows
         big = 10.0 * limit if limit else 1.0e4
-        seen = {}
-        motion_from = time.monotonic()
-        for sign in (+1.0, -1.0):
-            self.answer = sign * big
-            t0 = time.monotonic()
-            self.spin_for(max(self.pulse, 2 * latency_bound))
-            if limit:
-                seen[sign] = self._settled(t0, sign * limit, latency_bound)
-            else:
-                e = self._efforts(t0, skip=0, settle=latency_bound)
-                seen[sign] = (len(e) > 0 and bool(np.all(np.sign(e) == sign) and np.all(np.abs(e) < big)
-                                                  and np.ptp(e) <= self.tol), math.nan, e)
-        self.answer = 0.0
-        self.spin_for(max(0.2, 10 * period))
-        motion_to = time.monotonic()
-        good = all(v[0] for v in seen.values())
+        for attempt in range(3):
+            seen, motion_from = {}, len(self.states)
+            for sign in (+1.0, -1.0):
+                if limit:
+                    ph = self._command(sign * big, sign * limit, self.pulse, latency_bound)
+                    good = ph.reached and bool(np.all(np.abs(ph.held - sign * limit) <= self.tol)) and \
+                        bool(np.all(np.abs(ph.seen) <= limit + self.tol))
+                else:
+                    ph = self._command(sign * big, lambda e, s=sign: e * s > self.test_force + self.tol,
+                                       self.pulse, latency_bound)
+                    good = ph.reached and bool(np.all(np.sign(ph.held) == sign) and np.all(np.abs(ph.held) < big)
+                                               and np.ptp(ph.held) <= self.tol)
+                seen[sign] = (good, ph)
+            self._command(0.0, 0.0, max(0.1, 10 * period), latency_bound)
+            motion = self.states[motion_from:]
+            good = all(v[0] for v in seen.values())
+            if good or max(v[1].stall for v in seen.values()) <= own_pause:
+                break
         what = f"limit {limit:g} N" if limit else \
             "force_limit unknown (give --force-limit): checked |effort| < command, constant"
-        detail = ", ".join(f"{'+' if s > 0 else '-'}{big:g} N -> effort[0] in "
-                           f"[{np.min(v[2]) if len(v[2]) else math.nan:.6g}, "
-                           f"{np.max(v[2]) if len(v[2]) else math.nan:.6g}] N"
-                           for s, v in seen.items())
-        self.report("limit", good, f"{detail} ({what})")
-        self._check_units(motion_from, motion_to)
+        detail = ", ".join(f"{'+' if s > 0 else '-'}{big:g} N -> effort[0] in {_span(ph.seen)} N "
+                           f"({_reached(ph, latency_bound, 'the limit' if limit else 'a constant')}, then "
+                           f"{len(ph.held)} states)" for s, (_, ph) in seen.items())
+        again = f" (attempt {attempt + 1}: the checker paused before)" if attempt else ""
+        self.report("limit", good, f"{detail} ({what}){again}")
+        self._check_units(motion)
 
-        # -- 4: NaN commands are rejected
-        self.answer = self.test_force
-        self.spin_for(max(0.2, 10 * period))
-        self.answer = math.nan
-        t0 = time.monotonic()
-        n_before = len(self.states)
-        self.spin_for(max(0.1, 5 * period))
-        self.answer = self.test_force
-        self.spin_for(max(0.1, 5 * period))
-        e = self._efforts(t0, skip=0, settle=0.0)
-        finite = len(e) > 0 and np.all(np.isfinite(e))
-        allowed = finite and np.all((np.abs(e - self.test_force) <= self.tol) | (e == 0.0))
-        self.report("nan", bool(allowed) and len(self.states) > n_before,
-                    f"NaN commands: effort[0] stayed finite and in {{held {self.test_force:g} N, 0 N}} "
-                    f"over {len(e)} states" if allowed else f"effort[0] after NaN commands: {e[:10].tolist()}")
+        # -- 4: NaN commands are rejected: the valid command before them holds.  effort[0] may be 0 only
+        # where the watchdog may have tripped: in states received 0.8 command_timeout (the watchdog check's
+        # earliest) or later after the last valid command was sent; three NaN commands or more, then valid
+        # ones again; repeated (up to three times) while the checker itself took more than half of
+        # command_timeout between its valid commands
+        F = self.test_force
+        nan_for = 0.1 * cmd_timeout if cmd_timeout else max(0.1, 5 * period)
+        for attempt in range(3):
+            self._command(F, F, 0.05, latency_bound)
+            k0, i0 = len(self.sends), len(self.states)
+            self.answer = math.nan
+            self.spin_until(lambda: len(self.sends) - k0 >= 3 and self.sends[-1][0] - self.sends[k0][0] >= nan_for,
+                            self.timeout)
+            back = self._command(F, F, 0.05, latency_bound)
+            last_valid = self.sends[k0 - 1][0] if k0 else -math.inf
+            gap = next((w for w, f in self.sends[k0:] if math.isfinite(f)), math.inf) - last_valid
+            if cmd_timeout is None or gap <= 0.5 * cmd_timeout:
+                break
+        rows = [(st.recv, self._effort(st.msg)) for st in self.states[i0:]]
+        rows = [(w, e) for w, e in rows if e is not None]
+        e = np.asarray([x for _, x in rows], dtype=float)
+        may_trip = np.asarray([cmd_timeout is None or w >= last_valid + 0.8 * cmd_timeout for w, _ in rows],
+                              dtype=bool)
+        finite = len(e) > 0 and bool(np.all(np.isfinite(e)))
+        allowed = (np.abs(e - F) <= self.tol) | ((e == 0.0) & may_trip)
+        good = finite and back.reached and bool(np.all(allowed))
+        zeros = int(np.sum(e == 0.0))
+        rule = (f"at the held {F:g} N, or 0 N in the {int(np.sum(may_trip))} states from 0.8 command_timeout on "
+                if cmd_timeout else f"at the held {F:g} N or 0 N (command_timeout unknown) ")
+        self.report("nan", good, f"NaN commands: effort[0] stayed finite and {rule}({zeros} at 0 N; no valid "
+                                 f"command for {gap * 1e3:.0f} ms) over {len(e)} states, then followed the next "
+                                 "valid command" if good else
+                    f"effort[0] after NaN commands: {e[:12].tolist()}; it must stay finite and {rule}"
+                    f"(no valid command for {gap * 1e3:.0f} ms)"
+                    + ("" if back.reached else "; the next valid command did not show"))
 
         # -- 5: watchdog
-        self.answer = self.test_force
-        self.spin_for(max(0.2, 10 * period))
+        self._command(self.test_force, self.test_force, max(0.05, 5 * period), latency_bound)
         self.answer = None
-        last_cmd = self.last_command_wall or time.monotonic()
+        last_cmd = self.last_command_wall
+        i0 = len(self.states)
         wait = (cmd_timeout + 1.0) if cmd_timeout else self.timeout
+        zero, cursor = None, i0
 
-        def zero_seen():
-            e = self._efforts(last_cmd, skip=0, settle=0.0)
-            return len(e) > 0 and e[-1] == 0.0
-        got = self.spin_until(zero_seen, wait)
-        zero_at = next((w for w, m in self.states if w >= last_cmd and self._joint_index(m) is not None
-                        and len(m.effort) and m.effort[self._joint_index(m)[0]] == 0.0), None)
-        delay = (zero_at - last_cmd) if zero_at is not None else math.inf
+        def zero_then_more() -> bool:
+            nonlocal zero, cursor
+            while zero is None and cursor < len(self.states):
+                if self._effort(self.states[cursor].msg) == 0.0:
+                    zero = cursor
+                cursor += 1
+            if zero is None:
+                return self.states[-1].recv > last_cmd + wait
+            return _stamp_s(self.states[-1].msg) >= _stamp_s(self.states[zero].msg) + max(0.05, 5 * period)
+        self.spin_until(zero_then_more, wait + self.timeout)
+        efforts = [self._effort(st.msg) for st in self.states[i0:]]
+        delay = (self.states[zero].recv - last_cmd) if zero is not None else math.inf
+        before = [e for e in efforts[:zero - i0 if zero is not None else None] if e is not None]
+        after = [e for e in efforts[zero - i0:] if e is not None] if zero is not None else []
+        held = bool(np.all(np.abs(np.asarray(before, dtype=float) - self.test_force) <= self.tol))
+        stays = zero is not None and all(e == 0.0 for e in after)
+        when = f"{delay:.3f} s" if zero is not None else f"never within {wait:g} s"
         if cmd_timeout:
             low, high = 0.8 * cmd_timeout, cmd_timeout + period + 0.1
-            good = got and low <= delay <= high
-            self.report("watchdog", good, f"effort[0] = 0 {delay:.3f} s after the last command: the command "
-                                          f"held, then zero (command_timeout {cmd_timeout:g} s, allowed "
-                                          f"[{low:.3f}, {high:.3f}] s)")
+            good = stays and held and low <= delay <= high
+            self.report("watchdog", good, f"effort[0] = 0 {when} after the last command (allowed "
+                                          f"[{low:.3f}, {high:.3f}] s, command_timeout {cmd_timeout:g} s): "
+                                          f"{'held' if held else 'NOT held'} at {self.test_force:g} N over "
+                                          f"{len(before)} states before, "
+                                          f"{'then 0 over' if stays else 'NOT 0 throughout'} {len(after)} states")
         else:
-            self.report("watchdog", got, f"effort[0] = 0 {delay:.3f} s after the last command "
-                                         "(command_timeout unknown: give --command-timeout)")
+            self.report("watchdog", stays, f"effort[0] = 0 {when} after the last command, then over "
+                                           f"{len(after)} states (command_timeout unknown: give --command-timeout)")
         # leave the plant at rest-force 0, and stop commanding
-        self.answer = 0.0
-        self.spin_for(0.05)
+        self._command(0.0, 0.0, 0.02, latency_bound)
         self.answer = None
 
         # -- 6: tip_position (optional)
@@ -320,6 +442,16 @@ class DriverChecker:
         else:
             self.report("tip", None, "tip_position not published (optional for a driver)")
         return all(r.status != "FAIL" for r in self.results)
+
+    @staticmethod
+    def _rate(window: list[State]) -> tuple[float, str]:
+        """The driver's publish rate over ``window``, and where it comes from: its sequence numbers and
+        write times when the middleware gives them (what was published, whether or not this checker kept
+        up), else the states received over their receive times."""
+        a, b = window[0], window[-1]
+        if a.seq > 0 and b.seq > a.seq and b.sent > a.sent > 0:
+            return (b.seq - a.seq) / (b.sent - a.sent), "published, by sequence numbers"
+        return ((len(window) - 1) / (b.recv - a.recv) if b.recv > a.recv else 0.0), "received"
 
     def _check_messages(self, msgs) -> None:
         missing = [list(m.name) for m in msgs if self._joint_index(m) is None]
@@ -345,7 +477,7 @@ class DriverChecker:
                     else f"{nonfinite} messages with non-finite values")
         # strictly increasing, except that an unchanged state may be sent again with its own stamp
         # (a lockstep simulator repeats the state that waits for its command)
-        stamps = np.array([m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec for m in msgs])
+        stamps = np.array([_stamp_s(m) for m in msgs])
         steps = np.diff(stamps)
         repeats = [k for k in np.where(steps == 0)[0] if msgs[k] == msgs[k + 1]]
         bad = int(np.sum(steps < 0)) + int(np.sum(steps == 0)) - len(repeats)
@@ -356,22 +488,29 @@ class DriverChecker:
                     f"{int(np.sum(steps < 0))} backward steps, {int(np.sum(steps == 0)) - len(repeats)} "
                     "changed states with a repeated stamp")
 
-    def _check_units(self, t_from: float, t_to: float) -> None:
-        """Velocity vs the finite difference of position during the limit pulses (cart motion)."""
+    def _check_units(self, states: list[State]) -> None:
+        """Velocity vs the finite difference of position over the limit pulses (cart motion), between
+        consecutive states only (by the publisher's sequence numbers where known, else by stamps one
+        typical step apart): a difference across a lost state is no test of the units."""
         rows = []
-        for w, m in self.states:
-            idx = self._joint_index(m)
-            if t_from <= w <= t_to and idx is not None and len(m.velocity):
-                rows.append([m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec,
-                             *[m.position[i] for i in idx], *[m.velocity[i] for i in idx]])
-        if len(rows) < 10:
-            self.report("units", None, "not enough states with velocities during the force pulses")
+        for st in states:
+            idx = self._joint_index(st.msg)
+            m = st.msg
+            if idx is not None and len(m.velocity):
+                rows.append([st.seq, _stamp_s(m), *[m.position[i] for i in idx], *[m.velocity[i] for i in idx]])
+        a = np.array(rows) if rows else np.zeros((0, 8))
+        dt = np.diff(a[:, 1]) if len(a) > 1 else np.zeros(0)
+        if len(a) > 1 and np.all(a[:, 0] > 0):
+            keep = (np.diff(a[:, 0]) == 1) & (dt > 0)
+        else:
+            typical = np.median(dt[dt > 0]) if np.any(dt > 0) else 0.0
+            keep = (dt > 0) & (dt <= 1.5 * typical)
+        if int(np.sum(keep)) < 10:
+            self.report("units", None, f"only {int(np.sum(keep))} pairs of consecutive states with velocities "
+                                       "during the force pulses")
             return
-        a = np.array(rows)
-        dt = np.diff(a[:, 0])
-        keep = dt > 0
-        fd = np.diff(a[:, 1:4], axis=0)[keep] / dt[keep, None]
-        mid = 0.5 * (a[1:, 4:7] + a[:-1, 4:7])[keep]
+        fd = np.diff(a[:, 2:5], axis=0)[keep] / dt[keep, None]
+        mid = 0.5 * (a[1:, 5:8] + a[:-1, 5:8])[keep]
         details, good = [], True
         for j, name in enumerate(JOINT_NAMES):
             scale = np.max(np.abs(mid[:, j]))
@@ -381,7 +520,17 @@ class DriverChecker:
             err = np.max(np.abs(fd[:, j] - mid[:, j])) / scale
             good &= err < 0.2
             details.append(f"{name}: max |dq/dt - q'| = {100 * err:.1f} % of max |q'|")
-        self.report("units", bool(good), "; ".join(details))
+        self.report("units", bool(good), "; ".join(details) + f" ({int(np.sum(keep))} consecutive pairs)")
+
+
+def _span(e: np.ndarray) -> str:
+    return f"[{np.min(e):.6g}, {np.max(e):.6g}]" if len(e) else "[no states]"
+
+
+def _reached(ph: Phase, bound: float, what: str = "it") -> str:
+    if math.isinf(ph.latency):
+        return f"did not show {what} within {bound:.3f} s"
+    return f"showed {what} after {ph.latency * 1e3:.1f} ms (allowed {bound * 1e3:.0f} ms)"
 
 
 def build_parser() -> argparse.ArgumentParser:
