@@ -16,6 +16,7 @@ import os
 import signal
 import subprocess
 import threading
+import time
 
 import pytest
 
@@ -130,13 +131,32 @@ def test_simulator_and_controller_processes_talk(multiproc_env, probe_context):
         assert "Traceback" not in out, out[-2000:]
 
 
-GUARANTEED_CHECKS = ("graph", "names", "lengths", "finite", "stamps", "rate")
-TIMED_CHECKS = ("effort", "limit", "units", "nan", "watchdog")
+CHECKS = ("graph", "names", "lengths", "finite", "stamps", "rate", "effort", "limit", "units", "nan", "watchdog",
+          "tip")
+
+
+def verdicts(stdout: str) -> dict:
+    """check-driver's verdict per check: {name: "PASS" | "FAIL" | "SKIP"}."""
+    out = {}
+    for line in stdout.splitlines():
+        status, _, rest = line.partition(" ")
+        if status in ("PASS", "FAIL", "SKIP") and ":" in rest:
+            out[rest.split(":")[0].strip()] = status
+    return out
+
+
+def test_verdicts_reads_each_check_line():
+    text = "PASS graph: x\nFAIL limit: +400 N -> [1, 2]\nSKIP tip: not published\ncheck-driver: FAIL (3 checks)"
+    assert verdicts(text) == {"graph": "PASS", "limit": "FAIL", "tip": "SKIP"}
 
 
 @pytest.mark.slow
 @pytest.mark.timeout(600)
-def test_check_driver_passes_against_the_simulator_and_echo_reads_it(multiproc_env):
+def test_check_driver_passes_every_check_against_the_simulator_and_echo_reads_it(multiproc_env):
+    """The lab simulator honours the whole driver contract: check-driver exits 0 with PASS on every check
+    (tip_position included, which the simulator publishes).  The checks time the driver from the
+    middleware's receive stamps, not from when the checker's own callback ran, so the verdicts hold with
+    CPU-bound neighbours (measured on 2 cores: 10 of 10 runs beside two busy loops, 8 of 8 beside four)."""
     cartpend = executable("cartpend_bringup", "cartpend")
     sim = start([executable("cartpend_sim", "simulator"), "--ros-args", "--params-file", lab_preset(),
                  "-r", f"__ns:={NS}"], multiproc_env)
@@ -159,32 +179,42 @@ def test_check_driver_passes_against_the_simulator_and_echo_reads_it(multiproc_e
     t = [float(line.split(",")[0]) for line in lines[1:]]
     assert all(b > a for a, b in zip(t, t[1:])) and all(len(line.split(",")) == 8 for line in lines)
     assert status.returncode == 0 and "mode: realtime" in status.stdout and "real_time_factor:" in status.stdout
-    lines = check.stdout.splitlines()
-    assert check.returncode in (0, 1) and "Traceback" not in check.stderr, check.stdout + check.stderr
-    # what the contract guarantees whatever the machine's load
-    for name in GUARANTEED_CHECKS:
-        assert any(line.startswith(f"PASS {name}:") for line in lines), f"{name} not passed:\n{check.stdout}"
-    # wall-clock checks (effort within 0.1 s, full-force pulses of 50 ms, finite differences over arrival
-    # times, states within a window after NaN commands, the watchdog's window): at a load of 16 on 2 cores
-    # they failed with a correct simulator, so here they must be run and reported (PASS or FAIL); the
-    # simulator's limit, NaN rejection and watchdog are asserted exactly in its lockstep tests, and
-    # check-driver's FAIL verdicts against a broken driver in the next test
-    for name in TIMED_CHECKS:
-        assert any(line.startswith((f"PASS {name}:", f"FAIL {name}:")) for line in lines), check.stdout
+    report = check.stdout + check.stderr
+    assert verdicts(check.stdout) == {name: "PASS" for name in CHECKS}, report
+    assert check.returncode == 0 and "check-driver: PASS (12 checks, 0 failed)" in check.stdout, report
+    # the rate and the timing come from the middleware's message info (sequence numbers, receive stamps)
+    assert "published, by sequence numbers" in check.stdout, report
 
 
-class _SloppyDriver:
-    """A driver that breaks the contract: no force limit, no watchdog (effort = last command forever)."""
+class _FakeDriver:
+    """A cart driver in this process (200 Hz, a frictionless cart of 100 kg, no pendulum), with the
+    faults it is given:
 
-    def __init__(self, context):
+    limit      force limit, N (None: none, the command is applied and reported as it is)
+    watchdog   command timeout, s (None: none, the last command holds forever)
+    pos_scale  the cart position is published times this (1000: mm where the contract says m)
+    nan_as_zero  a NaN command is applied as 0 N (instead of being rejected)
+    effort_lag   effort[0] reports the force applied this many s ago
+
+    The cart moves exactly under the force held over each tick (x += v dt + a dt^2 / 2), so the finite
+    differences of the positions equal the mean of the velocities whatever the tick's jitter."""
+
+    MASS = 100.0
+
+    def __init__(self, context, *, limit=None, watchdog=None, pos_scale=1.0, nan_as_zero=False,
+                 effort_lag=0.0):
+        import collections
+
         import rclpy.node
         from cartpend_msgs.msg import ForceCommand
         from rclpy.executors import SingleThreadedExecutor
         from sensor_msgs.msg import JointState
 
-        self.node = rclpy.node.Node("sloppy_driver", context=context, namespace=NS)
-        self.force = 0.0
-        self.x = [0.0] * 6
+        self.limit, self.watchdog, self.pos_scale = limit, watchdog, pos_scale
+        self.nan_as_zero, self.effort_lag = nan_as_zero, effort_lag
+        self.node = rclpy.node.Node("fake_driver", context=context, namespace=NS)
+        self.force, self.last_command, self.x, self.v, self.t = 0.0, None, 0.0, 0.0, None
+        self.history = collections.deque()        # (monotonic s, applied force)
         self.pub = self.node.create_publisher(JointState, "joint_states", 10)
         self.node.create_subscription(ForceCommand, "force_command", self._on_cmd, 10)
         self.node.create_timer(0.005, self._tick)
@@ -197,14 +227,28 @@ class _SloppyDriver:
 
     def _on_cmd(self, msg):
         if math.isfinite(msg.force):
-            self.force = msg.force
+            f = msg.force if self.limit is None else max(-self.limit, min(self.limit, msg.force))
+        elif self.nan_as_zero:
+            f = 0.0
+        else:
+            return
+        self.force, self.last_command = f, time.monotonic()
 
     def _tick(self):
-        dt = 0.005
-        self.x[3] += dt * self.force * 0.01        # a slow cart, consistent units
-        self.x[0] += dt * self.x[3]
-        msg = self._JointState(name=["cart_slider", "shoulder", "elbow"], position=self.x[:3],
-                               velocity=self.x[3:], effort=[self.force, 0.0, 0.0])
+        now = time.monotonic()
+        if self.watchdog is not None and self.last_command is not None and now - self.last_command > self.watchdog:
+            self.force = 0.0
+        if self.t is not None:
+            dt, a = now - self.t, self.history[-1][1] / self.MASS
+            self.x += self.v * dt + 0.5 * a * dt * dt
+            self.v += a * dt
+        self.t = now
+        self.history.append((now, self.force))
+        while len(self.history) > 1 and self.history[1][0] <= now - self.effort_lag:
+            self.history.popleft()
+        reported = self.history[0][1] if self.history[0][0] <= now - self.effort_lag else 0.0
+        msg = self._JointState(name=["cart_slider", "shoulder", "elbow"], position=[self.x * self.pos_scale, 0.0, 0.0],
+                               velocity=[self.v, 0.0, 0.0], effort=[reported, 0.0, 0.0])
         msg.header.stamp = self.node.get_clock().now().to_msg()
         self.pub.publish(msg)
 
@@ -219,17 +263,37 @@ class _SloppyDriver:
         self.node.destroy_node()
 
 
+# (faults of the fake driver, the checks that must FAIL, whether every other check must PASS)
+BROKEN_DRIVERS = {
+    "no_limit_no_watchdog": (dict(), {"limit", "watchdog"}, True),
+    "positions_in_mm_and_nan_as_zero": (dict(limit=40.0, watchdog=0.1, pos_scale=1000.0, nan_as_zero=True),
+                                        {"units", "nan"}, True),
+    # a late effort also makes the limit and watchdog windows late, and what the nan check sees
+    "effort_reported_late": (dict(limit=40.0, watchdog=0.1, effort_lag=0.3), {"effort", "limit", "watchdog"},
+                             False),
+}
+
+
 @pytest.mark.timeout(300)
-def test_check_driver_fails_a_driver_without_limit_and_watchdog(multiproc_env, probe_context):
-    driver = _SloppyDriver(probe_context)
+@pytest.mark.parametrize("fault", list(BROKEN_DRIVERS))
+def test_check_driver_fails_exactly_the_checks_a_broken_driver_breaks(multiproc_env, probe_context, fault):
+    """Each timed check can fail: a driver without force limit and watchdog fails limit and watchdog;
+    one publishing the cart position in mm and applying NaN as 0 N fails units and nan; one reporting
+    effort[0] 0.3 s late fails effort (and the windows that rely on it).  Where the fake honours the
+    contract, the same checks pass (tip: SKIP, the fake does not publish it)."""
+    faults, must_fail, others_pass = BROKEN_DRIVERS[fault]
+    driver = _FakeDriver(probe_context, **faults)
     try:
         check = subprocess.run([executable("cartpend_bringup", "cartpend"), "check-driver", "--timeout", "60",
                                 "--force-limit", "40", "--command-timeout", "0.1", "--namespace", NS],
                                env=multiproc_env, capture_output=True, text=True, timeout=120)
     finally:
         driver.close()
-    lines = check.stdout.splitlines()
-    assert check.returncode == 1, check.stdout + check.stderr
-    assert any(line.startswith("FAIL limit:") for line in lines), check.stdout
-    assert any(line.startswith("FAIL watchdog:") for line in lines), check.stdout
-    assert any(line.startswith("PASS names:") for line in lines), check.stdout
+    report = check.stdout + check.stderr
+    got = verdicts(check.stdout)
+    assert check.returncode == 1 and "Traceback" not in check.stderr, report
+    assert {name for name, v in got.items() if v == "FAIL"} >= must_fail, report
+    assert got["names"] == got["lengths"] == got["finite"] == got["stamps"] == got["rate"] == "PASS", report
+    if others_pass:
+        assert got == {name: "FAIL" if name in must_fail else ("SKIP" if name == "tip" else "PASS")
+                       for name in CHECKS}, report
