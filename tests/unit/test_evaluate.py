@@ -44,6 +44,31 @@ def _rows(path):
         return [{k: v for k, v in r.items() if k not in TIMING} for r in csv.DictReader(fh)]
 
 
+def _wrap(a):
+    return (np.asarray(a) + math.pi) % (2 * math.pi) - math.pi
+
+
+def _score_interval(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """The 95 % Wilson interval from its definition, not its closed form: the p in [0, 1] that the score
+    test accepts, (k/n - p)^2 <= z^2 p (1 - p) / n, whose two ends are found by bisection."""
+    def excess(p):
+        return (k / n - p) ** 2 - z * z * p * (1.0 - p) / n
+
+    def root(a, b):            # excess changes sign on [a, b]
+        for _ in range(200):
+            m = 0.5 * (a + b)
+            a, b = (m, b) if (excess(m) > 0) == (excess(a) > 0) else (a, m)
+        return 0.5 * (a + b)
+    p = k / n
+    return (0.0 if k == 0 else root(0.0, p)), (1.0 if k == n else root(p, 1.0))
+
+
+def test_score_interval_gives_the_textbook_wilson_values():
+    # Wilson (1927); Brown, Cai and DasGupta (2001): 0/10 -> [0, 0.2775], 199/200 -> [0.9722, 0.9991]
+    assert _score_interval(0, 10) == pytest.approx((0.0, 0.27753), abs=1e-5)
+    assert _score_interval(199, 200) == pytest.approx((0.97222, 0.99912), abs=1e-4)
+
+
 @pytest.fixture
 def campaign_file(tmp_path):
     p = tmp_path / "campaign.yaml"
@@ -65,9 +90,20 @@ def test_same_campaign_file_gives_the_same_runs(campaign_file, tmp_path):
         assert len({r[col] for r in a}) == 6, col
     assert {r["delay_periods"] for r in a} <= {"0", "1"}
     e = s1["controllers"]["lqr_upright"]
-    assert e["runs"] == 6 and e["successes"] == sum(r["success"] == "1" for r in a)
-    lo, hi = e["success_rate_wilson95"]
-    assert lo <= e["success_rate"] <= hi
+    # the outcomes, judged again here from each run's own trajectory with the campaign's criterion written
+    # out (final: both arms within 0.05 rad of upright over the last 0.5 s; the cart never at an end stop)
+    ctrl = ev.make_controller(c, c["controllers"][0])
+    judged = []
+    for spec in draw_runs(c, nominal_plant(c)):
+        x, _ = simulate_spec(c, spec, ctrl)
+        last = x[-int(round(0.5 / c["dt"])):]
+        upright = np.all(np.abs(_wrap(last[:, 1] - math.pi)) < 0.05) and np.all(np.abs(_wrap(last[:, 2])) < 0.05)
+        judged.append(bool(upright and np.max(np.abs(x[:, 0])) < c["rail_length"] / 2))
+    assert [r["success"] == "1" for r in a] == judged
+    k = sum(judged)
+    assert 0 < k < 6, "seed 5 should give both outcomes (4 of 6), else the count tests nothing"
+    assert e["runs"] == 6 and e["successes"] == k and e["success_rate"] == k / 6
+    assert e["success_rate_wilson95"] == pytest.approx(_score_interval(k, 6), abs=1e-9)
     assert s1["controllers"] == s2["controllers"] or all(
         s1["controllers"]["lqr_upright"][k] == s2["controllers"]["lqr_upright"][k]
         for k in ("runs", "successes", "success_rate", "swingup_time_median_s", "energy_J_mean"))
