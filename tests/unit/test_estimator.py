@@ -547,7 +547,53 @@ def test_reported_force_replaces_the_interval_and_keeps_later_commands(regular):
                                rtol=0, atol=1e-12)
 
 
-def test_warm_up_compiles_the_kernels_and_reports_its_time():
-    from cartpend_control.estimation.estimator import warm_up
+WARM_UP_PROBE = """
+import json
+import numba.core.dispatcher as nd
+import numpy as np
+from cartpend_bringup.presets import load_preset
+from cartpend_control.estimation import estimator, predict
+from cartpend_sim.model import fast
 
-    assert 0.0 < warm_up(LAB) < 600.0
+LAB = load_preset("lab")[0]
+
+def signatures():
+    return {f"{d.py_func.__module__}.{d.py_func.__qualname__}": len(d.signatures) for m in (estimator, predict, fast)
+            for d in vars(m).values() if isinstance(d, nd.Dispatcher)}
+
+before = signatures()
+estimator.warm_up(LAB)
+warm = signatures()
+# what the controller node does with it (controller_core): reset and updates from the positions of
+# joint_states (lists), with the force that acted, a force schedule, rates when given, and predictions
+est = estimator.StateEstimator(LAB)
+t = 12.345
+est.reset(t, [0.01, 0.2, -0.1], force=0.5)
+for k in range(1, 6):
+    t += 0.005
+    est.set_force(t - 0.002, 2.0 * k)
+    est.update(t, np.array([0.01, 0.2, -0.1]) + 1e-3 * k, force=1.5)
+est.update(t + 0.005, [0.02, 0.21, -0.1], [0.1, 0.2, 0.3], force=0.0)
+est.predict(t + 0.02)
+predict.Predictor(LAB).predict(est.x, t, t + 0.01, [(t, 1.0), (t + 0.005, 2.0)])
+print(json.dumps({"before": before, "warm": warm, "used": signatures()}))
+"""
+
+
+def test_warm_up_compiles_every_kernel_so_the_filter_then_compiles_nothing():
+    """In a fresh interpreter (no kernel compiled yet): after warm_up, the node's own calls of the filter
+    and the predictor add no numba signature, i.e. nothing compiles in the control loop; and warm_up is
+    what compiled them (every kernel they use had no signature before it)."""
+    import json
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", WARM_UP_PROBE], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    sig = json.loads(out.stdout.strip().splitlines()[-1])
+    used = {k for k, n in sig["used"].items() if n > sig["before"][k]}
+    # the kernels called from Python (the others are compiled into them)
+    assert {"cartpend_control.estimation.estimator.ekf_step",
+            "cartpend_control.estimation.predict.flow_into"} <= used, sig
+    assert all(sig["before"][k] == 0 for k in used), sig
+    assert sig["used"] == sig["warm"], {k: (sig["warm"][k], n) for k, n in sig["used"].items() if n != sig["warm"][k]}
