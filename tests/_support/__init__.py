@@ -14,8 +14,9 @@ topic
     a wall-time-bounded ``spin_until``.
 reference_model
     The independent sympy model of the plant (the oracle of the model tests; docs/model.md).
-swingup_criterion
-    The project's swing-up criterion, written apart from ``cartpend_control.metrics`` (its oracle).
+controllers
+    Controllers built through the registry (:func:`controllers.build`) and a swing-up that counts an
+    NMPC's SQP steps.
 
 The fixtures themselves live in the ``conftest.py`` of the folder that uses them (``tests/conftest.py``
 for every folder, ``tests/topic/conftest.py`` for the ROS fixtures).

@@ -7,7 +7,8 @@ speed.  The plant and node parameters are the ``lab`` preset's, with the simulat
 controller's rate (200 Hz, 5 physics steps per period) so that the control period is the state period.
 
 References are independent of the topic plumbing: the closed loop of the controllers library stepped with
-the model library's RK4 (``rk4_step``) and zero-order hold; figures of merit are the physics ones
+the model library's RK4 (``rk4_step``) and zero-order hold; the swing-up criterion is the project's one
+(``cartpend_control.metrics.time_to_upright``); figures of merit are the physics ones
 (|q2 - pi|, |q3| small, the cart within the rail, the applied force within the limit).
 """
 from __future__ import annotations
@@ -16,6 +17,8 @@ import math
 
 import numpy as np
 import pytest
+
+from cartpend_control.metrics import time_to_upright
 
 from _support.topic import lab_flat, parameter_overrides
 
@@ -156,16 +159,6 @@ def system(ros_context):
         s.close()
 
 
-def time_to_upright(t, x, hold=2.0):
-    """Independent of the bringup summary: first t after which the error stays < tol for ``hold`` s."""
-    ok = upright_error(x) < UPRIGHT_TOL
-    for k in range(len(t)):
-        window = (t >= t[k]) & (t <= t[k] + hold)
-        if t[-1] >= t[k] + hold and np.all(ok[window]):
-            return t[k]
-    return None
-
-
 def reference_closed_loop(flat, controller: str, x0, n_periods: int):
     """The library's own closed loop: controller at t_k = k DT, RK4 at 1 kHz with the rail end stops."""
     from cartpend_control.registry import make_controller
@@ -248,13 +241,22 @@ def test_a_late_controller_gets_the_waiting_state_and_the_same_closed_loop(syste
 
 
 @pytest.mark.parametrize("controller", ["trajopt_swingup", "nmpc", "nmpc_rti"])
-def test_swingup_over_topics(system, controller):
-    """From hanging at rest, the swing-up reaches upright and stays there, within the rail and the limit."""
+def test_swingup_over_topics_is_the_library_closed_loop(system, controller):
+    """From hanging at rest the topic loop is the library's closed loop (RK4 + ZOH, the same controller
+    built by the registry) state for state, so it swings up at the library's time, within 2.5 s, and
+    stays upright within the rail and the force limit; every state is answered once."""
+    T = 5.0                  # the 2.5 s bound and the 2 s hold, with 0.5 s to spare
     s = system(controller, [0.0] * 6)
-    s.run_until(7.0)
+    s.run_until(T)
     t, x, effort = s.arrays()
-    tu = time_to_upright(t, x)
-    assert tu is not None, f"{controller}: not upright for 2 s; final error {upright_error(x[-1])[0]:.3f} rad"
+    n = int(round(T / DT))
+    x_ref, f_ref = reference_closed_loop(s.flat, controller, [0.0] * 6, n)
+    err = np.max(np.abs(x[: n + 1] - x_ref), axis=0)
+    assert np.all(err < 1e-6), f"{controller}: topic loop departs from the library's by {err}"
+    assert np.max(np.abs(effort[1: n + 1] - f_ref)) < 1e-6
+    tu = time_to_upright(t[: n + 1], x[: n + 1])
+    assert math.isfinite(tu), f"{controller}: not upright for 2 s; final error {upright_error(x[-1])[0]:.3f} rad"
+    assert tu == time_to_upright(t[: n + 1], x_ref) and tu < 2.5
     assert np.max(np.abs(x[:, 0])) < float(s.flat["rail_length"]) / 2
     assert np.max(np.abs(effort)) <= float(s.flat["force_limit"]) + 1e-12
     assert s.ctrl_status[-1].phase == "balance"
@@ -270,7 +272,7 @@ def test_energy_swingup_over_topics_swings_up_and_balances(system):
     s.run_until(7.0)
     t, x, effort = s.arrays()
     tu = time_to_upright(t, x)
-    assert tu is not None and tu < 5.0, f"not upright for 2 s; final error {upright_error(x[-1])[0]:.3f} rad"
+    assert math.isfinite(tu) and tu < 5.0, f"not upright for 2 s; final error {upright_error(x[-1])[0]:.3f} rad"
     assert np.max(np.abs(x[:, 0])) < float(s.flat["rail_length"]) / 2
     assert np.max(np.abs(effort)) <= float(s.flat["force_limit"]) + 1e-12
     assert s.ctrl_status[-1].phase == "balance"
@@ -309,7 +311,7 @@ def test_controller_switch_mid_run(system):
     hanging = x[(t >= t_request) & (t <= t_switch)]
     assert np.all(upright_error(hanging) > 3.0)                # pid_cart held it hanging during the build
     tu = time_to_upright(t, x)
-    assert tu is not None and tu > t_switch
+    assert math.isfinite(tu) and tu > t_switch
     assert {m.controller for m in s.ctrl_status if m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec
             > t_switch + 0.1} == {"trajopt_swingup"}
     assert_every_state_answered_once(s, t_to=t[-2])
@@ -353,7 +355,7 @@ def test_simulator_reset_while_controller_runs(system):
     assert s.ctrl.counts["resets"] == resets_before + 1
     t, x, _ = s.arrays(since=t_reset)
     tu = time_to_upright(t, x)
-    assert tu is not None, f"no second swing-up; final error {upright_error(x[-1])[0]:.3f} rad"
+    assert math.isfinite(tu), f"no second swing-up; final error {upright_error(x[-1])[0]:.3f} rad"
     phases = [m.phase for m in s.ctrl_status if m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec > t_reset]
     assert phases[0] == "swingup" and phases[-1] == "balance"
     assert_every_state_answered_once(s, t_from=t_reset, t_to=t[-2])
@@ -432,7 +434,7 @@ def test_controller_restarted_mid_swing_swings_up_again(system):
     t, x, effort = s.arrays(since=t_restart)
     assert upright_error(x[:1])[0] > 0.5                       # it restarted far from upright
     tu = time_to_upright(t, x)
-    assert tu is not None and tu - t_restart < 4.0, f"final error {upright_error(x[-1])[0]:.3f} rad"
+    assert math.isfinite(tu) and tu - t_restart < 4.0, f"final error {upright_error(x[-1])[0]:.3f} rad"
     assert np.max(np.abs(x[:, 0])) < float(s.flat["rail_length"]) / 2
     assert "fault" not in {m.phase for m in s.ctrl_status[-20:]}
 
@@ -454,6 +456,6 @@ def test_simulator_reset_to_a_moving_state_mid_swing_is_recovered(system, state)
     assert s.ctrl.counts["jumps"] >= 1
     t, x, _ = s.arrays(since=t_reset)
     tu = time_to_upright(t, x)
-    assert tu is not None and tu - t_reset < 4.0, f"final error {upright_error(x[-1])[0]:.3f} rad"
+    assert math.isfinite(tu) and tu - t_reset < 4.0, f"final error {upright_error(x[-1])[0]:.3f} rad"
     assert np.max(np.abs(x[:, 0])) < float(s.flat["rail_length"]) / 2
     assert_every_state_answered_once(s, t_from=t_reset, t_to=t[-2])

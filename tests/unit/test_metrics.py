@@ -8,8 +8,6 @@ import pytest
 
 from cartpend_control import metrics as M
 
-from _support.swingup_criterion import swingup_time as reference_swingup_time
-
 DT = 0.005
 
 
@@ -58,12 +56,15 @@ def test_saturation_time_counts_periods_at_the_limit():
 
 
 @pytest.mark.parametrize("up_from", [0, 137, 600, 601, None])
-def test_swingup_time_agrees_with_the_shared_criterion(up_from):
+def test_swingup_time_is_the_first_sample_of_a_2s_upright_hold(up_from):
+    """Hand-counted: upright from sample k on, with 1000 samples at 5 ms the 2 s hold needs k <= 600."""
     x = _run(1000, up_from=up_from)
-    t = np.arange(x.shape[0]) * DT
-    ref = reference_swingup_time(t, x)
     got = M.swingup_time(x, DT)
-    assert (got == ref) or (math.isinf(got) and math.isinf(ref))
+    assert got == M.time_to_upright(np.arange(x.shape[0]) * DT, x)
+    if up_from == 0:
+        assert got == 0.0
+    if up_from is None:
+        assert math.isinf(got)
     if up_from == 137:
         assert got == pytest.approx(137 * DT)
     if up_from == 600:                # samples 600..1000: 401, the 2 s hold and one

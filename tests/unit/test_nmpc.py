@@ -22,7 +22,7 @@ from cartpend_sim.model.params import ParameterError, PlantParams
 from cartpend_control import registry
 from cartpend_control.controllers.nmpc import NMPC
 from cartpend_sim.model.angles import state_error
-from _support.swingup_criterion import swingup_time
+from cartpend_control.metrics import time_to_upright as swingup_time
 from _support.controllers import build
 
 LAB = PlantParams(

@@ -27,7 +27,9 @@ from cartpend_control.controllers import nmpc_rti as rti_module
 from cartpend_control.controllers.nmpc_rti import NMPCRTI
 from cartpend_control.numerics import codegen
 from _support.controllers import build
-from _support.swingup_criterion import swing_up_counting_sqp_steps, swingup_time
+from cartpend_control.metrics import time_to_upright as swingup_time
+
+from _support.controllers import swing_up_counting_sqp_steps
 
 LAB = PlantParams(
     cart_mass=1.2, link1_length=0.30, link1_mass=0.10, link1_com=0.15, link1_inertia=7.5e-4,

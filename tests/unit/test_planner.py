@@ -3,7 +3,7 @@
 References independent of the code under test: an accurate re-simulation of a plan's force with
 scipy's DOP853 (the plan's T and end, the limits along the whole motion), the closed loop integrated
 by cartpend_sim.integrate.simulate (RK4 1 kHz with the rail end stops), the swing-up criterion of
-swingup_criterion.py.  The quoted figures (T_min on lab) are asserted within the tolerance measured
+cartpend_control.metrics.  The quoted figures (T_min on lab) are asserted within the tolerance measured
 for the mesh used here (docs/planner.md).
 """
 from __future__ import annotations
@@ -24,7 +24,9 @@ from cartpend_control import registry
 from cartpend_control.planning.mintime import MinTimePlanner, solve_min_time, upright_ends
 from cartpend_control.planning.plan import TrajectoryOptimizationError
 from _support.controllers import build
-from _support.swingup_criterion import swing_up_counting_sqp_steps, swingup_time
+from cartpend_control.metrics import time_to_upright as swingup_time
+
+from _support.controllers import swing_up_counting_sqp_steps
 
 # IPOPT solves (the rest plan, re-plans): about 40 s in all on a quiet machine, minutes at a load of 15
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
@@ -188,7 +190,7 @@ def test_nmpc_rti_tracks_the_minimum_time_rest_plan_within_the_force_limit(ctrl,
                                                                           monkeypatch):
     """nmpc_rti with ``reference: mintime``: its nominal is replan_swingup's rest plan (the same
     TVLQR samples and cost-to-go), and on the nominal plant (RK4 1 kHz, end stops) it swings up
-    along it (criterion: swingup_criterion.py) within the hard force bound, one SQP step a period."""
+    along it (criterion: cartpend_control.metrics) within the hard force bound, one SQP step a period."""
 
     monkeypatch.setenv("CARTPEND_CACHE_DIR", str(rest_cache))     # the rest plan ctrl solved
     c = build("nmpc_rti", LAB, {"nmpc_rti.reference": "mintime", "nmpc_rti.compiled": False}, dt=DT,

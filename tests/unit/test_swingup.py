@@ -24,7 +24,7 @@ from cartpend_control.design.roa import estimate_roa_level, sample_ellipsoid
 from cartpend_control.registry import make_controller
 from cartpend_control.controllers.energy_swingup import EnergySwingup
 from _support.controllers import build
-from _support.swingup_criterion import swingup_time
+from cartpend_control.metrics import time_to_upright as swingup_time
 
 LAB = load_preset("lab")[0]
 RAIL, FLIM, DT = 1.0, 40.0, 0.005

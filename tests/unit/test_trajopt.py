@@ -29,7 +29,7 @@ from cartpend_control.planning.collocation import solve_count, solve_swingup
 from cartpend_control.planning.plan import TrajectoryOptimizationError
 from cartpend_control.planning.references import TRAJOPT_CODE, TRAJOPT_SOLVE_SETTINGS
 from _support.controllers import build
-from _support.swingup_criterion import swingup_time
+from cartpend_control.metrics import time_to_upright as swingup_time
 
 LAB = PlantParams(
     cart_mass=1.2, link1_length=0.30, link1_mass=0.10, link1_com=0.15, link1_inertia=7.5e-4,
