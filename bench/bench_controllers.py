@@ -35,8 +35,8 @@ monte_carlo
     criterion) with the cart never past the rail end (no end-stop contact).  energy_swingup runs
     twice: with its defaults and with ``catch_delay = 1`` (its predicted catch test then models
     the one period of delay of these runs).
-    The runs go through ``cartpend evaluate``'s library (cartpend_bringup.evaluate, stream
-    ``batched``: the draws of the former ``run_many`` of this file) on two local Dask workers.
+    The runs go through ``cartpend evaluate``'s library (cartpend_bringup.evaluate, its one draw)
+    on two local Dask workers.
 """
 from __future__ import annotations
 
@@ -168,9 +168,8 @@ def nominal_lab(p, seconds=10.0):
 
 
 def monte_carlo_campaign(name, runs, t_final, seed, params=None, label=None):
-    """The campaign (cartpend_bringup.evaluate) of one Monte Carlo row: the ``batched`` stream is
-    this file's former ``run_many`` layout (plants from default_rng(seed), noise from
-    default_rng(seed + 1), one (runs, 6) draw per period), so the rows are those measured before."""
+    """The campaign (cartpend_bringup.evaluate) of one Monte Carlo row: the project's one draw (run i
+    from ``default_rng([seed, i])``)."""
     if name == "lqr_upright":
         signs = [(1, 1), (1, -1), (-1, 1), (-1, -1)]
         initial = {"cycle": [[0.0, math.pi + 0.1 * a, 0.1 * b, 0, 0, 0] for a, b in signs]}
@@ -178,7 +177,7 @@ def monte_carlo_campaign(name, runs, t_final, seed, params=None, label=None):
         initial = "hanging"
     ctl = {"name": name, "label": label or name, "params": dict(params or {})}
     return evaluate.load_campaign(None, preset="lab", controllers=[ctl], runs=runs, seed=seed,
-                                  stream="batched", t_final=t_final, plant=0.1, noise=1.0, delay=1,
+                                  t_final=t_final, plant=0.1, noise=1.0, delay=1,
                                   initial=initial, criterion="final", within=None)
 
 

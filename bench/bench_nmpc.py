@@ -31,7 +31,7 @@ monte_carlo
     runs), swing-up time median / p95,
     peak force p95, largest |q1| p95, nmpc solver failures, median ratio of the swing-up time to the
     rig's minimum time (cartpend_control.mintime), controller wall time per call.  The runs go
-    through ``cartpend evaluate``'s library (cartpend_bringup.evaluate, stream ``sequential``) on
+    through ``cartpend evaluate``'s library (cartpend_bringup.evaluate, its one draw) on
     ``workers`` local Dask worker processes; the results do not depend on the split.
 rail
     Balancing from the cart at rest 0.38 m off centre, upright, usable rail +-0.40 m (margin 0.1 m):
@@ -68,13 +68,11 @@ def _controllers(lab, names=CONTROLLERS):
 
 
 def monte_carlo_campaign(lab, runs: int = 200, seed: int = SEED, controllers=CONTROLLERS) -> dict:
-    """The Monte Carlo as a ``cartpend evaluate`` campaign: stream ``sequential`` with bench_trajopt's
-    stride (each run consumes the noise of a trajopt_swingup run, duration + 3 s), so run i meets the
-    plant and the noise of run i of bench_trajopt.monte_carlo; every controller on the same draws."""
-    steps = int(round((make_controller("trajopt_swingup", {}, lab, dt=bt.DT, force_limit=bt.LAB_FORCE,
-                                      rail_length=bt.LAB_RAIL).solution.duration + 3.0) / bt.DT))
+    """The Monte Carlo as a ``cartpend evaluate`` campaign: the project's one draw (run i from
+    ``default_rng([seed, i])``), so run i meets the plant and the noise of run i of
+    bench_trajopt.monte_carlo with the same seed; every controller on the same draws."""
     return evaluate.load_campaign(None, preset="lab", controllers=list(controllers),
-                                  runs=runs, seed=seed, stream="sequential", stream_steps=steps,
+                                  runs=runs, seed=seed,
                                   t_final=T_FINAL, plant=0.10, noise=1.0, delay=1, initial="hanging",
                                   within=2.5)
 

@@ -124,11 +124,19 @@ def nominal(lab, t_min_s: float) -> list[dict]:
 
 
 def random_states(lab, runs: int = 30, seed: int = 11, t_final: float = 6.0) -> tuple[list, list]:
+    """replan_swingup on the nominal plant from random states (cart within +-0.2 m at rest, both arms
+    anywhere, their rates within +-2 rad/s: the one draw's initial box), no noise or delay."""
+    from cartpend_bringup import evaluate
+    from cartpend_bringup.evaluate_run import draw_runs
+
     c = make_controller("replan_swingup", {}, lab, dt=DT, force_limit=LAB_FORCE, rail_length=LAB_RAIL)
-    rng = np.random.default_rng(seed)
+    camp = evaluate.load_campaign(None, preset="lab", controllers=["replan_swingup"], runs=runs, seed=seed,
+                                  plant=0.0, noise=0.0, delay=0, t_final=t_final,
+                                  initial={"centre": [0.0] * 6,
+                                           "half_width": [0.2, math.pi, math.pi, 0.0, 2.0, 2.0]})
     rows, walls, fails = [], [], 0
-    for i in range(runs):
-        x0 = np.r_[rng.uniform(-0.2, 0.2), rng.uniform(-np.pi, np.pi, 2), 0.0, rng.uniform(-2, 2, 2)]
+    for i, spec in enumerate(draw_runs(camp, lab)):
+        x0 = np.asarray(spec.x0)
         c.plans.clear()
         x, f = _loop(lab, c, x0, t_final)
         ts = swingup_time(x, hold=1.0)
@@ -160,12 +168,11 @@ MC_T_FINAL = 4.6
 def monte_carlo(lab, runs: int = 40, seed: int = 20251213, params=None, label="default",
                 workers: int = 0) -> dict:
     """replan_swingup from hanging at rest under the bench's perturbations, through cartpend
-    evaluate's library (``workers`` local Dask workers; 0: this process). Stream ``sequential``:
-    one generator, each run's plant then its 4.6 s of noise, i.e. the draws of this function's
-    former loop, run for run. ``lab`` is the lab preset's plant, which the campaign loads itself."""
+    evaluate's library (``workers`` local Dask workers; 0: this process), its one draw. ``lab``
+    is the lab preset's plant, which the campaign loads itself."""
     from cartpend_bringup import evaluate
     # 4.6 s as cartpend evaluate: a swing-up by 2.5 s (after a re-plan) and its 2 s hold fit in
-    camp = evaluate.load_campaign(None, preset="lab", runs=runs, seed=seed, stream="sequential",
+    camp = evaluate.load_campaign(None, preset="lab", runs=runs, seed=seed,
                                   controllers=[{"name": "replan_swingup", "params": dict(params or {})}],
                                   t_final=MC_T_FINAL, plant=0.10, noise=1.0, delay=1, initial="hanging",
                                   within=2.5)
@@ -207,7 +214,7 @@ def _campaign_rows(controllers, runs: int, perturbed: bool, workers: int) -> tup
     or one nominal run without noise or delay; (summary, runs.csv rows)."""
     from cartpend_bringup import evaluate
     pert = dict(plant=0.10, noise=1.0, delay=1) if perturbed else dict(plant=0.0, noise=0.0, delay=0)
-    camp = evaluate.load_campaign(None, preset="lab", runs=runs, seed=20251213, stream="sequential",
+    camp = evaluate.load_campaign(None, preset="lab", runs=runs, seed=20251213,
                                   controllers=controllers, t_final=MC_T_FINAL, initial="hanging",
                                   within=2.5, **pert)
     with tempfile.TemporaryDirectory(prefix="cartpend_bench_tradeoff_") as out:

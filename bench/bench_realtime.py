@@ -104,15 +104,14 @@ def previous_tree(rev: str, tmp: pathlib.Path) -> str:
 
 
 def perturbed_plant(seed: int) -> dict:
-    """plant.* of the lab preset with every nonzero value scaled by 1 + U(-0.1, 0.1)."""
+    """plant.* of the lab preset with every nonzero value scaled by 1 + U(-0.1, 0.1): the project's one
+    draw (run 0 of a campaign seeded ``seed``)."""
+    from cartpend_bringup.evaluate_run import drawn_plant
     from cartpend_bringup.presets import load_preset
-    flat = load_preset("lab")[1]
-    rng = np.random.default_rng(seed)
-    out = {}
-    for k, v in sorted(flat.items()):
-        if k.startswith("plant.") and isinstance(v, (int, float)) and v != 0:
-            out[k] = float(v) * (1.0 + rng.uniform(-0.1, 0.1))
-    return out
+    nominal, flat = load_preset("lab")
+    p = drawn_plant(nominal, seed, 0, 0.10)
+    return {k: float(getattr(p, k[len("plant."):])) for k, v in sorted(flat.items())
+            if k.startswith("plant.") and isinstance(v, (int, float)) and v != 0}
 
 
 class Observer:

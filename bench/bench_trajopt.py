@@ -19,7 +19,7 @@ handout_force_ladder
     Direct solves (default warm starts, 3 s, no rail) on handout for a ladder of force limits.
 monte_carlo
     trajopt_swingup on lab from hanging at rest, >= 200 runs through ``cartpend evaluate``'s library
-    (cartpend_bringup.evaluate, stream ``sequential``, two local Dask workers): every nonzero plant parameter
+    (cartpend_bringup.evaluate, its one draw, two local Dask workers): every nonzero plant parameter
     drawn uniformly within +-10 % (the controller keeps its nominal design), Gaussian measurement
     noise (sigma 0.5 mm, 1 mrad, 1 mrad, 5 mm/s, 20 mrad/s, 20 mrad/s), one control period of
     delay (the force computed from the measurement at t_k is applied from t_{k+1}).  Success: the
@@ -77,17 +77,6 @@ def lab_plant() -> PlantParams:
     return PlantParams(**LAB_NUMBERS)
 
 
-def perturbed(p: PlantParams, rng: np.random.Generator, rel: float) -> PlantParams:
-    """Every nonzero parameter times U(1 - rel, 1 + rel) (a centre of mass stays on its arm)."""
-    kw = {n: getattr(p, n) * (1.0 + rng.uniform(-rel, rel)) for n in PlantParams.names()
-          if getattr(p, n) != 0.0}
-    for i in (1, 2):
-        if f"link{i}_com" in kw:
-            length = kw.get(f"link{i}_length", getattr(p, f"link{i}_length"))
-            kw[f"link{i}_com"] = min(kw[f"link{i}_com"], length)
-    return p.replace(**kw)
-
-
 def closed_loop(plant, ctrl, t_final, *, force_limit, rail, noise=None, delay=0, rng=None):
     """One closed loop from hanging at rest; states (K+1, 6) and applied forces (K,) at k DT."""
     from cartpend_bringup.evaluate_run import closed_loop as library_closed_loop
@@ -142,17 +131,17 @@ def handout_force_ladder(limits=(10000.0, 15000.0, 20000.0)) -> list[dict]:
 
 def monte_carlo_campaign(lab: PlantParams, runs: int = 200, seed: int = 20251213, rel: float = 0.10,
                          params=None) -> dict:
-    """The Monte Carlo of one row as a ``cartpend evaluate`` campaign: stream ``sequential`` (one
-    generator ``default_rng(seed)``, run after run: the plant, then 6 noise normals per period),
-    runs as long as the nominal plus 3 s, success = swung up within 2.5 s on the rail."""
+    """The Monte Carlo of one row as a ``cartpend evaluate`` campaign (the project's one draw, run i
+    from ``default_rng([seed, i])``), runs as long as the nominal plus 3 s, success = swung up within
+    2.5 s on the rail."""
     from cartpend_bringup import evaluate
 
     c = make_controller("trajopt_swingup", dict(params or {}), lab, dt=DT, force_limit=LAB_FORCE,
                         rail_length=LAB_RAIL)
     steps = int(round((c.solution.duration + 3.0) / DT))
-    return evaluate.load_campaign(None, preset="lab", runs=runs, seed=seed, stream="sequential",
+    return evaluate.load_campaign(None, preset="lab", runs=runs, seed=seed,
                                   controllers=[{"name": "trajopt_swingup", "params": dict(params or {})}],
-                                  t_final=steps * DT, stream_steps=steps, plant=rel, noise=1.0, delay=1,
+                                  t_final=steps * DT, plant=rel, noise=1.0, delay=1,
                                   initial="hanging", within=2.5, criterion="within", hold=2.0, tol=0.05)
 
 
@@ -212,9 +201,17 @@ def tip_tracking(lab: PlantParams, mc_runs: int = 20, seed: int = 7) -> dict:
                         dt=DT, force_limit=LAB_FORCE, rail_length=LAB_RAIL)
         rows.append({"path": path, "amplitude_m": str(amp), "period_s": period,
                      **_tip_run(lab, c)})
+    from cartpend_bringup import evaluate
+    from cartpend_bringup.evaluate_run import draw_runs
+
     c = TipTracking(lab, {}, dt=DT, force_limit=LAB_FORCE, rail_length=LAB_RAIL)
-    rng = np.random.default_rng(seed)
-    mc = [_tip_run(perturbed(lab, rng, 0.10), c, rng=rng, noisy=True) for _ in range(mc_runs)]
+    camp = evaluate.load_campaign(None, preset="lab", controllers=["tip_tracking"], runs=mc_runs, seed=seed,
+                                  plant=0.10, noise=1.0, delay=1)
+    mc = []
+    for spec in draw_runs(camp, lab):                 # the one draw: plant, then the noise stream
+        rng = np.random.default_rng()
+        rng.bit_generator.state = spec.noise_state
+        mc.append(_tip_run(PlantParams(**spec.plant), c, rng=rng, noisy=True))
     rms = np.array([m["tip_x_rms_m"] for m in mc])
     mx = np.array([m["tip_x_max_m"] for m in mc])
     off = np.array([abs(m["tip_height_offset_m"]) for m in mc])

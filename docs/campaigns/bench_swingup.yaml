@@ -1,13 +1,10 @@
 # The swing-up Monte Carlo of bench/bench_trajopt.py and bench/bench_nmpc.py as a campaign:
 #   cartpend evaluate --campaign docs/campaigns/bench_swingup.yaml --out out/mc_swingup
-# run i meets the plant and the noise of run i there (stream sequential, each run consuming the noise
-# of a trajopt_swingup run: (2.0 s nominal + 3 s) / 5 ms = 1000 periods).
+# run i meets the plant and the noise of run i there (the one draw: run i from default_rng([seed, i])).
 preset: lab
 controllers: [nmpc, trajopt_swingup]
 runs: 200
 seed: 20251213
-stream: sequential
-stream_steps: 1000
 t_final: 4.6
 perturb: {plant: 0.10, noise: 1.0, delay: 1}
 initial: hanging

@@ -8,7 +8,6 @@ preset: lab
 controllers: [lqr_upright]
 runs: 10000
 seed: 2
-stream: per_run
 t_final: 5.0
 perturb: {plant: 0.10, noise: 1.0, delay: 1}
 initial:

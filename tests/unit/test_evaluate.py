@@ -17,7 +17,7 @@ import pytest
 from cartpend_bringup import evaluate as ev
 from cartpend_bringup import evaluate_dask
 from cartpend_bringup.evaluate_campaign import BENCH_NOISE, nominal_plant
-from cartpend_bringup.evaluate_run import bob_impulse, draw_runs, simulate_spec
+from cartpend_bringup.evaluate_run import bob_impulse, draw_runs, drawn_plant, simulate_spec
 from cartpend_bringup.evaluate_table import columns, csv_cell
 from cartpend_bringup.evaluate_task import RUN_CPU, SIM_CPU, run_one
 from cartpend_sim.integrate.stepper import EndStops, rk4_step
@@ -228,35 +228,36 @@ def _perturb(p, rng):
     return p.replace(**kw)
 
 
-@pytest.mark.parametrize("stream", ["sequential", "batched"])
-def test_bench_stream_layouts(stream):
-    """The two benchmark layouts (module docstring of evaluate_run), re-implemented here from their
-    description: the same plants and noise give the same trajectories (to the numba/numpy stepper
-    difference)."""
+def test_the_one_draw_reimplemented_from_its_description():
+    """The draw (module docstring of evaluate_run), re-implemented here from its description: run i
+    from default_rng([seed, i]), its plant (one uniform per nonzero parameter), then 6 normals per
+    period; the same plants and noise give the same trajectories (to the numba/numpy stepper
+    difference), and drawn_plant is that plant."""
     R, T = 3, 0.5
     x0 = [0.0, math.pi + 0.1, -0.1, 0.0, 0.0, 0.0]
-    c = ev.load_campaign(None, controllers="lqr_upright", runs=R, seed=11, stream=stream, t_final=T,
+    c = ev.load_campaign(None, controllers="lqr_upright", runs=R, seed=11, t_final=T,
                          initial=x0, within=None, hold=0.2)
     ctrl = ev.make_controller(c, c["controllers"][0])
     nominal = nominal_plant(c)
     K = int(round(T / c["dt"]))
-    rng = np.random.default_rng(11)
-    if stream == "sequential":
-        plants, zs = [], []
-        for _ in range(R):
-            plants.append(_perturb(nominal, rng))
-            zs.append(rng.standard_normal((K, 6)))
-    else:
-        plants = [_perturb(nominal, rng) for _ in range(R)]
-        nrng = np.random.default_rng(12)
-        z = np.array([nrng.standard_normal((R, 6)) for _ in range(K)])
-        zs = [z[:, i] for i in range(R)]
-    for i, spec in enumerate(draw_runs(c, nominal)):
-        assert PlantParams(**spec.plant) == plants[i]
+    specs = draw_runs(c, nominal)
+    assert [s.index for s in specs] == list(range(R))
+    for i, spec in enumerate(specs):
+        rng = np.random.default_rng([11, i])
+        plant = _perturb(nominal, rng)
+        z = np.array([rng.standard_normal(6) for _ in range(K)])
+        assert PlantParams(**spec.plant) == plant
+        assert drawn_plant(nominal, 11, i, 0.10) == plant
         x, _ = simulate_spec(c, spec, ctrl)
-        ref = _reference_loop(plants[i], ctrl, x0, K, c["dt"], c["substeps"], c["force_limit"],
-                              c["rail_length"], zs[i])
+        ref = _reference_loop(plant, ctrl, x0, K, c["dt"], c["substeps"], c["force_limit"],
+                              c["rail_length"], z)
         assert np.max(np.abs(x - ref)) < 1e-9
+    assert drawn_plant(nominal, 11, 0, 0.10) != drawn_plant(nominal, 12, 0, 0.10)
+
+
+def test_a_removed_stream_layout_is_a_clear_error():
+    with pytest.raises(ev.CampaignError, match="campaign key 'stream' was removed: every run i draws"):
+        ev.load_campaign(None, controllers="lqr_upright", stream="sequential")
 
 
 def test_push_adds_its_impulse_to_the_horizontal_momentum():

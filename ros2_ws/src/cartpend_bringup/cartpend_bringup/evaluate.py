@@ -20,7 +20,7 @@ This module runs a campaign and is its command line; the parts, one job each:
 (``from cartpend_bringup import evaluate``).
 
 Outputs in DIR: ``campaign.json`` (the normalised campaign: the same file gives the same runs),
-``runs.csv`` (one row per controller and run: run index, seed, stream, perturbation, metrics; rows are
+``runs.csv`` (one row per controller and run: run index, seed, perturbation, metrics; rows are
 appended as runs finish, one flushed line each, and sorted when the campaign completes),
 ``summary.json`` (per controller: runs, successes, success rate and its 95 % Wilson interval, swing-up
 time quantiles, means of the metrics) and the PNG figures of :mod:`cartpend_bringup.evaluate_plots`.
@@ -40,7 +40,7 @@ import numpy as np
 
 from cartpend_bringup.evaluate_campaign import CampaignError, load_campaign, nominal_plant
 from cartpend_bringup.evaluate_dask import default_workers, run_dask_retrying
-from cartpend_bringup.evaluate_run import STREAMS, draw_runs, simulate_spec
+from cartpend_bringup.evaluate_run import draw_runs, simulate_spec
 from cartpend_bringup.evaluate_table import RunsFile, cell_float, columns, csv_cell, read_runs, summarise
 from cartpend_bringup.evaluate_task import RUN_CPU, SIM_CPU, make_controller, minimum_time, run_one
 
@@ -165,7 +165,7 @@ def run_campaign(c: dict, out, *, workers: int | None = None, scheduler: str | N
     if missing:
         raise RuntimeError(f"campaign incomplete: {len(missing)} runs have no result")
     summary = summarise(c, rows)
-    summary["campaign"] = {k: c[k] for k in ("preset", "runs", "seed", "stream", "t_final", "dt")}
+    summary["campaign"] = {k: c[k] for k in ("preset", "runs", "seed", "t_final", "dt")}
     summary["t_min_s"] = t_min
     summary["engine"] = engine
     summary["runs_this_call"] = len(todo)
@@ -230,7 +230,6 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--seed", type=int, help="campaign seed (default 1)")
     ap.add_argument("--out", metavar="DIR", help="output directory (required unless --replay)")
     ap.add_argument("--t-final", type=float, help="run length, s (default 4.6)")
-    ap.add_argument("--stream", choices=STREAMS, help="random stream layout (default per_run)")
     ap.add_argument("--plant", type=float, metavar="REL",
                     help="relative range of every nonzero plant parameter (default 0.10 = +-10 %%)")
     ap.add_argument("--noise", type=float, metavar="K", help="measurement noise, K x the bench sigma (0: off)")
@@ -332,7 +331,7 @@ def main(argv: list[str] | None = None) -> int:
         if a.batch is not None and a.batch < 1:
             ap.error(f"--batch must be >= 1, got {a.batch}")
         c = load_campaign(a.campaign, preset=a.preset, controllers=a.controller, runs=a.runs,
-                          seed=a.seed, t_final=a.t_final, stream=a.stream, plant=a.plant,
+                          seed=a.seed, t_final=a.t_final, plant=a.plant,
                           noise=a.noise, delay=a.delay, initial=a.initial, within=a.within)
         s = run_campaign(c, a.out, workers=a.workers, scheduler=a.scheduler,
                          scheduler_file=a.scheduler_file, resume=a.resume,

@@ -15,19 +15,30 @@ import math
 import pathlib
 from typing import Any
 
-from cartpend_bringup.evaluate_run import STREAMS
 
 #: the benchmarks' measurement noise sigma on [q1 q2 q3 q1' q2' q3'] (m, rad, rad, m/s, rad/s, rad/s)
 BENCH_NOISE = [0.5e-3, 1e-3, 1e-3, 5e-3, 20e-3, 20e-3]
 INITIAL = {"hanging": [0.0] * 6, "upright": [0.0, math.pi, 0.0, 0.0, 0.0, 0.0]}
 DEFAULTS = {
-    "preset": "lab", "controllers": ["nmpc"], "runs": 200, "seed": 1, "stream": "per_run",
-    "stream_steps": None, "t_final": 4.6, "dt": None, "substeps": None, "levels": None,
+    "preset": "lab", "controllers": ["nmpc"], "runs": 200, "seed": 1,
+    "t_final": 4.6, "dt": None, "substeps": None, "levels": None,
     "perturb": {"plant": 0.10, "noise": 1.0, "delay": 1, "force_scale": 1.0, "push": None},
     "initial": "hanging",
     "success": {"criterion": "within", "within": 2.5, "hold": 2.0, "tol": 0.05},
 }
 CAMPAIGN_KEYS = set(DEFAULTS) | {"params"}
+#: keys of earlier campaign files that no longer exist, and why
+REMOVED_KEYS = {"stream": "every run i draws from its own generator default_rng([seed, i])",
+                "stream_steps": "every run i draws from its own generator default_rng([seed, i])"}
+
+
+def _check_keys(keys) -> None:
+    removed = sorted(set(keys) & set(REMOVED_KEYS))
+    if removed:
+        raise CampaignError(f"campaign key {removed[0]!r} was removed: {REMOVED_KEYS[removed[0]]}")
+    unknown = set(keys) - CAMPAIGN_KEYS
+    if unknown:
+        raise CampaignError(f"unknown campaign keys {sorted(unknown)}; valid: {sorted(CAMPAIGN_KEYS)}")
 
 
 class CampaignError(ValueError):
@@ -100,9 +111,9 @@ def load_campaign(path=None, **overrides) -> dict:
             raise CampaignError(f"campaign file {path} is not valid YAML: {exc}") from None
         if not isinstance(raw, dict):
             raise CampaignError(f"campaign file {path} must be a mapping of keys, got {type(raw).__name__}")
-    unknown = set(raw) - CAMPAIGN_KEYS
-    if unknown:
-        raise CampaignError(f"unknown campaign keys {sorted(unknown)}; valid: {sorted(CAMPAIGN_KEYS)}")
+    _check_keys(raw)
+    _check_keys(k for k, v in overrides.items() if v is not None
+                and k not in ("plant", "noise", "delay", "force_scale", "push", "within", "criterion", "hold", "tol"))
     c = json.loads(json.dumps(DEFAULTS))
     perturb_raw = raw.pop("perturb", {}) or {}
     success_raw = raw.pop("success", {}) or {}
@@ -140,10 +151,6 @@ def _normalise(c: dict) -> dict:
                             f"{', '.join(presets.available_presets())})") from None
     c["runs"] = _num("runs", c["runs"], lo=0, integer=True)
     c["seed"] = _num("seed", c["seed"], lo=0, integer=True)
-    if c["stream"] not in STREAMS:
-        raise CampaignError(f"stream must be one of {', '.join(STREAMS)}, got {c['stream']!r}")
-    if c.get("stream_steps") is not None:
-        c["stream_steps"] = _num("stream_steps", c["stream_steps"], lo=1, integer=True)
     c["t_final"] = _num("t_final", c["t_final"], lo=0, lo_open=True)
     rate = float(flat.get("control_rate", 200.0))
     c["dt"] = _num("dt", c["dt"] if c["dt"] is not None else 1.0 / rate, lo=0, lo_open=True)

@@ -13,19 +13,14 @@ its force is clipped to +-force_limit (the controller's, nominal), delayed by ``
 held over the period. A push is an impulse ``J`` (N s) on the bob, horizontal, applied at the start of
 the period that contains its time: ``q' += H(q)^-1 Jtip(q)' [J, 0]``.
 
-Random streams (``stream`` of the campaign), each run's draws in the order: plant parameters (every
-nonzero parameter in ``PlantParams.names()`` order times U(1 - r, 1 + r), a centre of mass clipped to
-its arm), then the delay, the force-limit scale, the push (time, impulse), the initial state, each
-only if its range is not a single value (a fixed value draws nothing), then the noise:
-
-* ``per_run`` (default): run i has its own generator ``default_rng([seed, i])``: runs are independent
-  of each other and of how many there are;
-* ``sequential``: one generator ``default_rng(seed)`` for the whole campaign, run after run, each
-  consuming ``stream_steps`` (default: the run's number of periods) noise draws of 6: bench_trajopt's
-  and bench_nmpc's Monte Carlo;
-* ``batched``: the plants (and other draws) of every run from ``default_rng(seed)`` first, then the
-  noise from ``default_rng(seed + 1)`` as one (runs, 6) draw per period: bench_controllers' Monte
-  Carlo (its ``run_many``).
+The draw (:func:`draw_runs`, the one source of Monte Carlo perturbations of the project: campaigns,
+benchmarks and tests): run ``i`` of a campaign seeded ``seed`` draws everything from its own generator
+``default_rng([seed, i])``, so a run is the same whatever the number of runs, the order they run in or
+the machine they run on. Its draws, in this order: plant parameters (every nonzero parameter in
+``PlantParams.names()`` order times U(1 - r, 1 + r), a centre of mass clipped to its arm), then the
+delay, the force-limit scale, the push (time, impulse), the initial state, each only if its range is not
+a single value (a fixed value draws nothing), then the noise (6 normals per period).
+:func:`drawn_plant` is that draw for code that needs only a plant (a foreign driver's parameters).
 """
 from __future__ import annotations
 
@@ -40,7 +35,6 @@ from cartpend_sim.integrate.stepper import EndStops
 from cartpend_sim.model.fast import FastPlant
 from cartpend_sim.model.params import PlantParams
 
-STREAMS = ("per_run", "sequential", "batched")
 UPRIGHT = np.array([0.0, math.pi, 0.0, 0.0, 0.0, 0.0])
 
 
@@ -66,8 +60,8 @@ def perturbed(p: PlantParams, rng: np.random.Generator, rel) -> tuple[PlantParam
 
 @dataclass
 class RunSpec:
-    """Everything that makes run ``index`` (of one campaign) what it is, except the noise sequence:
-    that is the generator ``noise_state`` (per_run / sequential) or the array ``noise_z`` (batched)."""
+    """Everything that makes run ``index`` (of one campaign) what it is; the noise sequence is the
+    generator state ``noise_state`` (after the run's other draws)."""
 
     index: int
     plant: dict                       # PlantParams fields of the true plant
@@ -79,7 +73,6 @@ class RunSpec:
     push_impulse: float               # N s
     scale: float                      # perturbation level of a robustness sweep (1 without)
     noise_state: Any = None
-    noise_z: Any = None
     extra: dict = field(default_factory=dict)
 
     def perturbation(self) -> dict:
@@ -150,43 +143,23 @@ def n_steps(c: dict) -> int:
 
 def draw_runs(c: dict, nominal: PlantParams, indices=None) -> list[RunSpec]:
     """The RunSpec of every run of campaign ``c`` (a normalised campaign dict, see evaluate_campaign.py),
-    or of the runs in ``indices`` (the sequential and batched streams still replay their prefix)."""
-    runs, seed, stream = c["runs"], c["seed"], c["stream"]
+    or of the runs in ``indices``: run ``i`` from ``default_rng([c["seed"], i])`` (module docstring)."""
     levels = c.get("levels") or [1.0]
-    want = set(range(runs)) if indices is None else set(indices)
-    K = n_steps(c)
     out = []
-    if stream == "per_run":
-        for i in sorted(want):
-            rng = np.random.default_rng([seed, i])
-            s = _draw_one(c, nominal, i, rng, levels[i % len(levels)])
-            s.noise_state = rng.bit_generator.state
-            out.append(s)
-        return out
-    rng = np.random.default_rng(seed)
-    if stream == "sequential":
-        stride = int(c.get("stream_steps") or K)
-        noisy = c["perturb"]["noise"] is not None
-        for i in range(runs if indices is None else max(want) + 1):
-            s = _draw_one(c, nominal, i, rng, levels[i % len(levels)])
-            if i in want:
-                s.noise_state = rng.bit_generator.state
-                out.append(s)
-            if noisy:
-                rng.standard_normal((stride, 6))     # the noise this run consumes
-        return out
-    if stream == "batched":
-        specs = [_draw_one(c, nominal, i, rng, levels[i % len(levels)]) for i in range(runs)]
-        if c["perturb"]["noise"] is not None:
-            nrng = np.random.default_rng(seed + 1)
-            idx = sorted(want)
-            z = np.empty((len(idx), K, 6))
-            for k in range(K):
-                z[:, k] = nrng.standard_normal((runs, 6))[idx]
-            for j, i in enumerate(idx):
-                specs[i].noise_z = z[j]
-        return [specs[i] for i in sorted(want)]
-    raise ValueError(f"stream must be one of {', '.join(STREAMS)}, got {stream!r}")
+    for i in sorted(set(range(c["runs"])) if indices is None else set(indices)):
+        rng = np.random.default_rng([c["seed"], i])
+        s = _draw_one(c, nominal, i, rng, levels[i % len(levels)])
+        s.noise_state = rng.bit_generator.state
+        out.append(s)
+    return out
+
+
+def drawn_plant(nominal: PlantParams, seed: int, index: int = 0, rel: float = 0.10) -> PlantParams:
+    """The plant of run ``index`` of a campaign seeded ``seed`` with +-``rel`` on every nonzero
+    parameter (and nothing else drawn before it): :func:`draw_runs`'s own draw."""
+    c = {"runs": index + 1, "seed": seed, "levels": None, "initial": {"centre": [0.0] * 6},
+         "perturb": {"plant": rel, "delay": 0, "force_scale": 1.0, "push": None, "noise": None}}
+    return PlantParams(**draw_runs(c, nominal, [index])[0].plant)
 
 
 # ---- closed loop ----------------------------------------------------------------------------------
@@ -205,11 +178,11 @@ def bob_impulse(p: PlantParams, x, impulse: float) -> np.ndarray:
 
 def closed_loop(plant: PlantParams, ctrl, t_final: float, *, dt: float, substeps: int,
                 force_limit: float, rail: float | None, x0=None, sigma=None, delay: int = 0,
-                rng=None, noise_z=None, force_scale: float = 1.0, push=None, timing=None):
+                rng=None, force_scale: float = 1.0, push=None, timing=None):
     """One closed loop (module docstring); states (K+1, 6) and applied forces (K,) at t_k = k dt.
 
     ``sigma`` (6,) noise standard deviations (None: no noise, nothing drawn); the normals come from
-    ``rng`` (6 per period) or the array ``noise_z`` (K, 6). ``push`` = (time s, impulse N s) or None.
+    ``rng`` (6 per period). ``push`` = (time s, impulse N s) or None.
     ``timing`` a list that receives the controller's wall time per call (s).
     """
     stops = EndStops.for_plant(plant, rail) if rail is not None else None
@@ -231,8 +204,6 @@ def closed_loop(plant: PlantParams, ctrl, t_final: float, *, dt: float, substeps
             x = bob_impulse(plant, x, push[1])
         if sigma is None:
             meas = x
-        elif noise_z is not None:
-            meas = x + noise_z[k] * sigma
         else:
             meas = x + rng.standard_normal(6) * sigma
         if timing is not None:
@@ -258,11 +229,11 @@ def simulate_spec(c: dict, spec: RunSpec, ctrl, timing=None):
     noise = c["perturb"]["noise"]
     sigma = None if noise is None else np.asarray(noise, dtype=float) * spec.scale
     rng = None
-    if sigma is not None and spec.noise_z is None:
+    if sigma is not None:
         rng = np.random.default_rng()
         rng.bit_generator.state = spec.noise_state
     push = None if not math.isfinite(spec.push_time) else (spec.push_time, spec.push_impulse)
     return closed_loop(p, ctrl, c["t_final"], dt=c["dt"], substeps=c["substeps"],
                        force_limit=c["force_limit"], rail=c["rail_length"], x0=spec.x0, sigma=sigma,
-                       delay=spec.delay, rng=rng, noise_z=spec.noise_z, force_scale=spec.force_scale,
+                       delay=spec.delay, rng=rng, force_scale=spec.force_scale,
                        push=push, timing=timing)

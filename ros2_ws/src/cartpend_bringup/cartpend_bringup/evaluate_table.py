@@ -31,7 +31,7 @@ def columns(c: dict) -> list[str]:
         [f"x0_{n}" for n in ("q1", "q2", "q3", "q1d", "q2d", "q3d")] + \
         [f"rel_{n}" for n in PlantParams.names()]
     extra = ["replans"] if any(hasattr(make_controller(c, ctl), "plans") for ctl in c["controllers"]) else []
-    return ["controller", "run", "seed", "stream"] + pert + list(METRICS) + \
+    return ["controller", "run", "seed"] + pert + list(METRICS) + \
         ["solver_failures", "catch_attempts"] + extra + \
         ["t_min_ratio", "call_ms_mean", "call_ms_max", "error"]
 

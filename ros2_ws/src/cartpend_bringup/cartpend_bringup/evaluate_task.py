@@ -46,7 +46,7 @@ def run_one(c: dict, ctl: dict, spec: RunSpec, t_min: float | None = None) -> di
     from cartpend_control import metrics
 
     cpu0 = time.thread_time()
-    row = {"controller": ctl["label"], "run": spec.index, "seed": c["seed"], "stream": c["stream"],
+    row = {"controller": ctl["label"], "run": spec.index, "seed": c["seed"],
            **spec.perturbation()}
     timing: list = []
     sim_cpu = math.nan
