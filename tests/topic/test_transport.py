@@ -161,7 +161,7 @@ def test_a_draining_subscription_takes_what_waits_behind_its_sample(ros_context,
     """Both nodes subscribe through ``subscribe_draining``: one dispatch of the executor takes the sample
     it was called for and then those waiting behind it, in order, up to the limit; without it, one
     dispatch is one sample, and rclpy's EventsExecutor queues an event per sample without bound (a
-    flood beside a parameter storm grew the simulator by 11 MB a minute; docs/reliability.md)."""
+    flood beside a parameter storm grew the simulator by 11 MB a minute; docs/realtime.md)."""
     from cartpend_msgs.msg import ForceCommand
     from rclpy.duration import Duration
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
