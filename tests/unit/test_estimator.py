@@ -3,7 +3,7 @@
 The truth is an accurate integration (scipy DOP853, rtol = atol = 1e-11, restarted at every force
 switch) of the lab preset under a known piecewise-constant force; the estimator sees only its
 positions (exact, or with 0.5 mm / 1 mrad of Gaussian noise from a fixed seed) at 200 Hz, regular or
-with jitter and a dropped sample.  Figures in the assertions are measured (docs/estimator.md).
+with jitter and a dropped sample.  Figures in the assertions are measured (docs/estimator.md describes them).
 """
 from __future__ import annotations
 
@@ -26,7 +26,7 @@ LAB = load_preset("lab")[0]
 DT = 0.005
 X0 = np.array([0.0, 0.6, -0.3, 0.1, 1.0, 0.5])       # swinging; the filter starts without its rates
 NOISE = np.array([5e-4, 1e-3, 1e-3])                 # m, rad, rad
-DOC = Path(__file__).resolve().parents[2] / "docs" / "estimator.md"
+DOC = Path(__file__).resolve().parents[2] / "docs" / "parameters.md"
 
 
 def force_signal(t):
@@ -169,7 +169,7 @@ def test_noisy_positions_velocity_rms_beats_finite_differences(regular):
     start = int(round(0.5 / DT))
     rms = np.sqrt(np.mean((xh[start:, 3:] - X[start:, 3:]) ** 2, axis=0))
     fd = finite_difference_rms(times, X, X[:, :3] + nz, start)
-    # measured with the defaults (seed 3): see docs/estimator.md
+    # measured with the defaults (seed 3)
     assert rms[0] < 0.015 and np.all(rms[1:] < 0.06), rms
     assert np.all(rms < 0.25 * fd), (rms, fd)
     # the positions are filtered too: better than the raw measurement
@@ -342,16 +342,16 @@ def test_parameters_validated_with_name_and_rule():
 
 
 def test_parameter_table_is_documented():
-    """docs/estimator.md has a row per parameter with the unit and the default of the code."""
+    """docs/parameters.md (generated) has a row per parameter with the unit and the default of the code."""
     text = DOC.read_text()
     defaults = StateEstimator.default_params(LAB)
     for name, spec in StateEstimator.PARAMS.items():
         row = re.search(rf"^\| `estimator\.{name}` \|([^|]*)\|([^|]*)\|([^|]*)\|", text, re.M)
-        assert row, f"docs/estimator.md lacks a row for estimator.{name}"
-        unit, default = row.group(1).strip(), row.group(2).strip().strip("`")
-        assert unit == (spec.unit or "-"), (name, unit, spec.unit)
+        assert row, f"docs/parameters.md lacks a row for estimator.{name}"
+        default, unit = row.group(2).strip().strip("`").strip("'"), row.group(3).strip()
+        assert unit == (spec.unit or ""), (name, unit, spec.unit)
         value = defaults[f"estimator.{name}"]
-        assert default == (value if isinstance(value, str) else f"{value:g}"), (name, default, value)
+        assert (default == value) if isinstance(value, str) else (float(default) == value), (name, default, value)
 
 
 def test_set_force_in_the_past_counts_from_the_estimate(regular):
