@@ -203,7 +203,7 @@ def test_latency_of_one_period_compensates_a_transport_delay():
     [t_k+1, t_k+2]): with ``latency`` = dt the MPC predicts over it and tracks the nominal as
     closely as without a delay (measured 1.67e-3 against 1.69e-3 rad); undeclared, the largest arm
     error along the 2 s nominal doubles (3.3e-3 rad; along the minimum-time plan the swing-up is lost,
-    docs/planner.md)."""
+    docs/swingup.md)."""
     from cartpend_bringup.evaluate_run import closed_loop
 
     errors = {}

@@ -4,7 +4,7 @@ References independent of the code under test: an accurate re-simulation of a pl
 scipy's DOP853 (the plan's T and end, the limits along the whole motion), the closed loop integrated
 by cartpend_sim.integrate.simulate (RK4 1 kHz with the rail end stops), the swing-up criterion of
 swingup_criterion.py.  The quoted figures (T_min on lab) are asserted within the tolerance measured
-for the mesh used here (docs/planner.md).
+for the mesh used here (docs/swingup.md).
 """
 from __future__ import annotations
 

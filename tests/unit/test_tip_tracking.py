@@ -1,6 +1,6 @@
 """tip_tracking: the path, the IK-based reference, and the closed-loop tracking spec on lab.
 
-Spec (docs/trajopt.md): default path (horizontal line at the hanging tip height, amplitude 0.15 m,
+Spec (docs/swingup.md): default path (horizontal line at the hanging tip height, amplitude 0.15 m,
 period 4 s, 4 s ramp), nominal lab plant, 200 Hz ZOH: after the ramp and one period, tip position
 error RMS <= 2.5 mm and max <= 4 mm, within the force limit and the rail.  References: finite
 differences, the forward kinematics, an RK4 simulation of the model (cartpend_sim.integrate.simulate).

@@ -124,7 +124,7 @@ COMMANDS = {
                      "check a running simulator or cart driver against the driver contract"),
     "presets": (_presets, "list the preset configuration files"),
     "plan": (_lazy("cartpend_bringup.plan_cli"),
-             "minimum-time swing-up plan of a preset: T, margins, CSV and plot; docs/planner.md"),
+             "minimum-time swing-up plan of a preset: T, margins, CSV and plot; docs/swingup.md"),
     "evaluate": (_lazy("cartpend_bringup.evaluate"),
                  "robustness campaign of controllers (offline; in process or on Dask); docs/evaluate.md"),
 }

@@ -5,7 +5,7 @@
                   [--no-elbow-turns] [--intervals N] [--effort-weight W] [--rollouts R]
                   [--csv OUT] [--plot OUT.png]
 
-The planner is :mod:`cartpend_control.planning.mintime` (docs/planner.md): free final time, the force
+The planner is :mod:`cartpend_control.planning.mintime` (docs/swingup.md): free final time, the force
 bound force_fraction x force_limit, the rail bound rail_length / 2 - rail_margin, any end
 equivalent to upright at rest (the elbow may end a turn round unless --no-elbow-turns).  It
 prints T, the end, the bounds and margins used, the peaks and every IPOPT try.  ``--csv``

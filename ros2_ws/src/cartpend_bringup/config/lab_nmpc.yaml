@@ -2,7 +2,7 @@
 # same, and the controller settings it does not change here) with the nonlinear MPC swing-up set up for
 # real time on this kind of machine: one IPOPT solve takes about 9 ms, more than the 5 ms period of 200 Hz,
 # so the controller runs at 50 Hz and is told that its force acts about 12 ms after the state it answers
-# (docs/nmpc.md "Real time"). `cartpend demo --preset lab_nmpc`.
+# (docs/swingup.md "Real time"). `cartpend demo --preset lab_nmpc`.
 # Load it after lab.yaml, e.g. `controller --ros-args --params-file lab.yaml --params-file lab_nmpc.yaml`;
 # the cartpend tools do that from the next line (cartpend_bringup.presets.preset_files).
 # cartpend-overlay-on: lab

@@ -1,6 +1,6 @@
 r"""``nmpc_rti``: the ``nmpc`` problem solved by real-time iteration, well inside a 5 ms period.
 
-The optimal control problem is ``nmpc``'s (:mod:`cartpend_control.mpc.tracking`, docs/nmpc.md): the
+The optimal control problem is ``nmpc``'s (:mod:`cartpend_control.mpc.tracking`, docs/swingup.md): the
 same reference (a plan and its TVLQR cost-to-go, then upright; passed in), the same N
 intervals (one control period, then ``interval``), the same RK4 prediction of the project model,
 weights, force bound and soft rail with its exact L1 penalty.  What differs is how it is solved:

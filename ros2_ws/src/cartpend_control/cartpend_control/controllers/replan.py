@@ -1,6 +1,6 @@
 r"""``replan_swingup``: a swing-up that plans from the state the plant is in, and re-plans.
 
-What it does (docs/planner.md has the figures)
+What it does (docs/swingup.md has the figures)
 -----------------------------------------------
 * From hanging at rest it follows the minimum-time swing-up of
   :mod:`cartpend_control.planning.mintime` under the headroom ``force_fraction`` x force_limit and

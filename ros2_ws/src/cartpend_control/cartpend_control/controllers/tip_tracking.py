@@ -37,7 +37,7 @@ of the inverse dynamics of the reference (computed-torque feed-forward)::
 
     u = [H q_ref'' + C q_ref' + B q_ref' + K q_ref - f(q_ref)]_1 - K_lqr (x - x_ref)
 
-Measured figures: docs/trajopt.md ("tip_tracking").  No rclpy.
+Measured figures: docs/controllers.md ("tip_tracking").  No rclpy.
 """
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 r"""``trajopt_swingup``: the swing-up along an optimal trajectory, tracked by time-varying LQR.
 
 The plan is the collocation swing-up of :mod:`cartpend_control.planning.collocation` (least effort
-over ``horizon``, or least time up to it; docs/trajopt.md has the derivation and the measured
+over ``horizon``, or least time up to it; docs/swingup.md has the derivation and the measured
 figures), solved once per plant and settings and cached on disk
 (:func:`cartpend_control.planning.references.trajopt_reference`; the registry builds it and passes it
 in).  The controller tracks it with its TVLQR (:mod:`cartpend_control.design.tvlqr`), then balances
@@ -28,7 +28,7 @@ __all__ = ["TrajoptSwingup"]
 
 def _default_q(plant: PlantParams, dt: float):
     # Bryson's rule, 1 / x_max^2: 4.5 cm of cart, 0.018 rad (1 deg) of each arm, 0.32 m/s,
-    # 1 rad/s; chosen by Monte Carlo on the lab preset (docs/trajopt.md)
+    # 1 rad/s; chosen by Monte Carlo on the lab preset (docs/swingup.md)
     return [500.0, 3000.0, 3000.0, 10.0, 1.0, 1.0]
 
 

@@ -3,7 +3,7 @@ r"""Online identification of the plant's lumped constants during a swing-up (pre
 The equations of motion (:mod:`cartpend_sim.model.equations`) depend on the plant only through
 twelve lumped constants k = (M, P1, P2, J1, J2, X, G, beta_C, beta_A, beta_B, k_A, k_B).  A
 controller that predicts with the design plant's k while the rig's arms are a few per cent longer
-loses a fast swing-up in its last, fastest part (docs/planner.md); this module estimates the first
+loses a fast swing-up in its last, fastest part (docs/swingup.md); this module estimates the first
 ten from the motion as it happens (the joint springs, zero on lab, are taken as designed).
 
 Method: windows of ``window`` control periods.  Each compares the measured state at its end with

@@ -1,6 +1,6 @@
 r"""What the tracking MPCs (``nmpc``, ``nmpc_rti``) share: the problem, its reference and its grid.
 
-The optimal control problem (``docs/nmpc.md`` has the derivation and the figures), from the measured
+The optimal control problem (``docs/swingup.md`` has the derivation and the figures), from the measured
 state x at reference step j::
 
     min   sum_k  w_k ((x_k - x*_k)' Q (x_k - x*_k) + R (u_k - u*_k)^2)  +  e_N' P_{j+n_N} e_N

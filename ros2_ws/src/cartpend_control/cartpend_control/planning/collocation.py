@@ -1,6 +1,6 @@
 r"""The optimal swing-up by direct collocation (CasADi + IPOPT): fixed horizon, least effort or time.
 
-Formulation (docs/trajopt.md has the derivation and the measured figures)
+Formulation (docs/swingup.md has the derivation and the measured figures)
 -------------------------------------------------------------------------
 Hermite-Simpson collocation in its compressed form (Hargraves & Paris 1987;
 Kelly, *An Introduction to Trajectory Optimization*, SIAM Review 59, 2017) on

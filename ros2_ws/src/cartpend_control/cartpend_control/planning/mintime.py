@@ -1,6 +1,6 @@
 r"""Minimum-time swing-up planner: free final time, force and rail limits, any upright end.
 
-Problem (docs/planner.md has the derivation and the measured figures)
+Problem (docs/swingup.md has the derivation and the measured figures)
 --------------------------------------------------------------------
 From a state x0 (any state within the rail: arms anywhere, moving) to upright at rest::
 
