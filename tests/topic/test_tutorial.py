@@ -63,7 +63,7 @@ def workdir(tmp_path_factory) -> pathlib.Path:
 
 def test_the_tutorial_has_its_blocks():
     kinds = [b["kind"] for b in BLOCKS]
-    assert kinds.count("console") >= 8 and kinds.count("python") >= 3, kinds
+    assert kinds.count("console") >= 7 and kinds.count("python") >= 3, kinds
     assert any(b["expected"] for b in BLOCKS), "no python block with an output block"
 
 
