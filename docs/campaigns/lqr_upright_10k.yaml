@@ -1,4 +1,4 @@
-# bench/bench_evaluate.py's big campaign (issue 14: 10,000 runs of lqr_upright from random states near
+# bench/bench_evaluate.py's big campaign (10,000 runs of lqr_upright from random states near
 # upright) as a file, so that it can be stopped and continued with --resume:
 #   cartpend evaluate --campaign docs/campaigns/lqr_upright_10k.yaml --workers 2 --out out/lqr_10k [--resume]
 # = bench_evaluate.campaign(10000, seed=2): cart +-5 cm, both arms +-0.1 rad from upright, at rest;

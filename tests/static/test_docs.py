@@ -63,8 +63,10 @@ def test_every_link_lands_on_a_page_and_a_heading(repo_root, pages):
     (r"\b\d{1,2}:\d{2}(-\d{1,2}:\d{2})? UTC|\b20\d\d-\d\d-\d\d\b|\b\d{1,2} Dec\b", "a clock time or date"),
     (r"(?i)superseded", "a superseded section"),
 ])
-def test_no_lab_notebook_residue(pages, pattern, what):
-    hits = [f"{name}:{i}: {line.strip()}" for name, text in pages.items()
+def test_no_lab_notebook_residue(repo_root, pages, pattern, what):
+    texts = dict(pages, **{f"campaigns/{p.name}": p.read_text()
+                           for p in sorted((repo_root / "docs" / "campaigns").glob("*.yaml"))})
+    hits = [f"{name}:{i}: {line.strip()}" for name, text in texts.items()
             for i, line in enumerate(text.splitlines(), 1) if re.search(pattern, line)]
     assert not hits, f"{what} in docs/:\n" + "\n".join(hits)
 
