@@ -392,23 +392,28 @@ class DriverChecker:
                     + ("" if back.reached else "; the next valid command did not show"))
 
         # -- 5: watchdog
-        self._command(self.test_force, self.test_force, max(0.05, 5 * period), latency_bound)
-        self.answer = None
-        last_cmd = self.last_command_wall
-        i0 = len(self.states)
         wait = (cmd_timeout + 1.0) if cmd_timeout else self.timeout
-        zero, cursor = None, i0
+        for _attempt in range(3):
+            self._command(self.test_force, self.test_force, max(0.05, 5 * period), latency_bound)
+            self.answer = None
+            last_cmd = self.last_command_wall
+            i0 = len(self.states)
+            zero, cursor = None, i0
 
-        def zero_then_more() -> bool:
-            nonlocal zero, cursor
-            while zero is None and cursor < len(self.states):
-                if self._effort(self.states[cursor].msg) == 0.0:
-                    zero = cursor
-                cursor += 1
-            if zero is None:
-                return self.states[-1].recv > last_cmd + wait
-            return _stamp_s(self.states[-1].msg) >= _stamp_s(self.states[zero].msg) + max(0.05, 5 * period)
-        self.spin_until(zero_then_more, wait + self.timeout)
+            def zero_then_more() -> bool:
+                nonlocal zero, cursor
+                while zero is None and cursor < len(self.states):
+                    if self._effort(self.states[cursor].msg) == 0.0:
+                        zero = cursor
+                    cursor += 1
+                if zero is None:
+                    return self.states[-1].recv > last_cmd + wait
+                return _stamp_s(self.states[zero].msg) + max(0.05, 5 * period) <= _stamp_s(self.states[-1].msg)
+            self.spin_until(zero_then_more, wait + self.timeout)
+            # a zero received before the last command answers an earlier gap in the checker's commands
+            # (it stalled beyond command_timeout while commanding): not this phase's; the phase again
+            if zero is None or self.states[zero].recv >= last_cmd:
+                break
         efforts = [self._effort(st.msg) for st in self.states[i0:]]
         delay = (self.states[zero].recv - last_cmd) if zero is not None else math.inf
         before = [e for e in efforts[:zero - i0 if zero is not None else None] if e is not None]
