@@ -9,7 +9,7 @@ endif
 export ROS_DOMAIN_ID ?= $(shell echo $$(( 101 + $$PPID % 100 )))
 PYTEST_ARGS ?=
 
-.PHONY: help setup demo test lint bench clean
+.PHONY: help setup demo test lint bench figures clean
 
 help:
 	@echo "make setup   create .venv, install the pinned wheels, build ros2_ws (idempotent)"
@@ -17,6 +17,7 @@ help:
 	@echo "make test    run the whole test suite (PYTEST_ARGS=... to pass options to pytest)"
 	@echo "make lint    ruff check over the code (ruff.toml; tests/static/test_lint.py runs the same)"
 	@echo "make bench   run the benchmarks in bench/, results in bench/results/latest.json"
+	@echo "make figures compute the figures of record into bench/results/figures.json, render the docs' tables"
 	@echo "make clean   remove .venv and the ros2_ws build, install and log trees"
 
 setup:
@@ -33,6 +34,9 @@ lint: setup
 
 bench: setup
 	. ./env.sh && python bench/run_all.py
+
+figures: setup
+	. ./env.sh && python bench/figures.py && python bench/figures.py --render
 
 clean:
 	rm -rf .venv ros2_ws/build ros2_ws/install ros2_ws/log

@@ -266,7 +266,7 @@ def tradeoff_rows(lab, points, runs: int, t_min_s: float, workers: int = 2) -> l
     return rows
 
 
-def plot_tradeoff(rows, png: Path, t_min_s: float = 0.6793) -> None:
+def plot_tradeoff(rows, png: Path, t_min_s: float) -> None:
     """Monte Carlo success (Wilson 95 % bars) against the nominal swing-up time."""
     import matplotlib
     matplotlib.use("Agg")
@@ -310,7 +310,7 @@ def plot_tradeoff(rows, png: Path, t_min_s: float = 0.6793) -> None:
     plt.close(fig)
 
 
-def tradeoff(lab, points=None, runs: int = 200, png: Path | None = None, t_min_s: float = 0.6793) -> list:
+def tradeoff(lab, t_min_s: float, points=None, runs: int = 200, png: Path | None = None) -> list:
     """Every point of TRADEOFF_POINTS (tradeoff_rows), and the PNG (plot_tradeoff)."""
     rows = tradeoff_rows(lab, points or TRADEOFF_POINTS, runs, t_min_s)
     for r in rows:
@@ -407,10 +407,10 @@ def run(tables=None) -> dict:
         old = os.environ.get("CARTPEND_CACHE_DIR")
         os.environ["CARTPEND_CACHE_DIR"] = cache
         try:
-            t_min_s = 0.6793           # measured by t_min (N = 60: 0.6791 s, N = 40: 0.6793 s)
-            if "t_min" in tables:
+            # T_min is measured in this run whenever a table needs it: no typed-in value
+            if "t_min" in tables or set(tables) & {"nominal", "tradeoff", "leaderboard"}:
                 out["t_min"] = t_min(lab)
-                t_min_s = out["t_min"][0]["T_min_s"]
+            t_min_s = out["t_min"][0]["T_min_s"] if "t_min" in out else math.nan
             if "nominal" in tables:
                 out["nominal"] = nominal(lab, t_min_s)
             if "random_states" in tables:

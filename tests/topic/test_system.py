@@ -20,6 +20,7 @@ import pytest
 
 from cartpend_control.metrics import time_to_upright
 
+from _support.figures import HELD_BY_TOPIC_TESTS, record
 from _support.topic import lab_flat, parameter_overrides
 
 pytestmark = [pytest.mark.ros, pytest.mark.timeout(600)]   # lockstep: bounded by work, not time
@@ -243,7 +244,8 @@ def test_a_late_controller_gets_the_waiting_state_and_the_same_closed_loop(syste
 @pytest.mark.parametrize("controller", ["trajopt_swingup", "nmpc", "nmpc_rti"])
 def test_swingup_over_topics_is_the_library_closed_loop(system, controller):
     """From hanging at rest the topic loop is the library's closed loop (RK4 + ZOH, the same controller
-    built by the registry) state for state, so it swings up at the library's time, within 2.5 s, and
+    built by the registry) state for state, so it swings up at the library's time (its figure of record,
+    within 0.01 s), within 2.5 s, and
     stays upright within the rail and the force limit; every state is answered once."""
     T = 5.0                  # the 2.5 s bound and the 2 s hold, with 0.5 s to spare
     s = system(controller, [0.0] * 6)
@@ -257,6 +259,9 @@ def test_swingup_over_topics_is_the_library_closed_loop(system, controller):
     tu = time_to_upright(t[: n + 1], x[: n + 1])
     assert math.isfinite(tu), f"{controller}: not upright for 2 s; final error {upright_error(x[-1])[0]:.3f} rad"
     assert tu == time_to_upright(t[: n + 1], x_ref) and tu < 2.5
+    key = f"{controller}.nominal_swingup_s"            # the figure of record, held here
+    assert key in HELD_BY_TOPIC_TESTS
+    assert abs(tu - record(key)["value"]) <= 0.01, f"{key}: {tu} s over topics, recorded {record(key)['value']} s"
     assert np.max(np.abs(x[:, 0])) < float(s.flat["rail_length"]) / 2
     assert np.max(np.abs(effort)) <= float(s.flat["force_limit"]) + 1e-12
     assert s.ctrl_status[-1].phase == "balance"
