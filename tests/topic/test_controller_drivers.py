@@ -7,10 +7,13 @@ publishes positions only, a plant whose commands take effect 10 ms late (the sim
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
-from test_system import system, time_to_upright, upright_error  # noqa: F401 (system: the fixture)
+from cartpend_control.metrics import time_to_upright
+from test_system import system, upright_error  # noqa: F401 (system: the fixture)
 
 pytestmark = [pytest.mark.ros, pytest.mark.timeout(600)]   # lockstep: bounded by work, not time
 
@@ -31,7 +34,7 @@ def test_position_only_driver_at_200_hz_swings_up_and_balances(system):
     t, x, effort = s.arrays()
     assert s.ctrl.counts["estimated"] == s.ctrl.counts["states"] > 1000
     tu = time_to_upright(t, x)
-    assert tu is not None, f"not upright for 2 s; final error {upright_error(x[-1])[0]:.3f} rad"
+    assert math.isfinite(tu), f"not upright for 2 s; final error {upright_error(x[-1])[0]:.3f} rad"
     assert np.max(np.abs(x[:, 0])) < float(s.flat["rail_length"]) / 2
     assert np.max(np.abs(effort)) <= float(s.flat["force_limit"]) + 1e-12
 
@@ -48,10 +51,10 @@ def test_a_known_plant_delay_is_compensated(system, compensate):
     t, x, _ = s.arrays()
     tu = time_to_upright(t, x)
     if compensate:
-        assert tu is not None, f"not upright for 2 s; final error {upright_error(x[-1])[0]:.3f} rad"
+        assert math.isfinite(tu), f"not upright for 2 s; final error {upright_error(x[-1])[0]:.3f} rad"
         assert np.max(np.abs(x[:, 0])) < float(s.flat["rail_length"]) / 2
     else:
-        assert tu is None
+        assert math.isinf(tu)
 
 
 def test_effort_topic_carries_the_force_as_a_float64_multi_array(system):
