@@ -65,12 +65,10 @@ def animate_run(run: Run, out, *, lengths: tuple[float, float], rail_length: flo
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.animation import FuncAnimation, PillowWriter
-    from matplotlib.patches import Rectangle
+    from cartpend_bringup.drawing import RigDrawing, arm_points
 
     out = pathlib.Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    L1, L2 = lengths
-    reach = L1 + L2
     frame_t = np.arange(0.0, run.t[-1] + 1e-9, speed / fps)
     q = np.stack([np.interp(frame_t, run.t, run.x[:, i]) for i in range(3)], axis=1)
     phases = None
@@ -78,31 +76,12 @@ def animate_run(run: Run, out, *, lengths: tuple[float, float], rail_length: flo
         idx = np.clip(np.searchsorted(run.status_t, frame_t, side="right") - 1, 0, len(run.phase) - 1)
         phases = [run.phase[i] for i in idx]
     half = rail_length / 2.0 if rail_length else max(0.5, float(np.max(np.abs(run.x[:, 0]))) + 0.1)
-    cart_w, cart_h = 0.12 * max(reach, 0.4), 0.06 * max(reach, 0.4)
 
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
-    ax.set_aspect("equal")
-    ax.set_xlim(-half - reach * 0.6 - cart_w, half + reach * 0.6 + cart_w)
-    ax.set_ylim(-reach * 1.15, reach * 1.15)
-    ax.axhline(0.0, color="0.3", lw=2, xmin=0, xmax=1, zorder=0)
-    ax.plot([-half, half], [0, 0], color="k", lw=3, zorder=1)
-    for s in (-half, half):
-        ax.plot([s, s], [-cart_h, cart_h], color="k", lw=3)
-    cart = Rectangle((0, 0), cart_w, cart_h, fc="tab:blue", ec="k", zorder=3)
-    ax.add_patch(cart)
-    (arm1,) = ax.plot([], [], lw=3, color="tab:orange", solid_capstyle="round", zorder=4)
-    (arm2,) = ax.plot([], [], lw=3, color="tab:green", solid_capstyle="round", zorder=4)
-    (bob,) = ax.plot([], [], "o", ms=10, color="tab:red", zorder=5)
-    (trace,) = ax.plot([], [], lw=0.6, color="tab:red", alpha=0.4, zorder=2)
-    label = ax.text(0.02, 0.95, "", transform=ax.transAxes, va="top", family="monospace", fontsize=9)
-    ax.set_title(title or "cartpend", fontsize=10)
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
+    rig = RigDrawing(ax, lengths, half, title=title)
     fig.tight_layout()
 
-    elbow = q[:, [0]] * [1, 0] + L1 * np.stack([np.sin(q[:, 1]), -np.cos(q[:, 1])], axis=1)
-    phi = q[:, 1] + q[:, 2]
-    tip = elbow + L2 * np.stack([np.sin(phi), -np.cos(phi)], axis=1)
+    _elbow, tip = arm_points(q, lengths)
     n = len(frame_t)
     tty = sys.stderr.isatty()
     marks = set(range(0, n, 10)) if tty else {n // 4, n // 2, (3 * n) // 4}
@@ -111,20 +90,15 @@ def animate_run(run: Run, out, *, lengths: tuple[float, float], rail_length: flo
     def draw(k):
         first_time = k not in drawn     # FuncAnimation draws frame 0 more than once while setting up
         drawn.add(k)
-        c = q[k, 0]
-        cart.set_xy((c - cart_w / 2, -cart_h / 2))
-        arm1.set_data([c, elbow[k, 0]], [0.0, elbow[k, 1]])
-        arm2.set_data([elbow[k, 0], tip[k, 0]], [elbow[k, 1], tip[k, 1]])
-        bob.set_data([tip[k, 0]], [tip[k, 1]])
         lo = max(0, k - int(fps))
-        trace.set_data(tip[lo:k + 1, 0], tip[lo:k + 1, 1])
-        label.set_text(f"t = {frame_t[k]:5.2f} s" + (f"  {phases[k]}" if phases else ""))
+        artists = rig.update(q[k], trace=tip[lo:k + 1],
+                             text=f"t = {frame_t[k]:5.2f} s" + (f"  {phases[k]}" if phases else ""))
         if progress and first_time and (k == n - 1 or k in marks):
             if tty:
                 print(f"\ranimate: frame {k + 1}/{n}", end="", file=sys.stderr, flush=True)
             else:
                 print(f"animate: frame {k + 1}/{n}", file=sys.stderr, flush=True)
-        return cart, arm1, arm2, bob, trace, label
+        return artists
 
     anim = FuncAnimation(fig, draw, frames=n, blit=True)
     anim.save(out, writer=PillowWriter(fps=fps))
