@@ -14,7 +14,7 @@ import pytest
 
 from cartpend_bringup import cli
 
-COMMANDS = ["simulate", "run", "echo", "record", "plot", "animate", "demo", "check-driver", "presets"]
+COMMANDS = ["simulate", "run", "echo", "record", "plot", "animate", "view", "demo", "check-driver", "presets"]
 
 
 def run_cli(argv):

@@ -7,6 +7,7 @@ Subcommands (``cartpend COMMAND --help`` for each):
   record        record topics into a rosbag2 (MCAP) bag
   plot          plot a bag or CSV run (states, force, energy, phase portraits)
   animate       animated GIF of a bag or CSV run
+  view          live view of the cart and pendulum from the topics (a matplotlib window, or --screenshot)
   demo          the main job: swing-up and balance over ROS topics, bag, plots, summary
   check-driver  conformance check of a running node against the driver contract
   presets       list the preset configuration files
@@ -119,6 +120,8 @@ COMMANDS = {
     "record": (_lazy("cartpend_bringup.record"), "record topics into a rosbag2 (MCAP) bag until Ctrl-C"),
     "plot": (_lazy("cartpend_bringup.plotting"), "plot a bag or CSV: states, force, energy, phase portraits"),
     "animate": (_lazy("cartpend_bringup.animate"), "animated GIF of the cart and pendulum of a bag or CSV"),
+    "view": (_lazy("cartpend_bringup.view"),
+             "live view of the cart and pendulum from joint_states (window, or --screenshot FILE.png)"),
     "demo": (_lazy("cartpend_bringup.demo"), "the main job: swing-up and balance over ROS topics, bag, plots"),
     "check-driver": (_lazy("cartpend_bringup.check_driver"),
                      "check a running simulator or cart driver against the driver contract"),
