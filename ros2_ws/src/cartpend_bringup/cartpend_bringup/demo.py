@@ -12,6 +12,8 @@
    swing-up through ``controller/select``: the bag holds the whole swing-up from its first command.
 4. After ``--duration`` s of sim time from the switch, closes the bag, then stops the nodes
    (SIGINT, then SIGTERM, then SIGKILL, each with a timeout): no process is left running.
+   With ``--view``, ``cartpend view`` runs beside it as a process of its own (started with the simulator,
+   stopped with the nodes); without a display one line says so and the demo goes on without it.
 5. Reads the bag back (rosbags), writes ``OUT/plots.png`` (the six states, force, energy, phase,
    phase portraits), ``OUT/demo.gif`` (animation) and ``OUT/summary.json``, and prints the summary.
 """
@@ -24,6 +26,7 @@ import os
 import pathlib
 import signal
 import subprocess
+import sys
 import time
 
 from cartpend_bringup import presets
@@ -254,6 +257,19 @@ def realtime_priority(choice: str) -> int:
     return 0
 
 
+def start_view(params_file: pathlib.Path, env: dict, out: pathlib.Path) -> subprocess.Popen | None:
+    """``cartpend view`` beside the run (its log in ``OUT/view.log``), or None (with one line) if there is no
+    display to open it on."""
+    from cartpend_bringup.view import has_display
+
+    if not has_display():
+        log("demo: --view: no display (DISPLAY and WAYLAND_DISPLAY are not set); going on without the view")
+        return None
+    cmd = [sys.executable, "-m", "cartpend_bringup.view", "--params-file", str(params_file)]
+    log(f"demo: live view in a window of its own (log: {out / 'view.log'})")
+    return start(cmd, env, out / "view.log")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="cartpend demo",
@@ -282,6 +298,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "grants it: root, CAP_SYS_NICE or an RLIMIT_RTPRIO, else 0), 0 (normal scheduling) or "
                         "1..99 (default auto)")
     p.add_argument("--no-gif", action="store_true", help="skip the animation")
+    p.add_argument("--view", action="store_true",
+                   help="open 'cartpend view' (a live window) beside the run; without a display: one line, no view")
     return p
 
 
@@ -345,6 +363,7 @@ def main(argv: list[str]) -> int:
     executor = make_executor()
     executor.add_node(node)
     procs: dict[str, subprocess.Popen] = {}
+    viewer = None                 # the live view: not in procs, closing its window does not end the demo
     rec = mon = None
     failure = None
     # sim_time: lockstep paced to the wall clock at most (/clock published, both nodes on sim time, the
@@ -380,6 +399,8 @@ def main(argv: list[str]) -> int:
                                    env, out / "simulator.log")
         spin_until(lambda: mon.first_state is not None, args.startup_timeout, "waiting for joint_states")
         log(f"demo: simulator up ({time.monotonic() - wall0:.1f} s)")
+        if args.view:
+            viewer = start_view(params_file, env, out)
         procs["controller"] = start(node_command("cartpend_control", "controller") + common +
                                     ["-p", f"controller:={HOLD}", "-p", f"preload:=[{controller}]"] + lockstep + rt,
                                     env, out / "controller.log")
@@ -440,6 +461,8 @@ def main(argv: list[str]) -> int:
                 if rec.total() == before:
                     break
             rec.close()
+        if viewer is not None:
+            log("demo: " + stop(viewer, "view"))
         for name in ("controller", "simulator"):
             if name in procs:
                 log("demo: " + stop(procs[name], name))
