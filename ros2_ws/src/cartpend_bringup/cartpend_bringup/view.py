@@ -204,7 +204,7 @@ class Renderer:
         return g.rail_half / g.force_limit if g.force_limit > 0 else g.rail_half / 40.0
 
     def _on_draw(self, _event) -> None:     # a full draw (the first, a resize): new background
-        self._background = self.canvas.copy_from_bbox(self.fig.bbox)
+        self._background = self.canvas.copy_from_bbox(self.ax.bbox)
         self._labelled = None
 
     def _draw_label(self, text: str, force: bool) -> None:
@@ -218,7 +218,7 @@ class Renderer:
         self.canvas.restore_region(self._background)
         self.rig.label.set_text(text)
         self.ax.draw_artist(self.rig.label)
-        self._labelled = self.canvas.copy_from_bbox(self.fig.bbox)
+        self._labelled = self.canvas.copy_from_bbox(self.ax.bbox)
         self._label = (text, now)
 
     def _full_draw(self) -> None:
@@ -256,8 +256,7 @@ class Renderer:
                 if artist is not self.rig.label:
                     self.ax.draw_artist(artist)
         if self.window:
-            self.canvas.blit(self.fig.bbox)
-            self.canvas.flush_events()
+            self.canvas.blit(self.ax.bbox)      # the axes only: every moving artist is inside them
         self.frames += 1
         self.drawn = state
         return True
@@ -316,10 +315,18 @@ def _check_args(parser, args) -> None:
         parser.error("--screenshot and --headless exclude each other")
 
 
+#: set by SIGINT / SIGTERM: the view ends at the next frame (counters printed, a clean exit)
+STOP = threading.Event()
+
+
+def _on_stop_signal(_signum, _frame) -> None:
+    STOP.set()
+
+
 def _wait(predicate, timeout: float, step: float = 0.01) -> bool:
     end = time.monotonic() + timeout
     while not predicate():
-        if time.monotonic() > end:
+        if time.monotonic() > end or STOP.is_set():
             return False
         time.sleep(step)
     return True
@@ -339,24 +346,31 @@ def run_view(args, model: ViewModel, node: ViewNode, window: bool) -> dict:
     due = started
     described = node.described.is_set()
     first = None                  # (time, frames before) of the first frame with a state: fps from there
+    if window:
+        import matplotlib.pyplot as plt
     try:
-        while time.monotonic() < end:
-            if window:
-                import matplotlib.pyplot as plt
-                if not plt.fignum_exists(renderer.fig.number):
-                    break
+        while time.monotonic() < end and not STOP.is_set():
+            if window and not plt.fignum_exists(renderer.fig.number):
+                break                           # the window was closed
             if not described and (node.described.is_set() or time.monotonic() - started > args.description_timeout):
                 described = True
                 if not node.described.is_set():
                     log(f"view: no robot_description within {args.description_timeout:g} s: drawing "
                         f"{model.geometry.source}'s geometry")
-            if renderer.frame() and first is None:
-                first = (time.monotonic(), renderer.frames - 1)
+            try:
+                if renderer.frame() and first is None:
+                    first = (time.monotonic(), renderer.frames - 1)
+                if window:
+                    # the window's events, all that are pending, without waiting: Tk's own event loop
+                    # (start_event_loop) sleeps in 20 ms steps, which held the window to 20 fps
+                    renderer.canvas.flush_events()
+            except Exception:  # noqa: BLE001 - the window closed under a frame: the end, not an error
+                if window and not plt.fignum_exists(renderer.fig.number):
+                    break
+                raise
             due = max(due + period, time.monotonic()) if period else time.monotonic()
             wait = due - time.monotonic()
-            if window:
-                renderer.canvas.start_event_loop(max(wait, 0.001))
-            elif wait > 0:
+            if wait > 0:
                 time.sleep(wait)
     except KeyboardInterrupt:
         pass
@@ -371,7 +385,8 @@ def run_view(args, model: ViewModel, node: ViewNode, window: bool) -> dict:
 
 def screenshot(args, model: ViewModel, node: ViewNode) -> int:
     if not _wait(lambda: model.states.newest is not None, args.timeout):
-        log(f"cartpend view: no joint_states within {args.timeout:g} s; nothing to draw")
+        log("cartpend view: interrupted" if STOP.is_set() else
+            f"cartpend view: no joint_states within {args.timeout:g} s; nothing to draw")
         return 1
     if not _wait(node.described.is_set, args.description_timeout):
         log(f"view: no robot_description within {args.description_timeout:g} s: drawing "
@@ -426,9 +441,9 @@ def main(argv: list[str]) -> int:
 
     from rclpy.signals import SignalHandlerOptions
 
-    def on_term(_signum, _frame):   # SIGTERM ends the view as Ctrl-C does: counters printed, clean exit
-        raise KeyboardInterrupt
-    signal.signal(signal.SIGTERM, on_term)
+    STOP.clear()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, _on_stop_signal)
     context = rclpy.context.Context()
     rclpy.init(args=["cartpend_view", *ros_args], context=context, signal_handler_options=SignalHandlerOptions.NO)
     model = node = spinner = None
