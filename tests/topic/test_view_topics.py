@@ -66,15 +66,15 @@ def test_screenshot_of_a_published_state(ros_context, tmp_path):
     model = ViewModel(Geometry(0.3, 0.25, 0.5, 40.0, "the lab preset"))
     view = ViewNode(ros_context.context, model)
     ros_context.adopt(view.node)
+    ros_context.adopt(view.streams)
     ex = ros_context.make_executor(pub_node, view.node)
     assert ros_context.spin_until(ex, lambda: model.geometry_version == 1)
     assert model.geometry.lengths == (0.35, 0.2)
 
     shots = []
     for k, q in enumerate(([0.1, 2.0, 0.5], [-0.2, -1.0, -0.8])):
-        assert ros_context.spin_until(ex, lambda: (pub_js.publish(_state(q, k)) or
-                                                   (model.states.newest is not None and
-                                                    model.states.newest.q == tuple(q))))
+        assert ros_context.spin_until(ex, lambda: (pub_js.publish(_state(q, k)) or view.poll() >= 0) and
+                                      model.states.newest is not None and model.states.newest.q == tuple(q))
         renderer = Renderer(model)
         renderer.frame(force=True)
         path = tmp_path / f"view{k}.png"
@@ -89,6 +89,34 @@ def test_screenshot_of_a_published_state(ros_context, tmp_path):
     (png1, e1, b1), (png2, _e2, _b2) = shots
     assert e1 != _e2 and b1 != _b2
     assert not _is(png2, b1, "bob") and not _is(png2, e1, "arm2")        # the arms moved away from there
+
+
+def test_a_burst_of_states_leaves_one_to_draw(ros_context):
+    """500 states published before the view looks (a 500 Hz second between two frames): the view takes
+    the newest, and its reader held no more than that one (keep last 1: nothing queues)."""
+    from sensor_msgs.msg import JointState
+
+    pub_node = ros_context.make_node("fake_sim")
+    pub = pub_node.create_publisher(JointState, "joint_states", 10)
+    model = ViewModel(Geometry(0.3, 0.25, 0.5, 40.0, "test"))
+    view = ViewNode(ros_context.context, model)
+    ros_context.adopt(view.node)
+    ros_context.adopt(view.streams)
+    ex = ros_context.make_executor(pub_node, view.node)
+    # matched first: one state goes through
+    assert ros_context.spin_until(ex, lambda: pub.publish(_state([0.0, 0.0, 0.0], 0)) or view.poll() > 0)
+    taken_before = model.states.received
+    burst = 500
+    for k in range(1, burst + 1):
+        pub.publish(_state([0.001 * k, 0.0, 0.0], k))
+    takes = []
+    assert ros_context.spin_until(ex, lambda: takes.append(view.poll()) or
+                                  (model.states.newest is not None and model.states.newest.q[0] == 0.5))
+    taken = model.states.received - taken_before
+    assert 1 <= taken <= 4 and max(takes) <= 1, (taken, takes)     # one per poll, the newest; the rest dropped
+    renderer = Renderer(model)
+    assert renderer.frame() and renderer.drawn.q[0] == 0.5
+    assert view.poll() == 0 and not renderer.frame()                # nothing left behind
 
 
 def test_view_screenshot_process_falls_back_to_the_preset(multiproc_env, probe_context, tmp_path):

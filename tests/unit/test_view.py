@@ -182,3 +182,23 @@ def test_swingup_clock():
     clock.select("lqr_hanging")             # a new controller: a new clock
     clock.state(7.0, (0.0, 0.0, 0.0))
     assert clock.result is None and clock.t0 == 7.0
+
+
+def test_rviz_config_shows_the_urdf_from_the_topic_and_tf():
+    """The docker route's RViz config: RobotModel from the latched /robot_description, TF, fixed frame
+    world (a link of the URDF)."""
+    import pathlib
+    import xml.etree.ElementTree as ET
+
+    import yaml
+    path = (pathlib.Path(__file__).resolve().parents[2] / "ros2_ws/src/cartpend_bringup/rviz/cartpend.rviz")
+    cfg = yaml.safe_load(path.read_text())
+    manager = cfg["Visualization Manager"]
+    displays = {d["Class"]: d for d in manager["Displays"]}
+    model = displays["rviz_default_plugins/RobotModel"]
+    assert model["Description Source"] == "Topic"
+    assert model["Description Topic"]["Value"] == "/robot_description"
+    assert model["Description Topic"]["Durability Policy"] == "Transient Local"
+    assert displays["rviz_default_plugins/TF"]["Enabled"] is True
+    links = {link.get("name") for link in ET.fromstring(robot_description(lab_plant(), 1.0, 40.0)).iter("link")}
+    assert manager["Global Options"]["Fixed Frame"] in links

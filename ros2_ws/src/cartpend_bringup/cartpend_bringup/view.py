@@ -3,17 +3,19 @@
 Subscribes (names relative, so ``--ros-args -r __ns:=/rig1`` moves them; docs/interfaces.md):
 
 * ``joint_states`` best effort, keep last 1 (the newest state, never a backlog; a subscription like the
-  controller's, so it never holds the publisher back), taken as CDR bytes (``cartpend_ros.cdr``);
+  realtime controller's, so it never holds the publisher back), as CDR bytes (``cartpend_ros.cdr``);
 * ``robot_description`` reliable, transient local (the latched URDF): arm lengths and rail.  If none
   arrives within ``--description-timeout`` s, one log line, and the preset's plant parameters;
-* ``force_command`` and ``controller/status`` best effort, keep last 1: the commanded force (shown when
-  the state carries no effort), the controller, its phase, and the swing-up clock.
+* ``force_command`` best effort, keep last 1 (the commanded force, shown when the state carries no
+  effort) and ``controller/status`` (the controller, its phase, and the swing-up clock).
 
-The subscriptions run on an rclpy executor in a thread of their own and only store the newest sample
-(:mod:`cartpend_bringup.view_model`); the main thread draws a frame ``--fps`` times a second with the newest
-state, blitting (only the moving artists are redrawn over a saved background), the drawing itself that of
-``cartpend animate`` (:mod:`cartpend_bringup.drawing`).  The process lowers its own scheduling priority
-(``--nice``, default 10) so that on a busy machine the nodes of the loop go first.
+``robot_description`` and ``controller/status`` are taken by callbacks on an rclpy executor in a thread
+of its own; the two streams are not: before each frame the main thread takes the one sample their
+keep-last-1 readers hold, the newest (:meth:`ViewNode.poll`), so no Python runs per arriving state.  The
+main thread draws ``--fps`` frames a second by blitting (only the moving artists are redrawn over a saved
+background), with the drawing of ``cartpend animate`` (:mod:`cartpend_bringup.drawing`).  The process
+lowers its own scheduling priority (``--nice``, default 10) so that on a busy machine the nodes of the
+loop go first.
 
 ``--screenshot FILE`` renders one frame of the newest state to a PNG (Agg, no display needed) and exits;
 ``--headless`` draws the frames off screen (Agg) as the window would (benchmarks); ``--duration S`` ends
@@ -85,7 +87,15 @@ def fallback_geometry(preset: str | None, params_file: str | None) -> Geometry:
 
 
 class ViewNode:
-    """The viewer's node on ``context``: the subscriptions that feed ``model`` (:class:`ViewModel`)."""
+    """The viewer's subscriptions on ``context``, feeding ``model`` (:class:`ViewModel`).
+
+    Two nodes.  ``node`` (spun by :class:`Spinner`, callbacks on the executor's thread) has the
+    low-rate topics: ``robot_description`` and ``controller/status``.  ``streams`` is never spun: its
+    ``joint_states`` and ``force_command`` subscriptions (best effort, keep last 1) are read by
+    :meth:`poll`, which the drawing thread calls before each frame and which takes the one sample each
+    reader holds, the newest: the middleware overwrites the rest, and no Python runs per arriving
+    sample.  A callback per state (500 Hz) cost the view a quarter of a core at one frame a second,
+    measured beside the simulator at load 4.5; the loop's nodes felt it on the 2 cores."""
 
     def __init__(self, context, model: ViewModel, name: str = "cartpend_view"):
         import rclpy.node
@@ -94,27 +104,13 @@ class ViewNode:
         from sensor_msgs.msg import JointState
         from std_msgs.msg import String
 
-        from cartpend_ros import cdr
-        from cartpend_ros.subscriptions import decode_sample, subscribe_draining
-
         self.model = model
         self.node = rclpy.node.Node(name, context=context)
+        self.streams = rclpy.node.Node(name + "_streams", context=context)
         self.described = threading.Event()
         newest = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        fields = lambda m: (m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec,  # noqa: E731
-                            tuple(m.name), tuple(m.position), tuple(m.velocity), tuple(m.effort), "")
-
-        def on_state(data) -> None:
-            try:
-                stamp, names, position, _velocity, effort, _frame = decode_sample(
-                    data, cdr.decode_joint_state, JointState, fields)
-            except ValueError as exc:
-                model.rejected += 1
-                model.log("state", "warn", f"view: ignoring a joint_states message: {exc}")
-                return
-            model.on_state_fields(stamp, names, position, effort)
 
         def on_description(msg) -> None:
             if model.on_description(msg.data):
@@ -123,16 +119,65 @@ class ViewNode:
                     f"L2 = {g.link2_length:g} m, rail +-{g.rail_half:g} m")
             self.described.set()
 
+        self._types = (JointState, ForceCommand)
         self.subscriptions = [
-            subscribe_draining(self.node, JointState, "joint_states", on_state, newest),
             self.node.create_subscription(String, "robot_description", on_description, latched),
-            self.node.create_subscription(ForceCommand, "force_command", lambda m: model.on_force(m.force), newest),
             self.node.create_subscription(ControllerStatus, "controller/status",
                                           lambda m: model.on_status(m.controller, m.phase), newest),
         ]
+        self._state_sub = self.streams.create_subscription(JointState, "joint_states", _never, newest, raw=True)
+        self._force_sub = self.streams.create_subscription(ForceCommand, "force_command", _never, newest,
+                                                           raw=True)
+
+    @staticmethod
+    def _take(sub, msg_type, limit: int = 4) -> list:
+        out = []
+        with sub.handle:
+            for _ in range(limit):          # keep last 1: one sample at most, unless it came meanwhile
+                taken = sub.handle.take_message(msg_type, True)
+                if taken is None:
+                    break
+                out.append(taken[0])
+        return out
+
+    def poll(self) -> int:
+        """Take the newest ``joint_states`` and ``force_command`` samples into the model (the drawing
+        thread, before a frame); returns the states taken."""
+        from cartpend_ros import cdr
+        from cartpend_ros.subscriptions import decode_sample
+
+        model = self.model
+        JointState, ForceCommand = self._types
+        for data in self._take(self._force_sub, ForceCommand):
+            try:
+                model.on_force(decode_sample(data, cdr.decode_force_command, ForceCommand,
+                                             lambda m: (0, m.force, ""))[1])
+            except ValueError as exc:
+                model.log("force", "warn", f"view: ignoring a force_command message: {exc}")
+        states = self._take(self._state_sub, JointState)
+        for data in states:
+            try:
+                stamp, names, position, _velocity, effort, _frame = decode_sample(
+                    data, cdr.decode_joint_state, JointState, _state_fields)
+            except ValueError as exc:
+                model.rejected += 1
+                model.log("state", "warn", f"view: ignoring a joint_states message: {exc}")
+                continue
+            model.on_state_fields(stamp, names, position, effort)
+        return len(states)
 
     def destroy(self) -> None:
+        self.streams.destroy_node()
         self.node.destroy_node()
+
+
+def _never(_msg) -> None:          # the streams node is never spun: its subscriptions are polled
+    pass
+
+
+def _state_fields(m):
+    return (m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec, tuple(m.name), tuple(m.position),
+            tuple(m.velocity), tuple(m.effort), "")
 
 
 class Spinner:
@@ -339,6 +384,7 @@ def run_view(args, model: ViewModel, node: ViewNode, window: bool) -> dict:
     if window:
         import matplotlib.pyplot as plt
         plt.show(block=False)
+    node.poll()
     renderer.frame(force=True)
     started = time.monotonic()
     end = started + args.duration if args.duration else math.inf
@@ -358,6 +404,7 @@ def run_view(args, model: ViewModel, node: ViewNode, window: bool) -> dict:
                     log(f"view: no robot_description within {args.description_timeout:g} s: drawing "
                         f"{model.geometry.source}'s geometry")
             try:
+                node.poll()
                 if renderer.frame() and first is None:
                     first = (time.monotonic(), renderer.frames - 1)
                 if window:
@@ -384,7 +431,7 @@ def run_view(args, model: ViewModel, node: ViewNode, window: bool) -> dict:
 
 
 def screenshot(args, model: ViewModel, node: ViewNode) -> int:
-    if not _wait(lambda: model.states.newest is not None, args.timeout):
+    if not _wait(lambda: node.poll() >= 0 and model.states.newest is not None, args.timeout):
         log("cartpend view: interrupted" if STOP.is_set() else
             f"cartpend view: no joint_states within {args.timeout:g} s; nothing to draw")
         return 1
