@@ -41,7 +41,7 @@ __all__ = ["Renderer", "ViewNode", "fallback_geometry", "gui_backend", "has_disp
 #: GUI backends tried, in order, for the window
 GUI_BACKENDS = ("TkAgg", "QtAgg", "GTK3Agg")
 #: s between two renderings of the label (time, force, phase): text is most of a frame's cost
-LABEL_PERIOD_S = 0.2
+LABEL_PERIOD_S = 0.5
 
 
 def log(text: str) -> None:
@@ -255,7 +255,8 @@ class Renderer:
     def _draw_label(self, text: str, force: bool) -> None:
         """The label onto the background, at most :data:`LABEL_PERIOD_S` apart: text is most of the cost
         of a frame (glyph layout and rendering: 46 ms a frame with the label drawn in every frame, 3.6 ms
-        with it drawn 5 times a second, measured in one process at load 5.4 on the 2 cores)."""
+        with it drawn 5 times a second, measured in one process at load 5.4 on the 2 cores; a profile of
+        the view beside the simulator still gave the label 7 % of a core at 5 a second, so 2 now)."""
         now = time.monotonic()
         old, when = self._label
         if self._labelled is not None and (text == old or (now - when < LABEL_PERIOD_S and not force)):
