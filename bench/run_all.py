@@ -4,6 +4,8 @@
 A benchmark module exposes ``run() -> dict``. The dict is stored under the module's name in the JSON;
 a value that is a list of dicts with the same keys (rows) is printed as a table, anything else as
 ``key: value``. ``python bench/run_all.py NAME ...`` runs only the named modules (``bench_`` optional).
+Every ``bench/bench_*.py`` is found by its name (bench_view: the live view's frames per second and the
+loop's latency with it open; docs/cli.md).
 """
 from __future__ import annotations
 
