@@ -72,11 +72,14 @@ import numpy as np
 from numba import njit
 
 from cartpend_sim.model import fast
+from cartpend_sim.model.jit_cache import ensure_writable
 from cartpend_sim.model.params import PlantParams
 
 from ..base import Controller, Param
 from ..design.energy import arm_terms, pendulum_energy, upright_energy
 from ..design.roa import estimate_roa_level, simulate_batch
+
+ensure_writable(__file__)     # numba's cache: usable, or one line (jit_cache)
 
 __all__ = ["EnergySwingup", "estimate_catch_level", "lqr_rollout", "BALANCED_ANGLE", "PREDICT_ANGLE",
            "PREDICT_RATE"]

@@ -45,10 +45,13 @@ import numpy as np
 from numba import njit
 
 from cartpend_sim.model import fast
+from cartpend_sim.model.jit_cache import ensure_writable
 from cartpend_sim.model.params import PlantParams
 
 from ..base import Param, parse_params
 from .predict import MAX_SCHEDULE, MAX_STEPS, Predictor, flow6, flow_into
+
+ensure_writable(__file__)     # numba's cache: usable, or one line (jit_cache)
 
 __all__ = ["StateEstimator", "StampError", "ESTIMATOR_PARAMS", "warm_up"]
 

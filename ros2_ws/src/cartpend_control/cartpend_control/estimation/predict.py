@@ -35,7 +35,10 @@ import numpy as np
 from numba import njit
 
 from cartpend_sim.model import fast
+from cartpend_sim.model.jit_cache import ensure_writable
 from cartpend_sim.model.params import PlantParams
+
+ensure_writable(__file__)     # numba's cache: usable, or one line (jit_cache)
 
 __all__ = ["Predictor", "predict_state", "DEFAULT_MAX_STEP", "MAX_SCHEDULE", "MAX_STEPS", "flow6", "flow_into"]
 

@@ -2,8 +2,11 @@ r"""CasADi Functions as compiled C, and zero-copy calls of them on numpy arrays.
 
 * :func:`compile_function`: a Function generated as C, compiled with the system C compiler
   (``$CC``, ``cc`` or ``gcc``; ``-O2``) once and loaded as a CasADi ``external``; the shared object
-  is cached under ``cache_dir()/nmpc_rti`` keyed by a SHA-256 of the generated source, so that a
-  changed plant, horizon or formulation compiles anew.  Used by ``nmpc_rti``'s preparation and by
+  is cached under ``cache_dir()/nmpc_rti`` keyed by a SHA-256 of the generated source and of the
+  compiler (its path and ``--version``), so that a changed plant, horizon, formulation or compiler
+  compiles anew.  A cached object that does not load (corrupted, truncated) is compiled again; a
+  cache directory that cannot be written compiles into a temporary one: one line on stderr each
+  (:func:`cartpend_control.numerics.cache.note`), never an exception.  Used by ``nmpc_rti``'s preparation and by
   the identification's window.
 * :class:`Buffered`: a Function called through its zero-copy buffer, bound once to numpy arrays
   (one per argument and result, column-major, :func:`fzeros`): a call costs microseconds instead of
@@ -13,6 +16,7 @@ No rclpy.
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
 import shutil
@@ -24,9 +28,9 @@ import numpy as np
 
 from cartpend_sim.schema import ParameterError
 
-from .cache import cache_dir
+from .cache import cache_dir, note
 
-__all__ = ["CODE_VERSION", "Buffered", "c_compiler", "compile_function", "fzeros"]
+__all__ = ["CODE_VERSION", "Buffered", "c_compiler", "compiler_identity", "compile_function", "fzeros"]
 
 #: bump when the generated code changes for reasons the source hash does not see
 CODE_VERSION = "nmpc_rti/2"
@@ -40,9 +44,51 @@ def c_compiler() -> str | None:
     return None
 
 
+@functools.lru_cache(maxsize=8)
+def compiler_identity(cc: str) -> str:
+    """What identifies the compiler ``cc`` in a cache key: its real path and the first line of its
+    ``--version`` (empty if it does not answer)."""
+    try:
+        proc = subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=30)
+        first = (proc.stdout or proc.stderr).strip().splitlines()
+        version = first[0] if first else ""
+    except (OSError, subprocess.SubprocessError):
+        version = ""
+    return f"{os.path.realpath(cc)} {version}"
+
+
+def _compile(cc: str, source: str, name: str, folder: Path, so: Path, label: str) -> None:
+    """Compile ``source`` into ``so`` (atomically, through a temporary directory in ``folder``)."""
+    with tempfile.TemporaryDirectory(dir=folder) as tmp:
+        c_file = Path(tmp) / f"{name}.c"
+        c_file.write_text(source)
+        out = Path(tmp) / "out.so"
+        proc = subprocess.run([cc, "-O2", "-fPIC", "-shared", "-o", str(out), str(c_file), "-lm"],
+                              capture_output=True, text=True)
+        if proc.returncode != 0:
+            raise ParameterError(f"{label}.compiled: the C compiler {cc} failed on the generated "
+                                 f"code: {proc.stderr.strip()[:300]}; set {label}.compiled: false")
+        os.replace(out, so)
+
+
+def _writable_folder(folder: Path) -> Path:
+    """``folder`` if a file can be made in it, else a temporary directory (one line says so)."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+        return folder
+    except OSError as exc:
+        tmp = Path(tempfile.mkdtemp(prefix="cartpend-code-"))
+        note(f"cannot write {folder} ({exc.strerror or exc}): compiling into {tmp} for this process "
+             "(set CARTPEND_CACHE_DIR to a writable directory)")
+        return tmp
+
+
 def compile_function(fn, label: str):
     """``fn`` (a casadi.Function) as C, compiled (-O2) and loaded as a CasADi ``external``; the shared
-    object is cached under ``cache_dir()/nmpc_rti`` by the SHA-256 of the source.
+    object is cached under ``cache_dir()/nmpc_rti`` by the SHA-256 of the source and the compiler
+    (module doc: an unusable cache is rebuilt or bypassed with one line).
 
     ``label``: the parameter prefix whose ``compiled`` setting asked for it (named in the errors).
 
@@ -61,21 +107,18 @@ def compile_function(fn, label: str):
     cg = ca.CodeGenerator(fn.name(), {"with_header": False})
     cg.add(fn)
     source = cg.dump()
-    key = hashlib.sha256((CODE_VERSION + "\n" + source).encode()).hexdigest()[:24]
+    key = hashlib.sha256((CODE_VERSION + "\n" + compiler_identity(cc) + "\n" + source).encode()).hexdigest()[:24]
     folder = cache_dir() / "nmpc_rti"
     so = folder / f"{fn.name()}_{key}.so"
-    if not so.exists():
-        folder.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryDirectory(dir=folder) as tmp:
-            c_file = Path(tmp) / f"{fn.name()}.c"
-            c_file.write_text(source)
-            out = Path(tmp) / "out.so"
-            proc = subprocess.run([cc, "-O2", "-fPIC", "-shared", "-o", str(out), str(c_file), "-lm"],
-                                  capture_output=True, text=True)
-            if proc.returncode != 0:
-                raise ParameterError(f"{label}.compiled: the C compiler {cc} failed on the generated "
-                                     f"code: {proc.stderr.strip()[:300]}; set {label}.compiled: false")
-            os.replace(out, so)
+    if so.exists():
+        try:
+            return ca.external(fn.name(), str(so))
+        except RuntimeError as exc:
+            why = str(exc).strip().splitlines()[-1][:120] if str(exc).strip() else type(exc).__name__
+            note(f"{so} does not load ({why}): compiling it again")
+    folder = _writable_folder(folder)
+    so = folder / so.name
+    _compile(cc, source, fn.name(), folder, so, label)
     return ca.external(fn.name(), str(so))
 
 

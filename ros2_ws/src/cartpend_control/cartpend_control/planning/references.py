@@ -25,7 +25,7 @@ import numpy as np
 from cartpend_sim.model.params import PlantParams
 
 from ..design.tvlqr import TVLQRPlan, design_tvlqr
-from ..numerics.cache import cache_dir, cache_key, load_arrays, save_arrays
+from ..numerics.cache import cache_dir, cache_key, load_arrays, save_arrays, source_digest
 from .collocation import solve_swingup
 from .mintime import MinTimePlanner, upright_ends
 from .plan import Reference, SwingupSolution, TrajectoryOptimizationError
@@ -33,10 +33,16 @@ from .plan import Reference, SwingupSolution, TrajectoryOptimizationError
 __all__ = ["TRAJOPT_CODE", "REPLAN_CODE", "TRAJOPT_SOLVE_SETTINGS", "REST_PLAN_SETTINGS",
            "trajopt_reference", "Replanner", "load_solution", "store_solution"]
 
-#: bump when trajopt_swingup's formulation changes: part of its cache key
-TRAJOPT_CODE = "trajopt_swingup/1"
+#: the modules whose code shapes a solved plan (the model's equations, the CasADi model, the plan's
+#: data and the solvers): their source is part of the cache keys, so an edit of any re-solves
+_PLAN_SOURCES = ("cartpend_sim.model.equations", "cartpend_sim.model.params", "cartpend_sim.integrate.stepper",
+                 "cartpend_control.numerics.casadi_model", "cartpend_control.planning.plan")
+#: trajopt_swingup's part of its cache key: a version (bump it when the formulation changes in a way
+#: the sources do not show, a solver's version say) and the digest of the code that solves it
+TRAJOPT_CODE = "trajopt_swingup/1 " + source_digest(*_PLAN_SOURCES, "cartpend_control.planning.collocation")
 #: the same for replan_swingup's rest plan
-REPLAN_CODE = "replan_swingup/2"
+REPLAN_CODE = "replan_swingup/2 " + source_digest(*_PLAN_SOURCES, "cartpend_control.planning.mintime",
+                                                  "cartpend_control.planning.references")
 #: the trajopt_swingup settings its solved trajectory depends on (the cache key); the others
 #: (weights, fault threshold, recovery) only change the TVLQR or the controller
 TRAJOPT_SOLVE_SETTINGS = ("horizon", "intervals", "objective", "force_fraction", "rail_margin",

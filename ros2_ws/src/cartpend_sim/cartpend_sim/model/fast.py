@@ -52,6 +52,9 @@ from numba.extending import register_jitable
 
 from . import equations as eq
 from .params import PlantParams
+from .jit_cache import ensure_writable
+
+ensure_writable(__file__)     # numba's cache: usable, or one line (jit_cache)
 
 __all__ = [
     "PACKED_SIZE",
