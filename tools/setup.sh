@@ -5,7 +5,11 @@
 #  3. repairs the wheels' CMake include paths (tools/fix_wheel_cmake.py)
 #  4. colcon-builds ros2_ws (--symlink-install: Python edits under ros2_ws/src are live)
 #  5. smoke-checks: a generated message imports and rclpy initialises
-# Idempotent: steps 2-5 are skipped when stamp files in .venv/.cartpend/ match the hashes of their inputs.
+#  6. builds the caches the nodes, the demo and the presets' default controllers need (numba's compiled
+#     kernels, the solved plans, the compiled MPC code: python -m cartpend_bringup.warm), then checks in a
+#     fresh process that everything loads from them
+# Idempotent: steps 2-6 are skipped when stamp files in .venv/.cartpend/ match the hashes of their inputs
+# (step 6: every source file of ros2_ws/src, the build, and the names in the cache directory).
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
@@ -121,5 +125,29 @@ print(\"setup: smoke check ok:\", ForceCommand().force)"' _ "$ROOT"; then
         die "smoke check failed: the workspace built but its messages or rclpy do not load"
     fi
     echo "$BUILD_KEY" > "$STAMPS/smoke"
+fi
+# ---- 6. caches: first-run work done here, not in the first `make demo` --------------------------------
+CACHE_DIR="${CARTPEND_CACHE_DIR:-$HOME/.cache/cartpend}"
+all_src_hash() {
+    local files
+    files=$(cd "$WS" && find src -type f -name '*.py' ! -path '*/__pycache__/*' | LC_ALL=C sort)
+    (cd "$WS" && hash_files $files)
+}
+cache_listing() { (ls -1 "$CACHE_DIR" "$CACHE_DIR/nmpc_rti" 2>/dev/null || true) | sha256sum | cut -d' ' -f1; }
+CACHE_KEY="$(all_src_hash) $BUILD_KEY $CACHE_DIR"
+if ! stamp_ok caches "$CACHE_KEY $(cache_listing)"; then
+    CACHELOG="$STAMPS/caches.log"
+    say "building the caches: compiled kernels, the presets' plans, compiled MPC code (log: $CACHELOG)"
+    if ! bash -c '. "$1/env.sh" && cd / && python -m cartpend_bringup.warm' _ "$ROOT" >"$CACHELOG" 2>&1; then
+        tail -n 20 "$CACHELOG" >&2
+        die "building the caches failed (full log: $CACHELOG)"
+    fi
+    say "cache check: a fresh process loads every plan, kernel and compiled code from the caches"
+    if ! bash -c '. "$1/env.sh" && cd / && python -m cartpend_bringup.warm --check' _ "$ROOT" >>"$CACHELOG" 2>&1; then
+        tail -n 20 "$CACHELOG" >&2
+        die "cache check failed: the caches were built but do not load (full log: $CACHELOG)"
+    fi
+    grep '^warm: ' "$CACHELOG" | grep -v ERROR | tail -n 1 | sed 's/^/setup: /'
+    echo "$CACHE_KEY $(cache_listing)" > "$STAMPS/caches"
 fi
 say "up to date (. ./env.sh to use it)"
