@@ -332,3 +332,18 @@ def test_invalid_parameters_one_line_and_exit_2(multiproc_env, args, expected):
     err = [line for line in p.stderr.splitlines() if line.strip()]
     assert len(err) == 1 and expected in err[0], p.stderr
     assert "Traceback" not in p.stderr + p.stdout
+
+
+def test_realtime_start_up_holds_zero_while_a_slow_controller_builds_then_switches_to_it(bench):
+    """In real time a controller that takes seconds to build (here trajopt_swingup) is built after the
+    node is up: ``hold`` answers meanwhile (0 N, its status names the build), then the configured
+    controller takes over; in lockstep it is built before the node answers anything."""
+    b = bench(controller="trajopt_swingup", mode="realtime", **{"trajopt_swingup.recovery": "latch"})
+    assert b.node.ctrl.name == "hold"
+    assert b.node.get_parameter("controller").value == "trajopt_swingup"
+    assert b.rtc.spin_until(b.executor, lambda: b.status and b.status[-1].controller == "hold")
+    assert "trajopt_swingup" in b.status[-1].message
+    assert b.rtc.spin_until(b.executor, lambda: b.node.ctrl.name == "trajopt_swingup", timeout_sec=120.0)
+    assert b.rtc.spin_until(b.executor, lambda: b.status and b.status[-1].controller == "trajopt_swingup")
+    lock = bench(controller="trajopt_swingup", use_sim_time=True, **{"trajopt_swingup.recovery": "latch"})
+    assert lock.node.ctrl.name == "trajopt_swingup"

@@ -22,7 +22,8 @@ from cartpend_sim.schema import positive
 
 from .base import Controller, parse_params
 
-__all__ = ["CONTROLLERS", "ControllerUnavailableError", "controller_class", "make_controller"]
+__all__ = ["CONTROLLERS", "ControllerUnavailableError", "check_params", "controller_class", "make_controller",
+           "make_hold", "slow_to_build"]
 
 #: name -> (module, class); the order is the order of increasing complexity
 _CLASSES: dict[str, tuple[str, str]] = {
@@ -66,6 +67,30 @@ def controller_class(name: str) -> type[Controller]:
             f"controller {name!r} is not available: cannot import {class_name} from "
             f"{module_name} ({type(exc).__name__}: {exc})") from exc
     return cls
+
+
+def make_hold(plant: PlantParams, *, dt: float, force_limit: float, rail_length: float | None = None,
+              building: str = "") -> Controller:
+    """``hold`` (0 N; not one of :data:`CONTROLLERS`): what the controller node runs while the
+    controller ``building`` is built (:func:`slow_to_build`)."""
+    from .controllers.hold import Hold
+
+    return Hold(plant, {}, dt=dt, force_limit=force_limit, rail_length=rail_length, building=building)
+
+
+def slow_to_build(name: str) -> bool:
+    """Whether building controller ``name`` can take seconds: it is composed of parts (plans solved or
+    loaded, compiled code, a region of attraction, a planner process), so a node in real time builds
+    it after it is up (:func:`make_hold` meanwhile)."""
+    return name in _PARTS
+
+
+def check_params(name: str, params: Mapping[str, Any], plant: PlantParams, *, dt: float) -> None:
+    """Check controller ``name``'s own settings and those of its parts, without building anything (no
+    plan, no code): what :func:`make_controller` would reject first.  Raises as it does."""
+    _settings(name, params, plant, positive("dt (control period)", dt, "s"))
+    for part in _PART_SETTINGS.get(name, ()):
+        _settings(part, params, plant, dt)
 
 
 def module_of(name: str) -> str:
@@ -140,6 +165,14 @@ _PARTS: dict[str, Callable[..., dict[str, Any]]] = {
     "nmpc": _mpc_parts("nmpc"),
     "nmpc_rti": _mpc_parts("nmpc_rti"),
     "replan_swingup": _replan_parts,
+}
+
+
+#: name -> the controllers whose settings its parts read (checked by :func:`check_params`)
+_PART_SETTINGS: dict[str, tuple[str, ...]] = {
+    "energy_swingup": ("lqr_upright",),
+    "trajopt_swingup": ("replan_swingup",),
+    "replan_swingup": ("nmpc_rti",),
 }
 
 

@@ -26,6 +26,8 @@ Switching controllers (``controller/select`` or the ``controller`` parameter) bu
 in a worker thread while the active one keeps control; the switch happens at the first state after the
 build.  A build that takes longer than ``SYNC_BUILD_S`` is answered "accepted" at once and reported in
 ``controller/status`` and ``/diagnostics`` when done (or when it failed: the active controller stays).
+In real time the start-up builds so too (a swing-up's plans, the preloads) while ``hold`` commands 0 N
+(:mod:`.builder`); in lockstep everything is built before the first answer (the plant waits anyway).
 
 Interfaces
 ----------
@@ -40,9 +42,9 @@ service     ``controller/select`` (cartpend_msgs/SelectController)
 from __future__ import annotations
 
 import dataclasses
+import gc
 import math
 import sys
-import threading
 import time
 from typing import Any
 
@@ -63,6 +65,8 @@ from cartpend_control.controller_config import (  # noqa: F401 (NODE_PARAMS & co
 from cartpend_control.controller_core import (  # noqa: F401 (re-exported for the node's users)
     JOINT_NAMES, ControllerCore, StateParseError, jump_error, parse_joint_state)
 from cartpend_control.estimation.estimator import StateEstimator
+from cartpend_control.nodes.builder import Builds
+from cartpend_control.nodes.diagnostic_values import diagnostic_values
 from cartpend_ros.cdr import decode_joint_state, encode_force_command, peek_stamp_ns
 from cartpend_ros.params import RosParameters
 from cartpend_ros.qos import stream_qos
@@ -181,13 +185,27 @@ class ControllerNode(Node):
                          use_sim_time=self.use_sim_time, reset_on_jump=v["reset_on_jump"],
                          jump_threshold=v["jump_threshold"], latency_compensation=v["latency_compensation"],
                          latency_extra=v["latency_extra"], estimator=estimator)
-        self.core = ControllerCore(cfg, self._build(v["controller"]), self.plant, est_params)
-        preload = v["preload"]
-        # built now, once: a selection then switches at the next state instead of building
-        self._ready = {n: self._build(n) for n in dict.fromkeys(preload) if n and n != self.core.ctrl.name}
-        self._pending = None           # (controller or None, error message) from the build thread
-        self._building = None          # name being built
-        self._build_lock = threading.Lock()
+        name = v["controller"]
+        self._builds = Builds(self._build, self.get_logger().error, (ControllerConfigError,))
+        # in real time a controller that takes seconds to build (plans, compiled code) is built after the
+        # node is up, by the switch path, while `hold` commands 0 N; so are the preloads. In lockstep all
+        # is built first: the plant waits, and a run must not depend on how long a build took
+        preload = [n for n in dict.fromkeys(v["preload"]) if n and n != name]
+        self._deferred = []
+        if not self.lockstep and name in registry.CONTROLLERS and registry.slow_to_build(name):
+            self._check(name)          # a bad setting is still one line and exit 2, before anything runs
+            first = registry.make_hold(self.plant, dt=self.dt, force_limit=self.force_limit,
+                                       rail_length=self.rail_length, building=name)
+            self._deferred = [name]
+        else:
+            first = self._build(name)
+        self.core = ControllerCore(cfg, first, self.plant, est_params)
+        for n in preload:
+            if self.lockstep:          # built now, once: a selection then switches at the next state
+                self._builds.ready[n] = self._build(n)
+            else:
+                self._check(n)
+                self._deferred.append(n)
         self._reported = dict(rejected=0, errors=0, over_period=0, missed=0)
         self._build_error = ""
         self.add_on_set_parameters_callback(self._on_set_parameters)
@@ -233,6 +251,8 @@ class ControllerNode(Node):
     def run_due(self) -> float:
         """``own_loop``: run the periodic tasks that are due (a tick that was missed is skipped, as a
         timer skips it); return the seconds until the next one is due (at most 0.25)."""
+        if self._deferred:
+            self._start_deferred()
         now = time.monotonic()
         wait = 0.25
         for task in self._tasks:
@@ -285,6 +305,19 @@ class ControllerNode(Node):
         self._set_realtime(ctrl)
         return ctrl
 
+    def _check(self, name: str) -> None:
+        """The settings of controller ``name`` and its parts, checked without building it."""
+        try:
+            registry.check_params(name, self._controller_params(), self.plant, dt=self.dt)
+        except (ParameterError, ValueError, TypeError, ImportError) as exc:
+            raise ControllerConfigError(f"cannot make controller {name!r}: {exc}") from None
+
+    def _start_deferred(self) -> None:
+        """Start the builds start-up deferred (the configured controller, then the preloads), from the spin
+        loop: the build thread must not inherit the node's realtime priority (set after start-up)."""
+        names, self._deferred = self._deferred, []
+        self._builds.start(names, want=names[0] if self.ctrl.name == "hold" else None)
+
     def _set_realtime(self, ctrl) -> None:
         hook = getattr(ctrl, "set_realtime", None)
         if callable(hook):
@@ -298,47 +331,29 @@ class ControllerNode(Node):
         if not isinstance(name, str) or name not in registry.CONTROLLERS:
             return False, (f"unknown controller {name!r}: controller must be one of "
                            f"{', '.join(registry.CONTROLLERS)}")
-        if name in self._ready:        # preloaded: switch at the next state
-            self._install(self._ready.pop(name))
+        ready = self._builds.take_ready(name)
+        if ready is not None:          # preloaded: switch at the next state
+            self._install(ready)
             return True, f"selected {name}"
-        with self._build_lock:
-            if self._building is not None:
-                return False, f"controller {self._building!r} is still being built; try again when it is"
-            self._building = name
-            self._pending = None
-        done = threading.Event()
-
-        def work():
-            try:
-                result = (self._build(name), "")
-            except ControllerConfigError as exc:
-                result = (None, str(exc))
-            except Exception as exc:  # noqa: BLE001 - reported, never raised into the executor
-                result = (None, f"cannot make controller {name!r}: {type(exc).__name__}: {exc}")
-            with self._build_lock:
-                self._pending = result
-                self._building = None
-            done.set()
-
-        threading.Thread(target=work, name=f"build-{name}", daemon=True).start()
-        if done.wait(SYNC_BUILD_S):
-            ctrl, err = self._take_pending()
-            if ctrl is None:
-                return False, err
-            self._install(ctrl)
-            return True, f"selected {name}"
+        if not self._builds.want_if_queued(name):
+            self._builds.start([name], want=name, first=True)
+            if self._builds.wait(SYNC_BUILD_S):       # a quick build is answered with its result
+                ctrl, err = self._builds.take_pending()
+                if ctrl is None:
+                    return False, err
+                self._install(ctrl)
+                return True, f"selected {name}"
         return True, (f"accepted {name}: building it while {self.ctrl.name} keeps control; it takes over "
                       "at the first state after the build (watch controller/status)")
 
-    def _take_pending(self):
-        with self._build_lock:
-            result, self._pending = self._pending, None
-        return result if result is not None else (None, "")
+    @property
+    def _building(self):
+        return self._builds.building
 
     def _poll_build(self) -> None:
-        if self._pending is None:
+        if self._builds.pending is None:
             return
-        ctrl, err = self._take_pending()
+        ctrl, err = self._builds.take_pending()
         if ctrl is not None:
             self._install(ctrl)
         elif err:
@@ -361,9 +376,10 @@ class ControllerNode(Node):
 
     def _install(self, new) -> None:
         old = self.core.ctrl
-        if old is not new and old.name not in self._ready:
-            self._ready[old.name] = old      # switching back is immediate too (reset at its next state)
+        if old is not new and old.name != "hold":
+            self._builds.keep(old)           # switching back is immediate too (reset at its next state)
         self.core.install(new)
+        gc.freeze()                          # the new controller's objects, as main() froze the start-up's
         self._build_error = ""
         self.get_logger().info(f"switched to controller '{new.name}'")
 
@@ -393,7 +409,7 @@ class ControllerNode(Node):
     def _on_state(self, data) -> None:
         """A ``joint_states`` sample: serialised bytes (the node's raw subscription), or a
         ``JointState`` (a caller in the same process)."""
-        if self._pending is not None:
+        if self._builds.pending is not None:
             self._poll_build()
         if isinstance(data, (bytes, bytearray, memoryview)):
             stamp_ns = peek_stamp_ns(data)
@@ -473,7 +489,9 @@ class ControllerNode(Node):
         return self.core.phase()
 
     def _on_status_timer(self) -> None:
-        if self._pending is not None:
+        if self._deferred:
+            self._start_deferred()
+        if self._builds.pending is not None:
             self._poll_build()
         self._publish_status()
 
@@ -485,7 +503,8 @@ class ControllerNode(Node):
         if core.fault_message:
             message = core.fault_message
         elif core.x is None:
-            message = "waiting for joint_states"
+            busy = self._builds.busy()
+            message = "waiting for joint_states" + (f"; building {busy}" if busy else "")
         elif self._build_error:
             message = self._build_error
         elif self._building:
@@ -551,23 +570,9 @@ class ControllerNode(Node):
         else:
             st.message = f"{core.ctrl.name}: {core.phase()}"
 
-        def ms(v):
-            return f"{v:.3f}" if math.isfinite(v) else "nan"
-        values = dict(controller=core.ctrl.name, phase=core.phase(),
-                      mode="lockstep" if self.lockstep else "realtime",
-                      control_rate_hz=f"{self.control_rate:g}", force_limit_n=f"{self.force_limit:g}",
-                      state_timeout_s=f"{self.state_timeout:g}", last_force_n=f"{core.force:.6g}",
-                      state_stale=str(core.stale).lower(), state_qos=self.state_qos,
-                      states_received=c["states"], states_rejected=c["rejected"], states_missed=c["missed"],
-                      states_estimated=c["estimated"],
-                      commands_sent=c["commands"], saturated_steps=c["saturated"],
-                      stale_answers=c["stale_answers"], controller_errors=c["errors"],
-                      controller_resets=c["resets"], state_jumps=c["jumps"],
-                      evaluation_ms_max=f"{eval_max * 1e3:.3f}", evaluations_over_period=c["over_period"],
-                      state_age_p50_ms=ms(lat["age_p50_ms"]), state_age_p99_ms=ms(lat["age_p99_ms"]),
-                      latency_p50_ms=ms(lat["latency_p50_ms"]), latency_p99_ms=ms(lat["latency_p99_ms"]),
-                      latency_max_ms=ms(lat["latency_max_ms"]), compensation_horizon_ms=ms(lat["horizon_ms"]),
-                      driver_clock="foreign" if lat["foreign_clock"] else "common")
+        values = diagnostic_values(core, lat, eval_max, lockstep=self.lockstep, control_rate=self.control_rate,
+                                   force_limit=self.force_limit, state_timeout=self.state_timeout,
+                                   state_qos=self.state_qos)
         st.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
         arr = DiagnosticArray(status=[st])
         arr.header.stamp = self.get_clock().now().to_msg()
