@@ -50,6 +50,42 @@ def _rail_from_file(preset, params_file):
         return None
 
 
+def _palette(rgba: np.ndarray) -> np.ndarray:
+    """(256, 3) uint8: the 256 most frequent exact colours of a drawn frame (white, the artists'
+    colours, their antialiased edges), padded with the first."""
+    packed = _packed(rgba)
+    colours, counts = np.unique(packed, return_counts=True)
+    top = colours[np.argsort(-counts, kind="stable")[:256]]
+    top = np.concatenate([top, np.repeat(top[:1], 256 - len(top))])
+    return np.stack([(top >> 16) & 255, (top >> 8) & 255, top & 255], axis=1).astype(np.uint8)
+
+
+def _packed(rgba: np.ndarray) -> np.ndarray:
+    rgb = rgba[..., :3].astype(np.int32)
+    return (rgb[..., 0] << 16) | (rgb[..., 1] << 8) | rgb[..., 2]
+
+
+class _Indexer:
+    """Frames as indices into one palette: exact colours exactly, the others to the nearest (Pillow's own
+    mapping onto a given palette shifts even the white background), through a table of every colour
+    seen so far (a frame adds a few new ones)."""
+
+    def __init__(self, palette: np.ndarray):
+        self.palette = palette.astype(np.int32)
+        self.table = np.full(1 << 24, -1, dtype=np.int16)
+
+    def __call__(self, rgba: np.ndarray) -> np.ndarray:
+        packed = _packed(rgba)
+        idx = self.table[packed]
+        if (idx < 0).any():
+            new = np.unique(packed[idx < 0])
+            rgb = np.stack([(new >> 16) & 255, (new >> 8) & 255, new & 255], axis=1)
+            d = ((rgb[:, None, :] - self.palette[None, :, :]) ** 2).sum(axis=2)
+            self.table[new] = np.argmin(d, axis=1)
+            idx = self.table[packed]
+        return idx.astype(np.uint8)
+
+
 def animate_run(run: Run, out, *, lengths: tuple[float, float], rail_length: float | None = None,
                 fps: float = 20.0, speed: float = 1.0, progress: bool = True, title: str = "") -> pathlib.Path:
     """Write an animated GIF of ``run`` to ``out``.
@@ -64,8 +100,8 @@ def animate_run(run: Run, out, *, lengths: tuple[float, float], rail_length: flo
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.animation import FuncAnimation, PillowWriter
     from matplotlib.patches import Rectangle
+    from PIL import Image
 
     out = pathlib.Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -88,13 +124,14 @@ def animate_run(run: Run, out, *, lengths: tuple[float, float], rail_length: flo
     ax.plot([-half, half], [0, 0], color="k", lw=3, zorder=1)
     for s in (-half, half):
         ax.plot([s, s], [-cart_h, cart_h], color="k", lw=3)
-    cart = Rectangle((0, 0), cart_w, cart_h, fc="tab:blue", ec="k", zorder=3)
+    cart = Rectangle((0, 0), cart_w, cart_h, fc="tab:blue", ec="k", zorder=3, animated=True)
     ax.add_patch(cart)
-    (arm1,) = ax.plot([], [], lw=3, color="tab:orange", solid_capstyle="round", zorder=4)
-    (arm2,) = ax.plot([], [], lw=3, color="tab:green", solid_capstyle="round", zorder=4)
-    (bob,) = ax.plot([], [], "o", ms=10, color="tab:red", zorder=5)
-    (trace,) = ax.plot([], [], lw=0.6, color="tab:red", alpha=0.4, zorder=2)
-    label = ax.text(0.02, 0.95, "", transform=ax.transAxes, va="top", family="monospace", fontsize=9)
+    (arm1,) = ax.plot([], [], lw=3, color="tab:orange", solid_capstyle="round", zorder=4, animated=True)
+    (arm2,) = ax.plot([], [], lw=3, color="tab:green", solid_capstyle="round", zorder=4, animated=True)
+    (bob,) = ax.plot([], [], "o", ms=10, color="tab:red", zorder=5, animated=True)
+    (trace,) = ax.plot([], [], lw=0.6, color="tab:red", alpha=0.4, zorder=2, animated=True)
+    label = ax.text(0.02, 0.95, "", transform=ax.transAxes, va="top", family="monospace", fontsize=9,
+                    animated=True)
     ax.set_title(title or "cartpend", fontsize=10)
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
@@ -106,11 +143,15 @@ def animate_run(run: Run, out, *, lengths: tuple[float, float], rail_length: flo
     n = len(frame_t)
     tty = sys.stderr.isatty()
     marks = set(range(0, n, 10)) if tty else {n // 4, n // 2, (3 * n) // 4}
-    drawn = set()
-
-    def draw(k):
-        first_time = k not in drawn     # FuncAnimation draws frame 0 more than once while setting up
-        drawn.add(k)
+    # one figure, drawn once: each frame restores the still background and draws only the moving artists
+    # on it (blitting), then maps the pixels onto one palette (the first frame's exact colours: the same
+    # throughout); a full draw and a palette search per frame took most of the demo's tail (100 s of
+    # the 145 s demo, measured at load 4.5; this loop: 4.6 s)
+    fig.canvas.draw()
+    background = fig.canvas.copy_from_bbox(fig.bbox)
+    moving = (trace, cart, arm1, arm2, bob, label)
+    frames, palette = [], None
+    for k in range(n):
         c = q[k, 0]
         cart.set_xy((c - cart_w / 2, -cart_h / 2))
         arm1.set_data([c, elbow[k, 0]], [0.0, elbow[k, 1]])
@@ -119,16 +160,23 @@ def animate_run(run: Run, out, *, lengths: tuple[float, float], rail_length: flo
         lo = max(0, k - int(fps))
         trace.set_data(tip[lo:k + 1, 0], tip[lo:k + 1, 1])
         label.set_text(f"t = {frame_t[k]:5.2f} s" + (f"  {phases[k]}" if phases else ""))
-        if progress and first_time and (k == n - 1 or k in marks):
+        fig.canvas.restore_region(background)
+        for artist in moving:
+            ax.draw_artist(artist)
+        rgba = np.asarray(fig.canvas.buffer_rgba())
+        if palette is None:
+            palette = _palette(rgba)
+            indexed = _Indexer(palette)
+        frame = Image.fromarray(indexed(rgba), mode="P")
+        frame.putpalette(palette.ravel().tolist())
+        frames.append(frame)
+        if progress and (k == n - 1 or k in marks):
             if tty:
                 print(f"\ranimate: frame {k + 1}/{n}", end="", file=sys.stderr, flush=True)
             else:
                 print(f"animate: frame {k + 1}/{n}", file=sys.stderr, flush=True)
-        return cart, arm1, arm2, bob, trace, label
-
-    anim = FuncAnimation(fig, draw, frames=n, blit=True)
-    anim.save(out, writer=PillowWriter(fps=fps))
     plt.close(fig)
+    frames[0].save(out, save_all=True, append_images=frames[1:], duration=int(round(1000.0 / fps)), loop=0)
     if progress and tty:
         print(file=sys.stderr)
     return out

@@ -318,12 +318,17 @@ def main(argv: list[str]) -> int:
         (out / name).unlink(missing_ok=True)
 
     preset_name = args.params_file or args.preset
-    controller = choose_controller(args.controller, params_file, args.duration)
     domain_id = demo_domain_id(args.domain_id, os.environ.get("ROS_DOMAIN_ID"))
     env = child_env(domain_id)
     os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
-    log(f"demo: {controller} on {preset_name}, {args.mode} mode, ROS_DOMAIN_ID={domain_id}, "
-        f"LOCALHOST discovery; output in {out}/")
+    log(f"demo: {preset_name}, {args.mode} mode, ROS_DOMAIN_ID={domain_id}, LOCALHOST discovery; "
+        f"output in {out}/")
+    # the choice (an offline closed-loop run, seconds) in a thread while the simulator starts: it is needed
+    # only when the controller node starts
+    import concurrent.futures
+    chooser = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="choose")
+    choice = chooser.submit(choose_controller, args.controller, params_file, args.duration)
+    controller = args.controller if args.controller != "auto" else "trajopt_swingup"
     if args.mode == "realtime":
         log(f"demo: realtime threads {'on SCHED_FIFO ' + str(prio) if prio else 'on normal scheduling'}"
             f"{'' if prio or args.realtime_priority != 'auto' else ' (the OS grants no realtime priority here)'}")
@@ -380,6 +385,9 @@ def main(argv: list[str]) -> int:
                                    env, out / "simulator.log")
         spin_until(lambda: mon.first_state is not None, args.startup_timeout, "waiting for joint_states")
         log(f"demo: simulator up ({time.monotonic() - wall0:.1f} s)")
+        spin_until(choice.done, args.startup_timeout, "choosing the controller")
+        controller = choice.result()
+        log(f"demo: {controller} on {preset_name}")
         procs["controller"] = start(node_command("cartpend_control", "controller") + common +
                                     ["-p", f"controller:={HOLD}", "-p", f"preload:=[{controller}]"] + lockstep + rt,
                                     env, out / "controller.log")
@@ -432,6 +440,7 @@ def main(argv: list[str]) -> int:
         failure = str(exc)
         run_wall = None
     finally:
+        chooser.shutdown(wait=True)
         # close the bag first (so the nodes' shutdown is not in it), then stop the nodes
         if rec is not None:
             for _ in range(100):
@@ -479,14 +488,34 @@ def main(argv: list[str]) -> int:
     summary.update(controller=controller, preset=str(preset_name), mode=args.mode, domain_id=domain_id,
                    bag=str(bag), run_wall_s=run_wall)
     shown = run.crop(max(0.0, t_start - 0.2))
-    log("demo: plotting")
-    plot_run(shown, out / "plots.png", plant=plant,
-             title=f"cartpend demo: {controller} on {preset_name} ({args.mode}), from the bag")
+    plot_args = (shown, out / "plots.png")
+    plot_kw = dict(plant=plant, title=f"cartpend demo: {controller} on {preset_name} ({args.mode}), from the bag")
+    # the plots in a process of their own while this one animates: the two take about as long, and the
+    # machine has two cores (the tail after the run was 5-10x the simulated time before)
+    pool = plotted = None
+    if not args.no_gif:
+        import concurrent.futures
+        import multiprocessing
+        try:
+            pool = concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
+            plotted = pool.submit(plot_run, *plot_args, **plot_kw)
+        except (OSError, RuntimeError) as exc:
+            log(f"demo: plotting here (no second process: {exc})")
+    log("demo: plotting" + (" (in a second process) and animating" if plotted is not None else ""))
+    if plotted is None:
+        plot_run(*plot_args, **plot_kw)
     if not args.no_gif:
         rail = load_params_files(presets.files_of(params_file), ["simulator"]).get("rail_length")
-        log("demo: animating")
         animate_run(shown, out / "demo.gif", lengths=(plant.link1_length, plant.link2_length),
                     rail_length=float(rail) if rail else None, title=f"{controller} on {preset_name}")
+    if plotted is not None:
+        try:
+            plotted.result()
+        except Exception as exc:  # noqa: BLE001 - the second process failed: plot here instead
+            log(f"demo: plotting here (the second process failed: {type(exc).__name__}: {exc})")
+            plot_run(*plot_args, **plot_kw)
+        finally:
+            pool.shutdown()
     summary["wall_s"] = round(time.monotonic() - wall0, 2)
     summary["outputs"] = {k: str(out / v) for k, v in
                           (("plots", "plots.png"), ("gif", "demo.gif"), ("summary", "summary.json"))
