@@ -128,3 +128,27 @@ def test_importing_the_registry_imports_no_controller_nor_casadi():
             "print(sorted(m for m in sys.modules if m.startswith('cartpend_control.controllers.') or m == 'casadi'))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
+
+
+def test_work_given_before_runs_in_the_thread_before_the_next_build_and_its_failure_is_reported():
+    order, errors = [], []
+    b = Builds(lambda name: order.append(name) or _Ctrl(name), errors.append)
+    b.start([], before=lambda: order.append("warm"))
+    b.start(["a"], want="a", before=lambda: 1 / 0)
+    assert b.wait(30.0) and b.take_pending()[0].name == "a"
+    assert _until(lambda: not b.queue and b.busy() is None)
+    assert order[0] == "warm" and order[-1] == "a"
+    assert _until(lambda: errors == ["start-up work failed: ZeroDivisionError: division by zero"])
+
+
+def test_hold_needs_no_state_so_the_core_predicts_nothing_for_it():
+    from cartpend_control.controller_config import CoreConfig
+    from cartpend_control.controller_core import ControllerCore
+
+    plant = PlantParams()
+    core = ControllerCore(CoreConfig(), registry.make_hold(plant, dt=0.005, force_limit=40.0), plant, warm=False)
+    assert not core.warmed
+    cmd = core.on_state(1_000_000_000, np.zeros(3), np.zeros(3), None, now=1.05)   # 50 ms old
+    assert cmd is not None and cmd.force == 0.0 and core.last_horizon == 0.0
+    core.warm_up()
+    assert core.warmed

@@ -141,6 +141,8 @@ class Controller(abc.ABC):
 
     name: ClassVar[str] = ""
     PARAMS: ClassVar[Mapping[str, Param]] = {}
+    #: False for a controller whose force ignores the state (``hold``): nothing is predicted for it
+    needs_state: ClassVar[bool] = True
 
     def __init__(self, plant: PlantParams, params: Mapping[str, Any], *, dt: float,
                  force_limit: float, rail_length: float | None = None):

@@ -177,6 +177,10 @@ class ControllerCore:
         ``estimator.*`` settings for :class:`StateEstimator`.
     clock : callable, optional
         Wall clock for the evaluation timing, s (default ``time.perf_counter``).
+    warm : bool
+        Load the compiled kernels of the prediction and the estimator now (default); False: the caller
+        calls :meth:`warm_up` later (the node, off its state path, while a controller that ignores the
+        state holds: ``needs_state`` false, for which nothing is predicted).
 
     Attributes
     ----------
@@ -186,7 +190,7 @@ class ControllerCore:
     """
 
     def __init__(self, config: CoreConfig, controller, plant, estimator_params=None,
-                 clock: Callable[[], float] | None = None):
+                 clock: Callable[[], float] | None = None, warm: bool = True):
         from .estimation.predict import Predictor
 
         self.cfg = config
@@ -195,11 +199,9 @@ class ControllerCore:
         self.ctrl = controller
         self._clock = clock or (lambda: time.perf_counter())
         self._predictor = Predictor(plant)
-        # load the compiled kernel now (numba's cache, 0.1-1 s), not in the first state callback
-        self._predictor.predict(np.zeros(6), 0.0, 1e-3, 0.0)
-        if config.estimator != "off":
-            from .estimation.estimator import warm_up
-            warm_up(plant)          # the estimator's kernels likewise (compiled once, seconds when cold)
+        self.warmed = False
+        if warm:
+            self.warm_up()
         self._estimator_params = dict(estimator_params or {})
         self._estimator = None
         self.counts = dict(states=0, rejected=0, commands=0, saturated=0, stale_answers=0, errors=0,
@@ -233,6 +235,15 @@ class ControllerCore:
         self.jump_message = ""
         self._eval_typical = 0.0        # s, exponential average of the evaluation time
         self._stats_cache = (-math.inf, None)
+
+    def warm_up(self) -> None:
+        """Load the compiled kernels now (numba's cache, 0.1-1 s; seconds when cold), not in a state
+        callback: the predictor's and, unless ``estimator: off``, the estimator's."""
+        self._predictor.predict(np.zeros(6), 0.0, 1e-3, 0.0)
+        if self.cfg.estimator != "off":
+            from .estimation.estimator import warm_up
+            warm_up(self.plant)
+        self.warmed = True
 
     # ---- switching ------------------------------------------------------------------------------
     def install(self, controller) -> None:
@@ -341,7 +352,7 @@ class ControllerCore:
 
     def _jump_error(self, x: np.ndarray, t: float) -> float:
         gap = t - self.t
-        if gap <= JUMP_TRAPEZOID_MAX_GAP:
+        if gap <= JUMP_TRAPEZOID_MAX_GAP or not getattr(self.ctrl, "needs_state", True):
             return jump_error(self.x, x, gap)
         try:
             pred = self._predictor.predict(self.x, self.t, t, self._schedule(self.t))
@@ -447,7 +458,7 @@ class ControllerCore:
 
     def _horizon(self, t_state: float, now: float) -> float:
         """Time (s) from the state's stamp to when the command computed now will act."""
-        if not self.cfg.latency_compensation:
+        if not self.cfg.latency_compensation or not getattr(self.ctrl, "needs_state", True):
             return 0.0
         h = self.cfg.latency_extra
         if not self.cfg.lockstep:

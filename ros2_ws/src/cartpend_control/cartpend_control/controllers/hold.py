@@ -20,6 +20,7 @@ class Hold(Controller):
 
     name = "hold"
     PARAMS = {}
+    needs_state = False        # its force ignores the state: the node predicts nothing for it
 
     def __init__(self, plant, params=None, *, dt: float, force_limit: float, rail_length: float | None = None,
                  building: str = ""):

@@ -9,7 +9,6 @@ these against python-control.  No rclpy.
 from __future__ import annotations
 
 import numpy as np
-import scipy.linalg
 
 from cartpend_sim.model.linearize import linearize
 from cartpend_sim.model.params import PlantParams
@@ -37,6 +36,8 @@ def c2d_zoh(A, B, dt: float):
     blk = np.zeros(A.shape[:-2] + (n + m, n + m))
     blk[..., :n, :n] = A * dt
     blk[..., :n, n:] = B * dt
+    import scipy.linalg      # here: its import is 0.5-1 s of a node's start-up
+
     E = scipy.linalg.expm(blk)
     return E[..., :n, :n], E[..., :n, n:]
 
@@ -63,6 +64,8 @@ def lqr(A, B, Q, R):
     A = np.asarray(A, dtype=float)
     B = np.asarray(B, dtype=float).reshape(A.shape[0], -1)
     Q, R = check_lqr_weights(Q, R, *B.shape)
+    import scipy.linalg
+
     S = scipy.linalg.solve_continuous_are(A, B, Q, R)
     K = np.linalg.solve(R, B.T @ S)
     return K, S, np.linalg.eigvals(A - B @ K)
@@ -79,6 +82,8 @@ def dlqr(Ad, Bd, Q, R):
     Ad = np.asarray(Ad, dtype=float)
     Bd = np.asarray(Bd, dtype=float).reshape(Ad.shape[0], -1)
     Q, R = check_lqr_weights(Q, R, *Bd.shape)
+    import scipy.linalg
+
     S = scipy.linalg.solve_discrete_are(Ad, Bd, Q, R)
     K = np.linalg.solve(R + Bd.T @ S @ Bd, Bd.T @ S @ Ad)
     return K, S, np.linalg.eigvals(Ad - Bd @ K)

@@ -10,7 +10,6 @@ import math
 from typing import Callable
 
 import numpy as np
-import scipy.linalg
 
 from cartpend_sim.model.fast import FastPlant
 from cartpend_sim.model.params import PlantParams
@@ -71,6 +70,8 @@ def sample_ellipsoid(P, c: float, n: int, rng: np.random.Generator, *, surface: 
     u /= np.linalg.norm(u, axis=1, keepdims=True)
     r = np.ones((n, 1)) if surface else rng.uniform(size=(n, 1)) ** (1.0 / d)
     y = u * r * math.sqrt(c)            # y'y <= c
+    import scipy.linalg      # here: its import is 0.5-1 s of a node's start-up
+
     return scipy.linalg.solve_triangular(L.T, y.T, lower=False).T  # x = L'^-1 y
 
 

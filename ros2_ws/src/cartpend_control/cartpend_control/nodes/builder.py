@@ -37,6 +37,7 @@ class Builds:
         self.want: str | None = None        # to switch to when built
         self.pending = None                 # (controller or None, error) of ``want``, for the node
         self._running = False
+        self._before: list[Callable[[], Any]] = []
 
     def busy(self) -> str | None:
         """The name being built, else the next queued, else None."""
@@ -61,14 +62,17 @@ class Builds:
                 return True
             return False
 
-    def start(self, names, want: str | None = None, first: bool = False) -> None:
-        """Build ``names`` (``first``: before what is queued); ``want``: switch to it when built."""
+    def start(self, names, want: str | None = None, first: bool = False, before=None) -> None:
+        """Build ``names`` (``first``: before what is queued); ``want``: switch to it when built;
+        ``before``: a callable the thread runs before the next build (a warm-up)."""
         with self._lock:
+            if before is not None:
+                self._before.append(before)
             new = [n for n in names if n != self.building and n not in self.queue and n not in self.ready]
             self.queue[:0 if first else len(self.queue)] = new
             if want is not None:
                 self.want = want
-            if self._running or not self.queue:
+            if self._running or not (self.queue or self._before):
                 return
             self._running = True
         threading.Thread(target=self._run, name="build", daemon=True).start()
@@ -87,6 +91,15 @@ class Builds:
     def _run(self) -> None:
         while True:
             with self._lock:
+                before, self._before = self._before, []
+            for work in before:
+                try:
+                    work()
+                except Exception as exc:  # noqa: BLE001 - reported, never raised into the executor
+                    self._log_error(f"start-up work failed: {type(exc).__name__}: {exc}")
+            with self._lock:
+                if self._before:
+                    continue
                 if not self.queue:
                     self._running = False
                     return

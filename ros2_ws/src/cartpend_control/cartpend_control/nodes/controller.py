@@ -187,9 +187,8 @@ class ControllerNode(Node):
                          latency_extra=v["latency_extra"], estimator=estimator)
         name = v["controller"]
         self._builds = Builds(self._build, self.get_logger().error, (ControllerConfigError,))
-        # in real time a controller that takes seconds to build (plans, compiled code) is built after the
-        # node is up, by the switch path, while `hold` commands 0 N; so are the preloads. In lockstep all
-        # is built first: the plant waits, and a run must not depend on how long a build took
+        # real time: a slow build (plans, compiled code) and the preloads come after start-up, while `hold`
+        # commands 0 N; lockstep builds first (the plant waits; a run must not depend on a build's time)
         preload = [n for n in dict.fromkeys(v["preload"]) if n and n != name]
         self._deferred = []
         if not self.lockstep and name in registry.CONTROLLERS and registry.slow_to_build(name):
@@ -199,7 +198,8 @@ class ControllerNode(Node):
             self._deferred = [name]
         else:
             first = self._build(name)
-        self.core = ControllerCore(cfg, first, self.plant, est_params)
+        self.core = ControllerCore(cfg, first, self.plant, est_params, warm=first.needs_state)
+        self._deferred_until = time.monotonic() + 2.0
         for n in preload:
             if self.lockstep:          # built now, once: a selection then switches at the next state
                 self._builds.ready[n] = self._build(n)
@@ -251,8 +251,6 @@ class ControllerNode(Node):
     def run_due(self) -> float:
         """``own_loop``: run the periodic tasks that are due (a tick that was missed is skipped, as a
         timer skips it); return the seconds until the next one is due (at most 0.25)."""
-        if self._deferred:
-            self._start_deferred()
         now = time.monotonic()
         wait = 0.25
         for task in self._tasks:
@@ -305,18 +303,20 @@ class ControllerNode(Node):
         self._set_realtime(ctrl)
         return ctrl
 
-    def _check(self, name: str) -> None:
-        """The settings of controller ``name`` and its parts, checked without building it."""
+    def _check(self, name: str) -> None:          # its settings and its parts', without building it
         try:
             registry.check_params(name, self._controller_params(), self.plant, dt=self.dt)
         except (ParameterError, ValueError, TypeError, ImportError) as exc:
             raise ControllerConfigError(f"cannot make controller {name!r}: {exc}") from None
 
     def _start_deferred(self) -> None:
-        """Start the builds start-up deferred (the configured controller, then the preloads), from the spin
-        loop: the build thread must not inherit the node's realtime priority (set after start-up)."""
+        """Start what start-up deferred (kernels, controller, preloads) after the first command or 2 s, from
+        the spin loop: not to delay the first messages, nor to inherit the node's realtime priority."""
+        if not self.core.counts["commands"] and time.monotonic() < self._deferred_until:
+            return
         names, self._deferred = self._deferred, []
-        self._builds.start(names, want=names[0] if self.ctrl.name == "hold" else None)
+        self._builds.start(names, want=names[0] if self.ctrl.name == "hold" else None,
+                           before=None if self.core.warmed else self.core.warm_up)
 
     def _set_realtime(self, ctrl) -> None:
         hook = getattr(ctrl, "set_realtime", None)
@@ -489,11 +489,11 @@ class ControllerNode(Node):
         return self.core.phase()
 
     def _on_status_timer(self) -> None:
-        if self._deferred:
-            self._start_deferred()
         if self._builds.pending is not None:
             self._poll_build()
         self._publish_status()
+        if self._deferred:
+            self._start_deferred()
 
     def _publish_status(self) -> None:
         core = self.core
@@ -503,7 +503,7 @@ class ControllerNode(Node):
         if core.fault_message:
             message = core.fault_message
         elif core.x is None:
-            busy = self._builds.busy()
+            busy = self._builds.busy() or getattr(core.ctrl, "building", "")
             message = "waiting for joint_states" + (f"; building {busy}" if busy else "")
         elif self._build_error:
             message = self._build_error
