@@ -383,14 +383,16 @@ def main(argv: list[str]) -> int:
         procs["simulator"] = start(node_command("cartpend_sim", "simulator") + common +
                                    sim_mode + ["-p", f"initial_state:={HANGING_AT_REST}"] + rt,
                                    env, out / "simulator.log")
+        # both nodes start at once, the controller with the likely choice preloaded (a fallback chosen by the
+        # offline check is built when it is selected): their start-ups overlap each other and the check
+        procs["controller"] = start(node_command("cartpend_control", "controller") + common +
+                                    ["-p", f"controller:={HOLD}", "-p", f"preload:=[{controller}]"] + lockstep + rt,
+                                    env, out / "controller.log")
         spin_until(lambda: mon.first_state is not None, args.startup_timeout, "waiting for joint_states")
         log(f"demo: simulator up ({time.monotonic() - wall0:.1f} s)")
         spin_until(choice.done, args.startup_timeout, "choosing the controller")
         controller = choice.result()
         log(f"demo: {controller} on {preset_name}")
-        procs["controller"] = start(node_command("cartpend_control", "controller") + common +
-                                    ["-p", f"controller:={HOLD}", "-p", f"preload:=[{controller}]"] + lockstep + rt,
-                                    env, out / "controller.log")
         # the recorder hearing the controller is not the simulator hearing it: discovery matches each pair of
         # processes on its own, slowly on a loaded machine; a swing-up started before the simulator applies
         # the commands starts out of phase (its first 30-110 ms at 0 N were seen). So wait until the
