@@ -230,6 +230,15 @@ class Monitor:
         return last - self.switched_at
 
 
+def _import_plotting() -> None:
+    """In the plotting process, while the demo reads the bag back: the imports the plots need."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot  # noqa: F401
+
+    import cartpend_bringup.plotting  # noqa: F401
+
+
 def demo_domain_id(flag: int | None, env_value: str | None) -> int:
     """The run's ROS domain: ``--domain-id``, else an exported ``ROS_DOMAIN_ID`` (so that a user who set
     one can watch the run from another terminal), else 101 + pid % 100 (apart from the tests' 1..100)."""
@@ -470,6 +479,18 @@ def main(argv: list[str]) -> int:
     from cartpend_bringup.summary import format_summary, summarize
     from cartpend_sim.model.params import PlantParams, load_params_files
 
+    # the plots are drawn in a process of their own while this one animates (the two take about as long on
+    # the two cores); started now, so that it imports matplotlib while this one reads the bag back
+    pool = None
+    if not args.no_gif:
+        import concurrent.futures
+        import multiprocessing
+        try:
+            pool = concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
+            pool.submit(_import_plotting)
+        except (OSError, RuntimeError) as exc:
+            log(f"demo: plotting here (no second process: {exc})")
+            pool = None
     log(f"demo: reading the bag back ({bag})")
     try:
         run = load_bag(bag)
@@ -479,6 +500,8 @@ def main(argv: list[str]) -> int:
         # a run that failed before the simulator published (seen: 60 s without joint_states beside
         # CPU-bound neighbours): nothing to plot; the failure above is what counts
         log(f"demo: nothing to plot: {exc}")
+        if pool is not None:
+            pool.shutdown()
         return 1
     plant = PlantParams.from_ros_params(load_params_files(presets.files_of(params_file)))
     # control starts with the first status of the selected controller (a stamp of the same clock as the
@@ -492,17 +515,12 @@ def main(argv: list[str]) -> int:
     shown = run.crop(max(0.0, t_start - 0.2))
     plot_args = (shown, out / "plots.png")
     plot_kw = dict(plant=plant, title=f"cartpend demo: {controller} on {preset_name} ({args.mode}), from the bag")
-    # the plots in a process of their own while this one animates: the two take about as long, and the
-    # machine has two cores (the tail after the run was 5-10x the simulated time before)
-    pool = plotted = None
-    if not args.no_gif:
-        import concurrent.futures
-        import multiprocessing
+    plotted = None
+    if pool is not None:
         try:
-            pool = concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
             plotted = pool.submit(plot_run, *plot_args, **plot_kw)
-        except (OSError, RuntimeError) as exc:
-            log(f"demo: plotting here (no second process: {exc})")
+        except RuntimeError as exc:      # the pool broke (its process died)
+            log(f"demo: plotting here (the second process failed: {exc})")
     log("demo: plotting" + (" (in a second process) and animating" if plotted is not None else ""))
     if plotted is None:
         plot_run(*plot_args, **plot_kw)
@@ -516,8 +534,8 @@ def main(argv: list[str]) -> int:
         except Exception as exc:  # noqa: BLE001 - the second process failed: plot here instead
             log(f"demo: plotting here (the second process failed: {type(exc).__name__}: {exc})")
             plot_run(*plot_args, **plot_kw)
-        finally:
-            pool.shutdown()
+    if pool is not None:
+        pool.shutdown()
     summary["wall_s"] = round(time.monotonic() - wall0, 2)
     summary["outputs"] = {k: str(out / v) for k, v in
                           (("plots", "plots.png"), ("gif", "demo.gif"), ("summary", "summary.json"))
