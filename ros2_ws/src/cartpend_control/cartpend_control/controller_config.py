@@ -54,9 +54,9 @@ NODE_PARAMS: dict[str, Param] = {
     "realtime_priority": Param(0, "", "0: normal scheduling; 1..99: SCHED_FIFO priority of the thread that runs "
                                "the state path (where the OS grants it; threads it starts do not inherit it)",
                                kind="int", low=0, high=99, read_only=True),
-    "preload": Param([""], "", "controllers built at start-up besides the active one, so that selecting them "
-                     "switches at the next state (building a swing-up takes seconds)", kind="str_list",
-                     read_only=True),
+    "preload": Param([""], "", "controllers built besides the active one (in realtime after start-up, in the "
+                     "background), so that selecting them switches at the next state (building a swing-up "
+                     "takes seconds)", kind="str_list", read_only=True),
 }
 
 
