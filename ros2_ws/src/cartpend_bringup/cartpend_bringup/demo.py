@@ -233,6 +233,15 @@ class Monitor:
         return last - self.switched_at
 
 
+def _import_plotting() -> None:
+    """In the plotting process, while the demo reads the bag back: the imports the plots need."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot  # noqa: F401
+
+    import cartpend_bringup.plotting  # noqa: F401
+
+
 def demo_domain_id(flag: int | None, env_value: str | None) -> int:
     """The run's ROS domain: ``--domain-id``, else an exported ``ROS_DOMAIN_ID`` (so that a user who set
     one can watch the run from another terminal), else 101 + pid % 100 (apart from the tests' 1..100)."""
@@ -336,12 +345,17 @@ def main(argv: list[str]) -> int:
         (out / name).unlink(missing_ok=True)
 
     preset_name = args.params_file or args.preset
-    controller = choose_controller(args.controller, params_file, args.duration)
     domain_id = demo_domain_id(args.domain_id, os.environ.get("ROS_DOMAIN_ID"))
     env = child_env(domain_id)
     os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
-    log(f"demo: {controller} on {preset_name}, {args.mode} mode, ROS_DOMAIN_ID={domain_id}, "
-        f"LOCALHOST discovery; output in {out}/")
+    log(f"demo: {preset_name}, {args.mode} mode, ROS_DOMAIN_ID={domain_id}, LOCALHOST discovery; "
+        f"output in {out}/")
+    # the choice (an offline closed-loop run, seconds) in a thread while the simulator starts: it is needed
+    # only when the controller node starts
+    import concurrent.futures
+    chooser = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="choose")
+    choice = chooser.submit(choose_controller, args.controller, params_file, args.duration)
+    controller = args.controller if args.controller != "auto" else "trajopt_swingup"
     if args.mode == "realtime":
         log(f"demo: realtime threads {'on SCHED_FIFO ' + str(prio) if prio else 'on normal scheduling'}"
             f"{'' if prio or args.realtime_priority != 'auto' else ' (the OS grants no realtime priority here)'}")
@@ -397,13 +411,18 @@ def main(argv: list[str]) -> int:
         procs["simulator"] = start(node_command("cartpend_sim", "simulator") + common +
                                    sim_mode + ["-p", f"initial_state:={HANGING_AT_REST}"] + rt,
                                    env, out / "simulator.log")
+        # both nodes start at once, the controller with the likely choice preloaded (a fallback chosen by the
+        # offline check is built when it is selected): their start-ups overlap each other and the check
+        procs["controller"] = start(node_command("cartpend_control", "controller") + common +
+                                    ["-p", f"controller:={HOLD}", "-p", f"preload:=[{controller}]"] + lockstep + rt,
+                                    env, out / "controller.log")
         spin_until(lambda: mon.first_state is not None, args.startup_timeout, "waiting for joint_states")
         log(f"demo: simulator up ({time.monotonic() - wall0:.1f} s)")
         if args.view:
             viewer = start_view(params_file, env, out)
-        procs["controller"] = start(node_command("cartpend_control", "controller") + common +
-                                    ["-p", f"controller:={HOLD}", "-p", f"preload:=[{controller}]"] + lockstep + rt,
-                                    env, out / "controller.log")
+        spin_until(choice.done, args.startup_timeout, "choosing the controller")
+        controller = choice.result()
+        log(f"demo: {controller} on {preset_name}")
         # the recorder hearing the controller is not the simulator hearing it: discovery matches each pair of
         # processes on its own, slowly on a loaded machine; a swing-up started before the simulator applies
         # the commands starts out of phase (its first 30-110 ms at 0 N were seen). So wait until the
@@ -453,6 +472,7 @@ def main(argv: list[str]) -> int:
         failure = str(exc)
         run_wall = None
     finally:
+        chooser.shutdown(wait=True)
         # close the bag first (so the nodes' shutdown is not in it), then stop the nodes
         if rec is not None:
             for _ in range(100):
@@ -482,6 +502,18 @@ def main(argv: list[str]) -> int:
     from cartpend_bringup.summary import format_summary, summarize
     from cartpend_sim.model.params import PlantParams, load_params_files
 
+    # the plots are drawn in a process of their own while this one animates (the two take about as long on
+    # the two cores); started now, so that it imports matplotlib while this one reads the bag back
+    pool = None
+    if not args.no_gif:
+        import concurrent.futures
+        import multiprocessing
+        try:
+            pool = concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
+            pool.submit(_import_plotting)
+        except (OSError, RuntimeError) as exc:
+            log(f"demo: plotting here (no second process: {exc})")
+            pool = None
     log(f"demo: reading the bag back ({bag})")
     try:
         run = load_bag(bag)
@@ -491,6 +523,8 @@ def main(argv: list[str]) -> int:
         # a run that failed before the simulator published (seen: 60 s without joint_states beside
         # CPU-bound neighbours): nothing to plot; the failure above is what counts
         log(f"demo: nothing to plot: {exc}")
+        if pool is not None:
+            pool.shutdown()
         return 1
     plant = PlantParams.from_ros_params(load_params_files(presets.files_of(params_file)))
     # control starts with the first status of the selected controller (a stamp of the same clock as the
@@ -502,14 +536,29 @@ def main(argv: list[str]) -> int:
     summary.update(controller=controller, preset=str(preset_name), mode=args.mode, domain_id=domain_id,
                    bag=str(bag), run_wall_s=run_wall)
     shown = run.crop(max(0.0, t_start - 0.2))
-    log("demo: plotting")
-    plot_run(shown, out / "plots.png", plant=plant,
-             title=f"cartpend demo: {controller} on {preset_name} ({args.mode}), from the bag")
+    plot_args = (shown, out / "plots.png")
+    plot_kw = dict(plant=plant, title=f"cartpend demo: {controller} on {preset_name} ({args.mode}), from the bag")
+    plotted = None
+    if pool is not None:
+        try:
+            plotted = pool.submit(plot_run, *plot_args, **plot_kw)
+        except RuntimeError as exc:      # the pool broke (its process died)
+            log(f"demo: plotting here (the second process failed: {exc})")
+    log("demo: plotting" + (" (in a second process) and animating" if plotted is not None else ""))
+    if plotted is None:
+        plot_run(*plot_args, **plot_kw)
     if not args.no_gif:
         rail = load_params_files(presets.files_of(params_file), ["simulator"]).get("rail_length")
-        log("demo: animating")
         animate_run(shown, out / "demo.gif", lengths=(plant.link1_length, plant.link2_length),
                     rail_length=float(rail) if rail else None, title=f"{controller} on {preset_name}")
+    if plotted is not None:
+        try:
+            plotted.result()
+        except Exception as exc:  # noqa: BLE001 - the second process failed: plot here instead
+            log(f"demo: plotting here (the second process failed: {type(exc).__name__}: {exc})")
+            plot_run(*plot_args, **plot_kw)
+    if pool is not None:
+        pool.shutdown()
     summary["wall_s"] = round(time.monotonic() - wall0, 2)
     summary["outputs"] = {k: str(out / v) for k, v in
                           (("plots", "plots.png"), ("gif", "demo.gif"), ("summary", "summary.json"))
