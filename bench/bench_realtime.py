@@ -131,9 +131,11 @@ class Observer:
         from cartpend_msgs.msg import ControllerStatus
         #: the controller's phases in the order seen, each with the first message it had
         self.phases: list[tuple[str, str]] = []
+        self.active = ""                           # the controller in control (status), "" before any
         node.create_subscription(ControllerStatus, "controller/status", self._on_status, qos)
 
     def _on_status(self, msg) -> None:
+        self.active = msg.controller
         if not self.phases or self.phases[-1] != (msg.phase, msg.message[:160]):
             self.phases.append((msg.phase, msg.message[:160]))
 
@@ -272,6 +274,12 @@ def closed_loop(controller_cmd: list[str], *, driver_seed: int | None, hogs: int
                 raise RuntimeError("controller exited: " + open(f"{logs}/ctrl.log").read()[-2000:])
         if not obs.cmd:
             raise RuntimeError(f"no force_command within {START_TIMEOUT_S:g} s")
+        # in real time the node answers with `hold` first and builds a composed controller after its first
+        # command: the run is measured from when the configured controller is in control
+        while obs.active != controller and time.monotonic() < end:
+            ex.spin_once(timeout_sec=0.05)
+        if obs.active != controller:
+            raise RuntimeError(f"{controller} not in control within {START_TIMEOUT_S:g} s (active: {obs.active!r})")
         n_states0 = len(obs.states)
         cpu0 = {k: cpu_seconds(p.pid) for k, p in procs.items()}
         wall0 = time.monotonic()
@@ -311,8 +319,8 @@ def closed_loop(controller_cmd: list[str], *, driver_seed: int | None, hogs: int
     phases = [p for i, (p, _) in enumerate(obs.phases) if i == 0 or obs.phases[i - 1][0] != p]
     extra = {"phases": " > ".join(phases[-12:]), "messages": [m for _, m in obs.phases if m][-6:]}
     if not disturb:
-        # from the first command (control starts) to upright for 2 s; None: never
-        t_first = obs.cmd[0][0] * 1e-9
+        # from the first command of the configured controller (control starts) to upright for 2 s; None: never
+        t_first = (obs.cmd[first_cmd] if len(obs.cmd) > first_cmd else obs.cmd[0])[0] * 1e-9
         tu = upright_from(obs.states, t_first)
         extra["swingup_s"] = None if tu is None else round(tu - t_first, 3)
     else:
