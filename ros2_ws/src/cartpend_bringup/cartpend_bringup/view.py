@@ -416,7 +416,10 @@ def run_view(args, model: ViewModel, node: ViewNode, window: bool) -> dict:
                 if window and not plt.fignum_exists(renderer.fig.number):
                     break
                 raise
-            due = max(due + period, time.monotonic()) if period else time.monotonic()
+            # frames on a fixed grid: a late frame is made up by the next one (no wait), and the grid
+            # restarts only when more than a period behind, so the rate holds at --fps on average
+            now = time.monotonic()
+            due = (due + period if due + period >= now - period else now) if period else now
             wait = due - time.monotonic()
             if wait > 0:
                 time.sleep(wait)
