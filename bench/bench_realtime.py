@@ -42,7 +42,7 @@ import time
 
 import numpy as np
 
-import benchlib  # noqa: F401 (the workspace on sys.path)
+import benchlib
 from cartpend_control import metrics
 
 HERE = pathlib.Path(__file__).resolve().parent
@@ -68,12 +68,6 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / CLK
 
 
-def _executable(package: str, name: str) -> str:
-    from cartpend_bringup.cli import node_executable
-    path = node_executable(package, name)
-    if path is None:
-        raise SystemExit(f"bench_realtime: {name} of {package} is not installed: run make setup")
-    return path
 
 
 def baseline_command(tmp: pathlib.Path) -> list[str] | None:
@@ -255,7 +249,7 @@ def closed_loop(controller_cmd: list[str], *, driver_seed: int | None, hogs: int
         for _ in range(hogs):
             hog_procs.append(subprocess.Popen([sys.executable, "-S", "-c", "while True: pass"],
                                               stderr=subprocess.DEVNULL))
-        procs["sim"] = subprocess.Popen([_executable("cartpend_sim", "simulator"), *sim_args], env=env,
+        procs["sim"] = subprocess.Popen([benchlib.executable("cartpend_sim", "simulator"), *sim_args], env=env,
                                         stdout=open(f"{logs}/sim.log", "w"), stderr=subprocess.STDOUT)
         if position_only:
             # the driver: a process of its own, at the nodes' priority (bench/position_relay.py)
@@ -377,7 +371,7 @@ def run(runs: int | None = None, hogs=(0, 2), which=("baseline", "current"), dri
     runs = runs or 1
     duration = duration or (6.0 if QUICK else 8.0)
     tmp = pathlib.Path(tempfile.mkdtemp(prefix="bench_rt_baseline_"))
-    cmds = {"current": [_executable("cartpend_control", "controller")]}
+    cmds = {"current": [benchlib.executable("cartpend_control", "controller")]}
     base = baseline_command(tmp)
     if base is not None:
         cmds["baseline"] = base

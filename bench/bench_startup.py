@@ -22,7 +22,6 @@ from __future__ import annotations
 import json
 import os
 import pathlib
-import signal
 import subprocess
 import sys
 import tempfile
@@ -54,29 +53,10 @@ except KeyboardInterrupt:
 """
 
 
-def _executable(package: str, name: str) -> str:
-    from cartpend_bringup.cli import node_executable
-    path = node_executable(package, name)
-    if path is None:
-        raise SystemExit(f"bench_startup: {name} of {package} is not installed: run make setup")
-    return path
 
 
-def _env(domain: int) -> dict:
-    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-               PYTHONUNBUFFERED="1")
-    env.pop("ROS_STATIC_PEERS", None)
-    return env
 
 
-def _stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
 
 
 class Probe:
@@ -148,13 +128,13 @@ def startup_round(probe: Probe, env: dict, logs: pathlib.Path, k: int) -> dict:
     try:
         row["bare_s"] = probe.wait("joint_states", t0, bare, logs / f"bare{k}.log")
     finally:
-        _stop(bare)
+        benchlib.stop(bare)
     probe.quiet("joint_states")
-    sim, t0 = _start([_executable("cartpend_sim", "simulator"), *params], env, logs / f"sim{k}.log")
+    sim, t0 = _start([benchlib.executable("cartpend_sim", "simulator"), *params], env, logs / f"sim{k}.log")
     try:
         row["simulator_s"] = probe.wait("joint_states", t0, sim, logs / f"sim{k}.log")
         probe.spin(0.5)
-        ctrl, t0 = _start([_executable("cartpend_control", "controller"), *params], env, logs / f"ctrl{k}.log")
+        ctrl, t0 = _start([benchlib.executable("cartpend_control", "controller"), *params], env, logs / f"ctrl{k}.log")
         try:
             row["controller_status_s"] = probe.wait("controller/status", t0, ctrl, logs / f"ctrl{k}.log")
             row["controller_command_s"] = probe.wait("force_command", t0, ctrl, logs / f"ctrl{k}.log")
@@ -166,9 +146,9 @@ def startup_round(probe: Probe, env: dict, logs: pathlib.Path, k: int) -> dict:
                 text = (logs / f"ctrl{k}.log").read_text()
             row["controller_default_active_s"] = time.monotonic() - t0 if "switched to" in text else None
         finally:
-            _stop(ctrl)
+            benchlib.stop(ctrl)
     finally:
-        _stop(sim)
+        benchlib.stop(sim)
     b = row["bare_s"]
     row["simulator_x_bare"] = row["simulator_s"] / b
     row["controller_x_bare"] = row["controller_command_s"] / b
@@ -199,7 +179,7 @@ def demo_run(env: dict, logs: pathlib.Path) -> dict:
 
 def run() -> dict:
     domain = 170 + os.getpid() % 30
-    env = _env(domain)
+    env = benchlib.local_env(domain)
     os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
     logs = pathlib.Path(tempfile.mkdtemp(prefix="bench_startup-"))
     load = os.getloadavg()[0]

@@ -31,44 +31,26 @@ import time
 
 import numpy as np
 
-import benchlib  # noqa: F401 (the workspace on sys.path)
+import benchlib
 import bench_realtime
 
 QUICK = os.environ.get("CARTPEND_BENCH_QUICK", "") not in ("", "0")
 
 
-def _executable(package: str, name: str) -> str:
-    from cartpend_bringup.cli import node_executable
-    path = node_executable(package, name)
-    if path is None:
-        raise SystemExit(f"bench_view: {name} of {package} is not installed: run make setup")
-    return path
 
 
-def _env(domain: int) -> dict:
-    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-               PYTHONUNBUFFERED="1")
-    env.pop("ROS_STATIC_PEERS", None)
-    env.pop("DISPLAY", None)
-    env.pop("WAYLAND_DISPLAY", None)
-    return env
 
 
 def start_view(domain: int, stats: pathlib.Path, fps: float = 30.0, nice: int = 10,
                duration: float | None = None, log=None) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "cartpend_bringup.view", "--headless", "--fps", repr(fps), "--nice", str(nice),
            "--stats", str(stats)] + (["--duration", repr(duration)] if duration else [])
-    return subprocess.Popen(cmd, env=_env(domain), stdout=log or subprocess.DEVNULL, stderr=subprocess.STDOUT)
+    return subprocess.Popen(cmd, env=benchlib.local_env(domain, display=False), stdout=log or subprocess.DEVNULL,
+                            stderr=subprocess.STDOUT)
 
 
 def stop_view(proc: subprocess.Popen, stats: pathlib.Path) -> dict:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-    try:
-        proc.wait(timeout=15)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
+    benchlib.stop(proc, 15.0)
     try:
         return json.loads(stats.read_text())
     except (OSError, ValueError):
@@ -77,8 +59,8 @@ def stop_view(proc: subprocess.Popen, stats: pathlib.Path) -> dict:
 
 def view_fps(domain: int, fps: float, nice: int, duration: float, tmp: pathlib.Path) -> dict:
     """The view beside the realtime simulator alone: its counters over ``duration`` s of drawing."""
-    env = _env(domain)
-    sim = subprocess.Popen([_executable("cartpend_sim", "simulator"), "--ros-args",
+    env = benchlib.local_env(domain, display=False)
+    sim = subprocess.Popen([benchlib.executable("cartpend_sim", "simulator"), "--ros-args",
                             "--params-file", str(bench_realtime.PRESET), "-p", "mode:=realtime"],
                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
     stats = tmp / f"fps_{fps:g}_{nice}.json"
@@ -119,7 +101,7 @@ def run(runs: int | None = None, duration: float | None = None, controller: str 
                          "load1": round(os.getloadavg()[0], 2)})
         print(json.dumps(fps_rows[-1]), flush=True)
     loop_rows = []
-    cmd = [_executable("cartpend_control", "controller")]
+    cmd = [benchlib.executable("cartpend_control", "controller")]
     cases = [None, *view_nice]         # None: the view closed; else the view open at that nice value
     for i in range(runs):
         for nice in cases:

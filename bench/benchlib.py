@@ -21,6 +21,41 @@ CONFIG = ROOT / "ros2_ws" / "src" / "cartpend_bringup" / "config"
 _PACKAGES = ("cartpend_sim", "cartpend_control", "cartpend_bringup")
 
 
+def executable(package: str, name: str) -> str:
+    """The installed node executable ``name`` of ``package``; exits with what to do if there is none."""
+    from cartpend_bringup.cli import node_executable
+    path = node_executable(package, name)
+    if path is None:
+        raise SystemExit(f"bench: {name} of {package} is not installed: run make setup")
+    return path
+
+
+def local_env(domain: int, *, display: bool = True) -> dict:
+    """os.environ for a process the bench starts: its own ROS domain, discovery on this machine only,
+    unbuffered output; ``display=False`` also hides the X/Wayland display (headless)."""
+    import os
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+               PYTHONUNBUFFERED="1")
+    env.pop("ROS_STATIC_PEERS", None)
+    if not display:
+        env.pop("DISPLAY", None)
+        env.pop("WAYLAND_DISPLAY", None)
+    return env
+
+
+def stop(proc, timeout: float = 10.0) -> None:
+    """SIGINT, then SIGKILL after ``timeout`` s; waits for the process."""
+    import signal
+    import subprocess
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+    try:
+        proc.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
 def use_source_tree() -> None:
     """Put the workspace's pure Python packages on ``sys.path`` (after whatever is there: an installed
     workspace from env.sh wins), and this folder first, so that benchmark modules import each other."""
