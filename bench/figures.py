@@ -69,7 +69,7 @@ def format_value(entry: dict) -> str:
 
 
 def compute(keys, cheap) -> dict:
-    out = {}
+    out, commit = {}, _commit()
     for key in keys:
         fig = cheap[key]
         started = time.perf_counter()
@@ -77,7 +77,7 @@ def compute(keys, cheap) -> dict:
         wall = time.perf_counter() - started
         out[key] = {"value": value, "unit": fig.unit, "tolerance": fig.tolerance, "command": fig.command,
                     "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-                    "load": round(os.getloadavg()[0], 2), "commit": _commit(),
+                    "load": round(os.getloadavg()[0], 2), "commit": commit,
                     "machine": f"{platform.machine()}, {os.cpu_count()} cores", "wall_s": round(wall, 1)}
         print(f"{key}: {format_value(out[key])}  ({wall:.1f} s, load {out[key]['load']})", flush=True)
     return out

@@ -113,7 +113,7 @@ def load_campaign(path=None, **overrides) -> dict:
             raise CampaignError(f"campaign file {path} must be a mapping of keys, got {type(raw).__name__}")
     _check_keys(raw)
     _check_keys(k for k, v in overrides.items() if v is not None
-                and k not in ("plant", "noise", "delay", "force_scale", "push", "within", "criterion", "hold", "tol"))
+                and k not in DEFAULTS["perturb"] and k not in DEFAULTS["success"])
     c = json.loads(json.dumps(DEFAULTS))
     perturb_raw = raw.pop("perturb", {}) or {}
     success_raw = raw.pop("success", {}) or {}
@@ -121,9 +121,9 @@ def load_campaign(path=None, **overrides) -> dict:
     for k, v in overrides.items():
         if v is None:
             continue
-        if k in ("plant", "noise", "delay", "force_scale", "push"):
+        if k in DEFAULTS["perturb"]:
             perturb_raw[k] = v
-        elif k in ("within", "criterion", "hold", "tol"):
+        elif k in DEFAULTS["success"]:
             success_raw[k] = v
         else:
             c[k] = v
